@@ -1,0 +1,85 @@
+//! `cargo xtask setup`: Debian and PyPI packages for the `hdf5` feature and the Python-side
+//! tests. Skips whatever is already present, so it is cheap to run before every test run.
+
+use std::process::Command;
+
+use anyhow::{Context, bail};
+
+/// Debian packages: the HDF5 C library (read by the `hdf5-metno` crate) and pkg-config,
+/// which its build script uses to find it.
+const APT: &[&str] = &["libhdf5-dev", "pkg-config"];
+
+/// Python packages the tests use to write reference inputs with the real tools: h5py for
+/// D4RL-layout files, minari for Minari datasets, pyarrow to read our Parquet back.
+/// minari's HDF5 storage imports PIL, so pillow comes along.
+const PIP: &[(&str, &str)] = &[
+    ("h5py", "h5py"),
+    ("pyarrow", "pyarrow"),
+    ("minari", "minari"),
+    ("pillow", "PIL"),
+];
+
+#[derive(clap::Args)]
+pub struct Setup {
+    /// Only report what is missing.
+    #[arg(long)]
+    check: bool,
+}
+
+impl Setup {
+    pub fn run(self) -> anyhow::Result<()> {
+        let missing_apt: Vec<&str> = APT.iter().copied().filter(|p| !dpkg_has(p)).collect();
+        let missing_pip: Vec<&str> = PIP
+            .iter()
+            .filter(|(_, module)| !python_has(module))
+            .map(|(pkg, _)| *pkg)
+            .collect();
+        if self.check {
+            println!("missing Debian packages: {missing_apt:?}");
+            println!("missing Python packages: {missing_pip:?}");
+            return Ok(());
+        }
+        if !missing_apt.is_empty() {
+            println!("setup: apt-get install {}", missing_apt.join(" "));
+            run(Command::new("apt-get").args(["update", "-qq"]))?;
+            run(Command::new("apt-get")
+                .args(["install", "-y", "-qq", "--no-install-recommends"])
+                .args(&missing_apt)
+                .env("DEBIAN_FRONTEND", "noninteractive"))?;
+        }
+        if !missing_pip.is_empty() {
+            println!("setup: pip install {}", missing_pip.join(" "));
+            run(Command::new("python3")
+                .args(["-m", "pip", "install", "-q", "--disable-pip-version-check"])
+                .args(&missing_pip))?;
+        }
+        println!("setup: everything is installed");
+        Ok(())
+    }
+}
+
+fn dpkg_has(package: &str) -> bool {
+    Command::new("dpkg-query")
+        .args(["-W", "-f=${Status}", package])
+        .output()
+        .map(|o| String::from_utf8_lossy(&o.stdout).contains("install ok installed"))
+        .unwrap_or(false)
+}
+
+fn python_has(module: &str) -> bool {
+    Command::new("python3")
+        .args(["-c", &format!("import {module}")])
+        .output()
+        .map(|o| o.status.success())
+        .unwrap_or(false)
+}
+
+fn run(cmd: &mut Command) -> anyhow::Result<()> {
+    let status = cmd
+        .status()
+        .with_context(|| format!("could not start {cmd:?}"))?;
+    if !status.success() {
+        bail!("{cmd:?} failed with {status}");
+    }
+    Ok(())
+}
