@@ -304,3 +304,80 @@ fn store_defaults_to_the_environment_variable() {
         .unwrap();
     assert!(stdout(&o).contains("3 artifacts"), "{}", stdout(&o));
 }
+
+#[test]
+fn collect_then_info() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("umaze.parquet");
+    let args = [
+        "data",
+        "collect",
+        "--env",
+        "pointmaze-umaze",
+        "--policy",
+        "controller",
+        "--noise",
+        "0.5",
+        "--steps",
+        "1500",
+        "--seed",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let o = cobimo(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let first = std::fs::read(&out).unwrap();
+    assert!(cobimo(&args).status.success());
+    assert_eq!(std::fs::read(&out).unwrap(), first, "same seed, same bytes");
+    let o = cobimo(&["data", "info", out.to_str().unwrap(), "--json"]);
+    let info: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(info["rows"], 1500);
+    assert_eq!(info["episodes"], 5);
+    assert_eq!(info["timeouts"], 5);
+    assert_eq!(info["ref_max_score"], 213.25);
+    assert_eq!(info["extra_columns"]["state"], "float32[4]");
+
+    assert_clean_failure(
+        &cobimo(&[
+            "data",
+            "collect",
+            "--env",
+            "maze9",
+            "--steps",
+            "5",
+            "--out",
+            "x.parquet",
+        ]),
+        &["maze9"],
+    );
+    assert_clean_failure(
+        &cobimo(&[
+            "data",
+            "collect",
+            "--env",
+            "pendulum",
+            "--policy",
+            "greedy",
+            "--steps",
+            "5",
+            "--out",
+            "x.parquet",
+        ]),
+        &["greedy"],
+    );
+    assert_clean_failure(
+        &cobimo(&[
+            "data",
+            "collect",
+            "--env",
+            "pendulum",
+            "--noise=-1",
+            "--steps",
+            "5",
+            "--out",
+            "x.parquet",
+        ]),
+        &["--noise"],
+    );
+}

@@ -191,3 +191,15 @@ fn write_canonical(v: &Value, out: &mut String) {
         other => out.push_str(&other.to_string()),
     }
 }
+
+/// A seed for one component derived from the run seed and a label ("dynamics/forward",
+/// "rollout", …), so every random stream of a run is independent and reproducible.
+/// blake3 of a domain tag, the seed and the label; the first 8 bytes, little-endian.
+pub fn derive_seed(seed: u64, label: &str) -> u64 {
+    let mut h = blake3::Hasher::new();
+    frame(&mut h, b"cobimo/derive-seed");
+    h.update(&seed.to_le_bytes());
+    frame(&mut h, label.as_bytes());
+    let bytes = h.finalize();
+    u64::from_le_bytes(bytes.as_bytes()[..8].try_into().expect("8 bytes"))
+}

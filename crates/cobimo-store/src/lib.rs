@@ -33,6 +33,6 @@ pub mod manifest;
 pub mod store;
 
 pub use error::{Result, StoreError};
-pub use key::{KEY_VERSION, Key, Spec, canonical_json};
+pub use key::{KEY_VERSION, Key, Spec, canonical_json, derive_seed};
 pub use manifest::{FileEntry, MANIFEST, Manifest};
 pub use store::{Artifact, GcReport, KeyLock, Outcome, Problem, Store, VerifyReport, write_atomic};

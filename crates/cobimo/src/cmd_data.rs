@@ -30,6 +30,26 @@ pub enum DataCmd {
         #[arg(long)]
         max_episode_steps: Option<usize>,
     },
+    /// Collect a dataset in a native environment with a behaviour policy.
+    Collect {
+        /// Environment id (pendulum, pointmaze-umaze, pointmaze-medium, pointmaze-large, …-dense).
+        #[arg(long)]
+        env: String,
+        /// Behaviour policy: random, or controller (D4RL's maze controller; a swing-up for pendulum).
+        #[arg(long, default_value = "controller")]
+        policy: String,
+        /// Standard deviation of Gaussian action noise (D4RL's maze2d data used 0.5).
+        #[arg(long, default_value_t = 0.0)]
+        noise: f32,
+        /// Transitions to collect.
+        #[arg(long)]
+        steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output Parquet file (written atomically).
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Rows, dimensions, episodes, returns and reference scores of a dataset or buffer.
     Info {
         file: PathBuf,
@@ -72,6 +92,37 @@ impl DataCmd {
                     ds.obs_dim(),
                     ds.act_dim(),
                     ds.meta.env,
+                    out.display()
+                );
+            }
+            DataCmd::Collect {
+                env,
+                policy,
+                noise,
+                steps,
+                seed,
+                out,
+            } => {
+                if !(noise.is_finite() && noise >= 0.0) {
+                    anyhow::bail!("--noise must be a finite standard deviation ≥ 0, got {noise}");
+                }
+                if steps == 0 {
+                    anyhow::bail!("--steps must be at least 1");
+                }
+                let cfg = cobimo_env::CollectConfig {
+                    env,
+                    policy: policy.parse()?,
+                    noise,
+                    steps,
+                };
+                let ds = cobimo_env::collect(&cfg, seed)?;
+                write_parquet(&ds, &out).with_context(|| format!("writing {}", out.display()))?;
+                let eps = ds.episodes();
+                let mean = eps.iter().map(|e| e.ret).sum::<f64>() / eps.len().max(1) as f64;
+                tracing::info!(
+                    "collected {} transitions in {} episodes (mean return {mean:.2}) into {}",
+                    ds.len(),
+                    eps.len(),
                     out.display()
                 );
             }

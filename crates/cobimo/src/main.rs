@@ -1,6 +1,6 @@
 //! `cobimo`: one subcommand per stage of the pipeline.
 //!
-//! - `cobimo data import | info` — datasets (cmd_data.rs)
+//! - `cobimo data import | collect | info` — datasets (cmd_data.rs)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
 //!
 //! Every failure is one line on stderr (`error: …` with its causes) and a non-zero exit.

@@ -1,0 +1,103 @@
+//! The `Env` trait, its spaces, and the termination rule shared by simulator and model.
+
+use crate::error::{EnvError, Result};
+
+/// A box space: per-dimension bounds (infinite where unbounded).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BoxSpace {
+    pub low: Vec<f32>,
+    pub high: Vec<f32>,
+}
+
+impl BoxSpace {
+    pub fn new(low: Vec<f32>, high: Vec<f32>) -> Self {
+        debug_assert_eq!(low.len(), high.len());
+        BoxSpace { low, high }
+    }
+    pub fn dim(&self) -> usize {
+        self.low.len()
+    }
+    /// Clips `x` into the box, in place.
+    pub fn clip(&self, x: &mut [f32]) {
+        for ((v, lo), hi) in x.iter_mut().zip(&self.low).zip(&self.high) {
+            *v = v.clamp(*lo, *hi);
+        }
+    }
+}
+
+/// What one step returns, as Gymnasium's `step`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub observation: Vec<f32>,
+    pub reward: f32,
+    /// A true terminal state: no value to bootstrap from.
+    pub terminated: bool,
+    /// The time limit was reached.
+    pub truncated: bool,
+}
+
+/// Which (s, a, s') the environment calls terminal, as a pure function of observations, so
+/// the rollout code applies the same rule to model predictions as the simulator does.
+pub trait Termination: Send + Sync {
+    fn is_terminal(&self, obs: &[f32], action: &[f32], next_obs: &[f32]) -> bool;
+}
+
+/// Environments that never terminate (pendulum, the mazes): only time limits end episodes.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NeverTerminal;
+
+impl Termination for NeverTerminal {
+    fn is_terminal(&self, _: &[f32], _: &[f32], _: &[f32]) -> bool {
+        false
+    }
+}
+
+/// A simulator with Gymnasium's interface. `reset(Some(seed))` reseeds its generator;
+/// `reset(None)` continues the current stream, as Gymnasium does.
+pub trait Env: Send {
+    fn id(&self) -> &str;
+    fn observation_space(&self) -> &BoxSpace;
+    fn action_space(&self) -> &BoxSpace;
+    /// The time limit (steps per episode).
+    fn max_episode_steps(&self) -> usize;
+    fn reset(&mut self, seed: Option<u64>) -> Vec<f32>;
+    /// Advances one step. An action of the wrong length or with a non-finite value is an
+    /// error; finite actions outside the bounds are clipped, as the Gym environments do.
+    fn step(&mut self, action: &[f32]) -> Result<Step>;
+    /// The full simulator state (positions then velocities, in `f64`).
+    fn state(&self) -> Vec<f64>;
+    fn set_state(&mut self, state: &[f64]) -> Result<()>;
+    fn termination(&self) -> Box<dyn Termination>;
+}
+
+/// Checks an action's length and finiteness; the shared first line of every `step`.
+pub(crate) fn check_action(env: &str, space: &BoxSpace, action: &[f32]) -> Result<Vec<f32>> {
+    if action.len() != space.dim() {
+        return Err(EnvError::ActionDim {
+            env: env.to_string(),
+            got: action.len(),
+            want: space.dim(),
+        });
+    }
+    if let Some((index, &value)) = action.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(EnvError::ActionNotFinite {
+            env: env.to_string(),
+            index,
+            value,
+        });
+    }
+    let mut a = action.to_vec();
+    space.clip(&mut a);
+    Ok(a)
+}
+
+pub(crate) fn check_state(env: &str, state: &[f64], want: usize) -> Result<()> {
+    if state.len() != want {
+        return Err(EnvError::StateDim {
+            env: env.to_string(),
+            got: state.len(),
+            want,
+        });
+    }
+    Ok(())
+}

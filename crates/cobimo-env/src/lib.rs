@@ -1,0 +1,41 @@
+//! # cobimo-env
+//!
+//! Environments to evaluate policies in and to make datasets with.
+//!
+//! - [`Env`]: Gymnasium's interface (reset with an optional seed, step → observation,
+//!   reward, terminated, truncated), box spaces, `state()` / `set_state()`.
+//! - [`Termination`]: an environment's terminal rule as a pure function of (s, a, s'), so
+//!   rollouts apply the simulator's rule to model predictions.
+//! - Native environments, always built: [`Pendulum`] (Gymnasium's Pendulum-v1) and
+//!   [`PointMaze`] (D4RL's Maze2D layouts: `pointmaze-umaze | -medium | -large`, `-dense`).
+//! - [`WaypointController`]: D4RL's maze controller (Q-iteration waypoints + PD).
+//! - [`collect`]: D4RL-style datasets from a behaviour policy; [`scores`]: the native
+//!   tasks' reference returns.
+//!
+//! ```
+//! use cobimo_env::{make, Env};
+//! let mut env = make("pointmaze-umaze")?;
+//! let obs = env.reset(Some(0));
+//! let step = env.step(&[1.0, 0.0])?;
+//! assert_eq!(obs.len(), 4);
+//! assert!(!step.terminated);
+//! # Ok::<(), cobimo_env::EnvError>(())
+//! ```
+
+pub mod collect;
+pub mod controller;
+pub mod env;
+pub mod error;
+pub mod pendulum;
+pub mod pointmaze;
+pub mod registry;
+pub mod scores;
+
+pub use collect::{CollectConfig, PolicyKind, collect};
+pub use controller::WaypointController;
+pub use env::{BoxSpace, Env, NeverTerminal, Step, Termination};
+pub use error::{EnvError, Result};
+pub use pendulum::Pendulum;
+pub use pointmaze::{MazeMap, PointMaze, Reward};
+pub use registry::{known_ids, make, make_pointmaze, termination_rule};
+pub use scores::{measure_reference_scores, native_reference_scores, reference_scores};
