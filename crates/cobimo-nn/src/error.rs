@@ -1,0 +1,23 @@
+//! The nn crate's one error type.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum NnError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}: {what}")]
+    File { path: PathBuf, what: String },
+    #[error("unknown device '{0}' (expected cpu or cuda:N)")]
+    BadDevice(String),
+    #[error("device '{0}' needs a build with the cuda feature")]
+    NoCuda(String),
+}
+
+pub type Result<T> = std::result::Result<T, NnError>;

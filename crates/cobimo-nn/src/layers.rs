@@ -1,0 +1,190 @@
+//! Linear layers and MLPs, plain and ensemble-batched, over `Var`s created from seeded
+//! tensors (see `init`). Whoever trains owns the `Var`s through `vars()`.
+
+use candle_core::{Device, Tensor, Var};
+use rand::Rng;
+
+use crate::error::Result;
+use crate::init::{truncated_normal, uniform};
+
+/// Hidden activations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Activation {
+    Relu,
+    /// x·sigmoid(x), MBPO's choice for the dynamics ensembles.
+    Swish,
+}
+
+impl Activation {
+    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+        Ok(match self {
+            Activation::Relu => x.relu()?,
+            Activation::Swish => x.silu()?,
+        })
+    }
+}
+
+/// E independent affine maps run as one batched matmul: weight `[E, in, out]`, bias
+/// `[E, 1, out]`.
+#[derive(Debug, Clone)]
+pub struct EnsembleLinear {
+    pub weight: Var,
+    pub bias: Var,
+}
+
+impl EnsembleLinear {
+    /// MBPO's init: weights N(0, 1/(2√in)²) truncated at 2 std, biases zero.
+    pub fn new(
+        rng: &mut impl Rng,
+        members: usize,
+        din: usize,
+        dout: usize,
+        device: &Device,
+    ) -> Result<Self> {
+        let std = 1.0 / (2.0 * (din as f32).sqrt());
+        let w = Tensor::from_vec(
+            truncated_normal(rng, members * din * dout, std),
+            (members, din, dout),
+            device,
+        )?;
+        let b = Tensor::zeros((members, 1, dout), candle_core::DType::F32, device)?;
+        Ok(EnsembleLinear {
+            weight: Var::from_tensor(&w)?,
+            bias: Var::from_tensor(&b)?,
+        })
+    }
+
+    /// `x`: `[E, B, in]` → `[E, B, out]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.matmul(self.weight.as_tensor())?
+            .broadcast_add(self.bias.as_tensor())?)
+    }
+}
+
+/// An ensemble MLP: activation after every layer but the last.
+#[derive(Debug, Clone)]
+pub struct EnsembleMlp {
+    pub layers: Vec<EnsembleLinear>,
+    pub activation: Activation,
+}
+
+impl EnsembleMlp {
+    pub fn new(
+        rng: &mut impl Rng,
+        members: usize,
+        sizes: &[usize],
+        activation: Activation,
+        device: &Device,
+    ) -> Result<Self> {
+        let layers = sizes
+            .windows(2)
+            .map(|w| EnsembleLinear::new(rng, members, w[0], w[1], device))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(EnsembleMlp { layers, activation })
+    }
+
+    /// `x`: `[E, B, in]` → `[E, B, out]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = self.activation.apply(&h)?;
+            }
+        }
+        Ok(h)
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        self.layers
+            .iter()
+            .flat_map(|l| [l.weight.clone(), l.bias.clone()])
+            .collect()
+    }
+}
+
+/// One affine map: weight `[in, out]`, bias `[out]`.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    pub weight: Var,
+    pub bias: Var,
+}
+
+impl Linear {
+    /// PyTorch's default init (U(±1/√in) for weight and bias), as BCQ and CQL use.
+    pub fn new(rng: &mut impl Rng, din: usize, dout: usize, device: &Device) -> Result<Self> {
+        let bound = 1.0 / (din as f32).sqrt();
+        let w = Tensor::from_vec(uniform(rng, din * dout, bound), (din, dout), device)?;
+        let b = Tensor::from_vec(uniform(rng, dout, bound), dout, device)?;
+        Ok(Linear {
+            weight: Var::from_tensor(&w)?,
+            bias: Var::from_tensor(&b)?,
+        })
+    }
+
+    /// `x`: `[B, in]` → `[B, out]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        Ok(x.matmul(self.weight.as_tensor())?
+            .broadcast_add(self.bias.as_tensor())?)
+    }
+}
+
+/// A plain MLP: activation after every layer but the last.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    pub layers: Vec<Linear>,
+    pub activation: Activation,
+}
+
+impl Mlp {
+    pub fn new(
+        rng: &mut impl Rng,
+        sizes: &[usize],
+        activation: Activation,
+        device: &Device,
+    ) -> Result<Self> {
+        let layers = sizes
+            .windows(2)
+            .map(|w| Linear::new(rng, w[0], w[1], device))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Mlp { layers, activation })
+    }
+
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = self.activation.apply(&h)?;
+            }
+        }
+        Ok(h)
+    }
+
+    pub fn vars(&self) -> Vec<Var> {
+        self.layers
+            .iter()
+            .flat_map(|l| [l.weight.clone(), l.bias.clone()])
+            .collect()
+    }
+
+    /// Named tensors for saving: `{prefix}.{i}.weight`, `{prefix}.{i}.bias`.
+    pub fn named(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        self.layers
+            .iter()
+            .enumerate()
+            .flat_map(|(i, l)| {
+                [
+                    (format!("{prefix}.{i}.weight"), l.weight.as_tensor().clone()),
+                    (format!("{prefix}.{i}.bias"), l.bias.as_tensor().clone()),
+                ]
+            })
+            .collect()
+    }
+}
+
+/// Numerically stable softplus: relu(x) + log(1 + exp(−|x|)).
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    Ok((x.relu()? + ((x.abs()?.neg()?.exp()? + 1.0)?.log()?))?)
+}

@@ -1,0 +1,35 @@
+//! # cobimo-nn
+//!
+//! candle building blocks shared by cobimo's learners.
+//!
+//! - [`init`]: seeded initialisation and noise (candle's CPU backend cannot be seeded, so
+//!   every random tensor comes from a `rand` generator).
+//! - [`layers`]: [`Linear`], [`Mlp`], and [`EnsembleLinear`] / [`EnsembleMlp`], which run
+//!   E members as one batched matmul over `[E, in, out]` weights.
+//! - [`Normalizer`]: input standardisation fitted on training rows.
+//! - [`Adam`]: the optimiser, with inspectable moments.
+//! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
+//!
+//! ```
+//! use cobimo_nn::{Activation, EnsembleMlp};
+//! use rand::SeedableRng;
+//! let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+//! let net = EnsembleMlp::new(&mut rng, 7, &[14, 200, 24], Activation::Swish, &candle_core::Device::Cpu)?;
+//! let x = candle_core::Tensor::zeros((7, 256, 14), candle_core::DType::F32, &candle_core::Device::Cpu)?;
+//! assert_eq!(net.forward(&x)?.dims(), &[7, 256, 24]);
+//! # Ok::<(), cobimo_nn::NnError>(())
+//! ```
+
+pub mod device;
+pub mod error;
+pub mod init;
+pub mod io;
+pub mod layers;
+pub mod normalizer;
+pub mod optim;
+
+pub use device::device;
+pub use error::{NnError, Result};
+pub use layers::{Activation, EnsembleLinear, EnsembleMlp, Linear, Mlp, softplus};
+pub use normalizer::Normalizer;
+pub use optim::Adam;
