@@ -381,3 +381,252 @@ fn collect_then_info() {
         &["--noise"],
     );
 }
+
+#[test]
+fn train_components_once_then_cache_hits() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("umaze.parquet");
+    let store = dir.path().join("store");
+    let (d, s) = (data.to_str().unwrap(), store.to_str().unwrap());
+    let o = cobimo(&[
+        "data",
+        "collect",
+        "--env",
+        "pointmaze-umaze",
+        "--noise",
+        "0.5",
+        "--steps",
+        "600",
+        "--out",
+        d,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let dynamics = [
+        "--store",
+        s,
+        "train",
+        "dynamics",
+        "--data",
+        d,
+        "--direction",
+        "backward",
+        "--set",
+        "members=3",
+        "--set",
+        "elites=2",
+        "--set",
+        "hidden=[16,16]",
+        "--set",
+        "weight_decay=[0,0,0]",
+        "--set",
+        "max_epochs=2",
+    ];
+    let first = cobimo(&dynamics);
+    assert!(first.status.success(), "{}", stderr(&first));
+    assert!(
+        stderr(&first).contains("dynamics: made"),
+        "{}",
+        stderr(&first)
+    );
+    let second = cobimo(&dynamics);
+    assert!(
+        stderr(&second).contains("dynamics: cached"),
+        "{}",
+        stderr(&second)
+    );
+    assert_eq!(stdout(&first), stdout(&second), "the same key both times");
+
+    let cvae = [
+        "--store",
+        s,
+        "train",
+        "cvae",
+        "--data",
+        d,
+        "--direction",
+        "forward",
+        "--set",
+        "hidden=[16]",
+        "--set",
+        "iterations=20",
+    ];
+    let o = cobimo(&cvae);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&cobimo(&cvae)).contains("cvae: cached"));
+
+    // One dataset, one ensemble, one CVAE; the ensemble's manifest names the dataset.
+    let store = Store::open(&store).unwrap();
+    let manifests = store.list().unwrap();
+    let kinds: Vec<&str> = manifests.iter().map(|m| m.kind.as_str()).collect();
+    assert_eq!(kinds, vec!["cvae", "dataset", "dynamics"]);
+    let dataset = manifests.iter().find(|m| m.kind == "dataset").unwrap();
+    let dyn_m = manifests.iter().find(|m| m.kind == "dynamics").unwrap();
+    assert_eq!(dyn_m.inputs, vec![dataset.key]);
+    assert_eq!(dyn_m.metrics["epochs"], 2);
+    assert!(
+        dyn_m.files.contains_key("model.safetensors") && dyn_m.files.contains_key("model.json")
+    );
+
+    assert_clean_failure(
+        &cobimo(&[
+            "--store",
+            s,
+            "train",
+            "dynamics",
+            "--data",
+            d,
+            "--direction",
+            "forward",
+            "--set",
+            "widht=3",
+        ]),
+        &["widht"],
+    );
+    assert_clean_failure(
+        &cobimo(&[
+            "--store",
+            s,
+            "train",
+            "dynamics",
+            "--data",
+            d,
+            "--direction",
+            "forward",
+            "--set",
+            "elites=9",
+        ]),
+        &["elites"],
+    );
+    assert_clean_failure(
+        &cobimo(&[
+            "--store",
+            s,
+            "train",
+            "cvae",
+            "--data",
+            "/no/data.parquet",
+            "--direction",
+            "forward",
+        ]),
+        &["/no/data.parquet"],
+    );
+}
+
+#[test]
+fn rollout_reuses_components_across_k1_and_variants() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("umaze.parquet");
+    let buf = dir.path().join("buffer.parquet");
+    let store = dir.path().join("store");
+    let (d, s) = (data.to_str().unwrap(), store.to_str().unwrap());
+    let o = cobimo(&[
+        "data",
+        "collect",
+        "--env",
+        "pointmaze-umaze",
+        "--noise",
+        "0.5",
+        "--steps",
+        "800",
+        "--out",
+        d,
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let tiny = [
+        "--set",
+        "dynamics.members=3",
+        "--set",
+        "dynamics.elites=2",
+        "--set",
+        "dynamics.hidden=[16,16]",
+        "--set",
+        "dynamics.weight_decay=[0,0,0]",
+        "--set",
+        "dynamics.max_epochs=2",
+        "--set",
+        "cvae.hidden=[16]",
+        "--set",
+        "cvae.iterations=20",
+        "--set",
+        "rollout.range_margin=1.0",
+    ];
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "--store",
+            s,
+            "rollout",
+            "--data",
+            d,
+            "--size",
+            "300",
+            "--candidates",
+            "3",
+        ];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&tiny);
+        cobimo(&args)
+    };
+    let first = run(&["--k1", "2", "--k2", "2", "--out", buf.to_str().unwrap()]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    let second = run(&["--k1", "3", "--k2", "2"]);
+    assert!(second.status.success(), "{}", stderr(&second));
+    let third = run(&["--k1", "3", "--k2", "2", "--variant", "forward-only"]);
+    assert!(third.status.success(), "{}", stderr(&third));
+    let again = run(&["--k1", "3", "--k2", "2"]);
+    assert_eq!(stdout(&again), stdout(&second), "same buffer key");
+    assert!(
+        stderr(&again).contains("buffer: cached"),
+        "{}",
+        stderr(&again)
+    );
+
+    // The components were trained once: one dataset, two ensembles, two CVAEs, three buffers.
+    let st = Store::open(&store).unwrap();
+    let count = |k: &str| st.list().unwrap().iter().filter(|m| m.kind == k).count();
+    assert_eq!(
+        (
+            count("dataset"),
+            count("dynamics"),
+            count("cvae"),
+            count("buffer")
+        ),
+        (1, 2, 2, 3)
+    );
+    let m = st
+        .list()
+        .unwrap()
+        .into_iter()
+        .find(|m| m.kind == "buffer")
+        .unwrap();
+    assert_eq!(m.inputs.len(), 5);
+    assert!(
+        m.metrics["stats"]["forward"]["recon_error_chosen"]
+            .as_f64()
+            .unwrap()
+            <= m.metrics["stats"]["forward"]["recon_error_all"]
+                .as_f64()
+                .unwrap()
+                + 1e-9
+    );
+
+    // The copied buffer is a Parquet table of kind buffer with the provenance columns.
+    let o = cobimo(&["data", "info", buf.to_str().unwrap(), "--json"]);
+    let info: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(info["kind"], "buffer");
+    assert_eq!(info["rows"], 300);
+    for col in [
+        "direction",
+        "offset",
+        "origin",
+        "candidate",
+        "recon_error",
+        "member",
+        "trajectory",
+    ] {
+        assert!(
+            info["extra_columns"][col].is_string(),
+            "missing {col}: {info}"
+        );
+    }
+    assert_clean_failure(&run(&["--variant", "sideways"]), &["sideways"]);
+}

@@ -39,7 +39,15 @@ pub struct Step {
 /// Which (s, a, s') the environment calls terminal, as a pure function of observations, so
 /// the rollout code applies the same rule to model predictions as the simulator does.
 pub trait Termination: Send + Sync {
-    fn is_terminal(&self, obs: &[f32], action: &[f32], next_obs: &[f32]) -> bool;
+    /// Whether an observation is a terminal (e.g. unhealthy) state: the simulator never
+    /// continues from one, so a backward rollout must not produce it as an earlier state.
+    fn state_is_terminal(&self, obs: &[f32]) -> bool;
+    /// Whether the transition (s, a, s') ends the episode; by default, whether s' is a
+    /// terminal state (the Gym locomotion rule).
+    fn is_terminal(&self, obs: &[f32], action: &[f32], next_obs: &[f32]) -> bool {
+        let _ = (obs, action);
+        self.state_is_terminal(next_obs)
+    }
 }
 
 /// Environments that never terminate (pendulum, the mazes): only time limits end episodes.
@@ -47,7 +55,7 @@ pub trait Termination: Send + Sync {
 pub struct NeverTerminal;
 
 impl Termination for NeverTerminal {
-    fn is_terminal(&self, _: &[f32], _: &[f32], _: &[f32]) -> bool {
+    fn state_is_terminal(&self, _: &[f32]) -> bool {
         false
     }
 }

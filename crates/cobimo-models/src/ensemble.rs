@@ -145,8 +145,12 @@ impl Ensemble {
     /// `[E, B, in]`. The bounds are soft: max − softplus(max − x), then
     /// min + softplus(x − min) (MBPO), so the log-variance stays strictly inside them.
     fn forward(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        self.head(self.net.forward(x)?)
+    }
+
+    /// The network output split into mean and soft-bounded log-variance.
+    fn head(&self, h: Tensor) -> Result<(Tensor, Tensor)> {
         let out = self.out_dim();
-        let h = self.net.forward(x)?;
         let mean = h.narrow(D::Minus1, 0, out)?;
         let raw = h.narrow(D::Minus1, out, out)?;
         let max = self.max_logvar.as_tensor();
@@ -154,6 +158,31 @@ impl Ensemble {
         let lv = max.broadcast_sub(&softplus(&max.broadcast_sub(&raw)?)?)?;
         let lv = min.broadcast_add(&softplus(&lv.broadcast_sub(min)?)?)?;
         Ok((mean, lv))
+    }
+
+    /// An untrained ensemble with seeded initial weights and identity normaliser (for
+    /// benchmarks and tests; [`Ensemble::train`] is the usual way to make one).
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        direction: Direction,
+        config: &EnsembleConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Ensemble> {
+        config.validate()?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut m = Self::new_untrained((obs_dim, act_dim), direction, config, &mut rng, device)?;
+        m.elites = (0..config.elites).collect();
+        Ok(m)
+    }
+
+    /// Every trained parameter: layer weights and biases, then the log-variance bounds.
+    pub fn vars(&self) -> Vec<Var> {
+        let mut vars = self.net.vars();
+        vars.push(self.max_logvar.clone());
+        vars.push(self.min_logvar.clone());
+        vars
     }
 
     fn new_untrained(
@@ -245,10 +274,7 @@ impl Ensemble {
             })
             .collect();
 
-        let mut vars = model.net.vars();
-        vars.push(model.max_logvar.clone());
-        vars.push(model.min_logvar.clone());
-        let mut opt = Adam::new(vars, config.learning_rate)?;
+        let mut opt = Adam::new(model.vars(), config.learning_rate)?;
 
         let mut best = vec![f64::INFINITY; e];
         let mut snapshot: Vec<Vec<f32>> = model
@@ -338,8 +364,9 @@ impl Ensemble {
     }
 
     /// MBPO's training loss, summed over members: mean((μ − y)² e^{−log σ²}) + mean(log σ²),
-    /// plus the bound penalty and per-layer L2 weight decay (w²/2 summed).
-    fn loss(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    /// plus the bound penalty and per-layer L2 weight decay (w²/2 summed). `x` are
+    /// standardised inputs `[E, B, in]`, `y` targets `[E, B, obs_dim + 1]`.
+    pub fn loss(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
         let (mean, lv) = self.forward(x)?;
         let inv_var = lv.neg()?.exp()?;
         let fit = ((mean - y)?.sqr()? * inv_var)?
@@ -483,29 +510,64 @@ impl Ensemble {
     }
 
     /// Samples one transition per row from a uniformly chosen elite (paper §C.1: "we
-    /// randomly pick one from the elite models"), with noise from `rng`.
+    /// randomly pick one from the elite models"; per row, as MBPO), with noise from `rng`.
+    /// Only the chosen member runs for a row: rows are grouped by elite into one padded
+    /// `[K, M, in]` batch, so the cost is one member's, not the ensemble's.
     pub fn sample(&self, states: &[f32], actions: &[f32], rng: &mut impl Rng) -> Result<Sample> {
-        let p = self.predict(states, actions)?;
-        let (b, out, od) = (p.rows, self.out_dim(), self.obs_dim);
-        let normal = rand_distr::StandardNormal;
-        let mut sample = Sample {
-            states: Vec::with_capacity(b * od),
-            rewards: Vec::with_capacity(b),
-            members: Vec::with_capacity(b),
-        };
-        for row in 0..b {
-            let m = self.elites[rng.random_range(0..self.elites.len())];
-            let base = (m * b + row) * out;
-            for j in 0..out {
-                let z: f32 = rand_distr::Distribution::sample(&normal, rng);
-                let v = p.mean[base + j] + p.var[base + j].sqrt() * z;
-                if j < od {
-                    sample.states.push(v);
-                } else {
-                    sample.rewards.push(v);
+        let b = self.check(states, actions)?;
+        let (od, ad, out) = (self.obs_dim, self.act_dim, self.out_dim());
+        let din = od + ad;
+        let k = self.elites.len();
+        let slot: Vec<usize> = (0..b).map(|_| rng.random_range(0..k)).collect();
+        let mut groups: Vec<Vec<usize>> = vec![Vec::new(); k];
+        for (r, &j) in slot.iter().enumerate() {
+            groups[j].push(r);
+        }
+        let m = groups.iter().map(Vec::len).max().unwrap_or(0).max(1);
+        // [K, M, in], standardised, zero-padded.
+        let mut x = vec![0f32; k * m * din];
+        for (j, rows) in groups.iter().enumerate() {
+            for (p, &r) in rows.iter().enumerate() {
+                let dst = &mut x[(j * m + p) * din..(j * m + p + 1) * din];
+                let src = states[r * od..(r + 1) * od]
+                    .iter()
+                    .chain(&actions[r * ad..(r + 1) * ad]);
+                for ((d, v), (mu, sd)) in dst
+                    .iter_mut()
+                    .zip(src)
+                    .zip(self.normalizer.mean.iter().zip(&self.normalizer.std))
+                {
+                    *d = (v - mu) / sd;
                 }
             }
-            sample.members.push(m);
+        }
+        let xt = Tensor::from_vec(x, (k, m, din), self.device())?;
+        let idx: Vec<u32> = self.elites.iter().map(|&e| e as u32).collect();
+        let idx = Tensor::from_vec(idx, k, self.device())?;
+        let (mean, lv) = self.head(self.net.forward_members(&xt, &idx)?)?;
+        let mean: Vec<f32> = mean.flatten_all()?.to_vec1()?;
+        let std: Vec<f32> = (lv * 0.5)?.exp()?.flatten_all()?.to_vec1()?;
+        let mut sample = Sample {
+            states: vec![0.0; b * od],
+            rewards: vec![0.0; b],
+            members: vec![0; b],
+        };
+        let mut pos = vec![0usize; k];
+        let normal = rand_distr::StandardNormal;
+        for r in 0..b {
+            let j = slot[r];
+            let at = (j * m + pos[j]) * out;
+            pos[j] += 1;
+            for d in 0..out {
+                let z: f32 = rand_distr::Distribution::sample(&normal, rng);
+                let v = mean[at + d] + std[at + d] * z;
+                if d < od {
+                    sample.states[r * od + d] = states[r * od + d] + v;
+                } else {
+                    sample.rewards[r] = v;
+                }
+            }
+            sample.members[r] = self.elites[j];
         }
         Ok(sample)
     }

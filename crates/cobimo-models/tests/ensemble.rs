@@ -256,3 +256,47 @@ fn wrong_shapes_are_errors_not_panics() {
         .to_string();
     assert!(msg.contains("model.safetensors"), "{msg}");
 }
+
+#[test]
+fn grouped_sampling_equals_the_chosen_members_gaussian() {
+    // `sample` runs each row through its elite only (rows grouped by member, padded); it must
+    // equal the full ensemble's prediction for that member plus σ·z with the same draws:
+    // first one elite slot per row, then `obs_dim + 1` normals per row, in row order.
+    let ds = linear_system(300, 8);
+    let m = Ensemble::train(
+        &ds,
+        Direction::Forward,
+        &EnsembleConfig {
+            max_epochs: Some(3),
+            ..small()
+        },
+        0,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let (s, a) = (&ds.observations[..60 * 3], &ds.actions[..60 * 2]);
+    let got = m.sample(s, a, &mut ChaCha8Rng::seed_from_u64(4)).unwrap();
+    let p = m.predict(s, a).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let slots: Vec<usize> = (0..60)
+        .map(|_| rng.random_range(0..m.elites.len()))
+        .collect();
+    for (r, &slot) in slots.iter().enumerate() {
+        let member = m.elites[slot];
+        assert_eq!(got.members[r], member);
+        for d in 0..4 {
+            let z: f32 = StandardNormal.sample(&mut rng);
+            let at = (member * 60 + r) * 4 + d;
+            let want = p.mean[at] + p.var[at].sqrt() * z;
+            let have = if d < 3 {
+                got.states[r * 3 + d]
+            } else {
+                got.rewards[r]
+            };
+            assert!(
+                (want - have).abs() < 1e-4 * (1.0 + want.abs()),
+                "row {r} dim {d}: {have} vs {want}"
+            );
+        }
+    }
+}

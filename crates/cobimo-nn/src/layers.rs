@@ -60,6 +60,13 @@ impl EnsembleLinear {
         Ok(x.matmul(self.weight.as_tensor())?
             .broadcast_add(self.bias.as_tensor())?)
     }
+
+    /// Only the members `idx` (`[K]` u32): `x` `[K, B, in]` → `[K, B, out]`.
+    pub fn forward_members(&self, x: &Tensor, idx: &Tensor) -> Result<Tensor> {
+        let w = self.weight.as_tensor().index_select(idx, 0)?;
+        let b = self.bias.as_tensor().index_select(idx, 0)?;
+        Ok(x.matmul(&w)?.broadcast_add(&b)?)
+    }
 }
 
 /// An ensemble MLP: activation after every layer but the last.
@@ -89,6 +96,18 @@ impl EnsembleMlp {
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
             h = l.forward(&h)?;
+            if i + 1 < self.layers.len() {
+                h = self.activation.apply(&h)?;
+            }
+        }
+        Ok(h)
+    }
+
+    /// Only the members `idx` (`[K]` u32), each on its own rows: `[K, B, in]` → `[K, B, out]`.
+    pub fn forward_members(&self, x: &Tensor, idx: &Tensor) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (i, l) in self.layers.iter().enumerate() {
+            h = l.forward_members(&h, idx)?;
             if i + 1 < self.layers.len() {
                 h = self.activation.apply(&h)?;
             }

@@ -1,17 +1,42 @@
 //! `cobimo`: one subcommand per stage of the pipeline.
 //!
 //! - `cobimo data import | collect | info` — datasets (cmd_data.rs)
+//! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
+//! - `cobimo rollout` — the four components and a model buffer (cmd_rollout.rs)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
+//! - `cobimo bench` — throughput of each stage (cmd_bench.rs; `cargo xtask bench`)
+//!
+//! artifacts.rs says how stages become store artifacts.
 //!
 //! Every failure is one line on stderr (`error: …` with its causes) and a non-zero exit.
 
+mod artifacts;
+mod cmd_bench;
 mod cmd_data;
+mod cmd_rollout;
 mod cmd_store;
+mod cmd_train;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
+
+/// candle allocates a fresh buffer for every op; glibc serves large ones with mmap and
+/// returns them at once, so a third of the time went to page faults (shared/PERF-NOTES.md).
+/// mimalloc keeps freed memory for reuse.
+#[global_allocator]
+static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// `mi_option_purge_delay` in mimalloc.h (v2 and v3; the Rust bindings do not name it).
+const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
+
+/// Never hand freed pages back to the OS: candle frees and re-allocates the same sizes every
+/// step, and purging made the ensemble step 2× slower (5.6 → 11.0 steps/s, `cargo xtask bench`).
+fn keep_freed_memory() {
+    // SAFETY: sets a process-wide allocator option; valid at any time per mimalloc's docs.
+    unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
+}
 
 #[derive(Parser)]
 #[command(
@@ -35,12 +60,20 @@ enum Command {
     /// Import and inspect datasets.
     #[command(subcommand)]
     Data(cmd_data::DataCmd),
+    /// Train a dynamics ensemble or a CVAE rollout policy into the store.
+    #[command(subcommand)]
+    Train(cmd_train::TrainCmd),
+    /// Conservative bidirectional rollouts into a model buffer (trains what it needs).
+    Rollout(cmd_rollout::RolloutCmd),
+    /// Measure the throughput of each stage on synthetic data.
+    Bench(cmd_bench::BenchCmd),
     /// Inspect, verify and clean the artifact store.
     #[command(subcommand)]
     Store(cmd_store::StoreCmd),
 }
 
 fn main() -> ExitCode {
+    keep_freed_memory();
     let cli = Cli::parse();
     // A panic is a bug; still, say it in one line rather than with a backtrace.
     std::panic::set_hook(Box::new(|info| {
@@ -55,7 +88,10 @@ fn main() -> ExitCode {
         .init();
     let result = match cli.command {
         Command::Data(cmd) => cmd.run(),
+        Command::Train(cmd) => cmd.run(&cli.store),
         Command::Store(cmd) => cmd.run(&cli.store),
+        Command::Bench(cmd) => cmd.run(),
+        Command::Rollout(cmd) => cmd.run(&cli.store),
     };
     match result {
         Ok(code) => code,

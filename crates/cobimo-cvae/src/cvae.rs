@@ -1,0 +1,393 @@
+//! The CVAE: config, training, sampling, save/load.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::{D, Device, Tensor};
+use cobimo_data::Dataset;
+use cobimo_models::{Direction, ModelError, Result};
+use cobimo_nn::io::{load_json, load_tensors, save_json, save_tensors, take};
+use cobimo_nn::{Activation, Adam, Mlp, Normalizer, init};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+pub const WEIGHTS_FILE: &str = "cvae.safetensors";
+pub const META_FILE: &str = "cvae.json";
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CvaeConfig {
+    /// [750, 750] — hidden layers of encoder and decoder (BCQ).
+    pub hidden: Vec<usize>,
+    /// None — latent size; none means 2 × action dim (BCQ).
+    pub latent_dim: Option<usize>,
+    /// 1e-3 — α_ω = α_ξ (paper §C.2).
+    pub learning_rate: f64,
+    /// 100 — N_B (paper §C.2).
+    pub batch_size: usize,
+    /// 0.5 — weight of the KL term: BCQ's code (the paper's eq. 4/5 write 1; see
+    /// PAPER-NOTES 8).
+    pub kl_weight: f64,
+    /// 100000 — gradient steps T_p (the paper gives none; BCQ trains its VAE alongside a
+    /// 1M-step run; 1e5 fits a behaviour policy of a D4RL dataset well).
+    pub iterations: usize,
+    /// 0.5 — z ~ N(0, I) clipped to ±this when sampling (BCQ).
+    pub latent_clip: f32,
+    /// [−4, 15] — clamp of the encoder's log σ (BCQ).
+    pub log_std_min: f32,
+    pub log_std_max: f32,
+    /// None — action bounds the decoder is squashed into; none means each dimension's range
+    /// in the dataset.
+    pub action_low: Option<Vec<f32>>,
+    pub action_high: Option<Vec<f32>>,
+    /// false — standardise the conditioning state (BCQ does not).
+    pub normalize_states: bool,
+}
+
+impl Default for CvaeConfig {
+    fn default() -> Self {
+        CvaeConfig {
+            hidden: vec![750, 750],
+            latent_dim: None,
+            learning_rate: 1e-3,
+            batch_size: 100,
+            kl_weight: 0.5,
+            iterations: 100_000,
+            latent_clip: 0.5,
+            log_std_min: -4.0,
+            log_std_max: 15.0,
+            action_low: None,
+            action_high: None,
+            normalize_states: false,
+        }
+    }
+}
+
+/// What training reports.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CvaeReport {
+    pub iterations: usize,
+    /// (iteration, mean reconstruction loss, mean KL) over windows of the run.
+    pub curve: Vec<(usize, f64, f64)>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct Meta {
+    direction: Direction,
+    obs_dim: usize,
+    act_dim: usize,
+    latent_dim: usize,
+    config: CvaeConfig,
+    action_low: Vec<f32>,
+    action_high: Vec<f32>,
+    normalizer: Normalizer,
+    report: CvaeReport,
+}
+
+pub struct Cvae {
+    pub direction: Direction,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub latent_dim: usize,
+    pub config: CvaeConfig,
+    pub action_low: Vec<f32>,
+    pub action_high: Vec<f32>,
+    pub normalizer: Normalizer,
+    pub report: CvaeReport,
+    encoder: Mlp,
+    decoder: Mlp,
+}
+
+impl std::fmt::Debug for Cvae {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Cvae")
+            .field("direction", &self.direction)
+            .field("obs_dim", &self.obs_dim)
+            .field("act_dim", &self.act_dim)
+            .finish()
+    }
+}
+
+fn bad(field: &str, what: String) -> ModelError {
+    ModelError::Config {
+        field: field.into(),
+        what,
+    }
+}
+
+impl Cvae {
+    fn build(
+        meta_dims: (usize, usize, usize),
+        config: &CvaeConfig,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Result<(Mlp, Mlp)> {
+        let (od, ad, ld) = meta_dims;
+        let mut enc = vec![od + ad];
+        enc.extend(&config.hidden);
+        enc.push(2 * ld);
+        let mut dec = vec![od + ld];
+        dec.extend(&config.hidden);
+        dec.push(ad);
+        Ok((
+            Mlp::new(rng, &enc, Activation::Relu, device)?,
+            Mlp::new(rng, &dec, Activation::Relu, device)?,
+        ))
+    }
+
+    fn device(&self) -> &Device {
+        self.decoder.layers[0].weight.as_tensor().device()
+    }
+
+    /// Bounds as tensors `[ad]`: (low, high − low).
+    fn bounds(&self) -> Result<(Tensor, Tensor)> {
+        let d = self.device();
+        let low = Tensor::from_slice(&self.action_low, self.act_dim, d)?;
+        let span: Vec<f32> = self
+            .action_high
+            .iter()
+            .zip(&self.action_low)
+            .map(|(h, l)| h - l)
+            .collect();
+        Ok((low, Tensor::from_vec(span, self.act_dim, d)?))
+    }
+
+    /// D(s, z): tanh squashed into [low, high] (BCQ's max_action · tanh for symmetric bounds).
+    fn decode(&self, s: &Tensor, z: &Tensor) -> Result<Tensor> {
+        let h = self.decoder.forward(&Tensor::cat(&[s, z], 1)?)?.tanh()?;
+        let (low, span) = self.bounds()?;
+        Ok(((h + 1.0)? * 0.5)?
+            .broadcast_mul(&span)?
+            .broadcast_add(&low)?)
+    }
+
+    /// Trains on `ds` (Algorithm 3 with eq. 4/5 as corrected in PAPER-NOTES 7): minibatches
+    /// of `batch_size` rows drawn with replacement, Adam, seeded throughout.
+    pub fn train(
+        ds: &Dataset,
+        direction: Direction,
+        config: &CvaeConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Cvae> {
+        let (od, ad, n) = (ds.obs_dim(), ds.act_dim(), ds.len());
+        if n == 0 {
+            return Err(ModelError::Dims("dataset is empty".into()));
+        }
+        if config.batch_size == 0 {
+            return Err(bad("batch_size", "must be at least 1".into()));
+        }
+        let (low, high) = match (&config.action_low, &config.action_high) {
+            (Some(l), Some(h)) => (l.clone(), h.clone()),
+            (None, None) => {
+                let mut lo = vec![f32::INFINITY; ad];
+                let mut hi = vec![f32::NEG_INFINITY; ad];
+                for a in ds.actions.chunks_exact(ad) {
+                    for j in 0..ad {
+                        lo[j] = lo[j].min(a[j]);
+                        hi[j] = hi[j].max(a[j]);
+                    }
+                }
+                (lo, hi)
+            }
+            _ => {
+                return Err(bad(
+                    "action_low",
+                    "action_low and action_high go together".into(),
+                ));
+            }
+        };
+        if low.len() != ad || high.len() != ad {
+            return Err(bad(
+                "action_low",
+                format!(
+                    "bounds have {} and {} values; actions have {ad}",
+                    low.len(),
+                    high.len()
+                ),
+            ));
+        }
+        let (low, high): (Vec<f32>, Vec<f32>) = low
+            .iter()
+            .zip(&high)
+            .map(|(&l, &h)| if h > l { (l, h) } else { (l - 1e-3, l + 1e-3) })
+            .unzip();
+        let ld = config.latent_dim.unwrap_or(2 * ad);
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let (encoder, decoder) = Self::build((od, ad, ld), config, &mut rng, device)?;
+        let cond = match direction {
+            Direction::Forward => &ds.observations,
+            Direction::Backward => &ds.next_observations,
+        };
+        let all: Vec<usize> = (0..n).collect();
+        let normalizer = if config.normalize_states {
+            Normalizer::fit(cond, od, &all)
+        } else {
+            Normalizer::identity(od)
+        };
+        let mut model = Cvae {
+            direction,
+            obs_dim: od,
+            act_dim: ad,
+            latent_dim: ld,
+            config: config.clone(),
+            action_low: low,
+            action_high: high,
+            normalizer,
+            report: CvaeReport {
+                iterations: config.iterations,
+                curve: Vec::new(),
+            },
+            encoder,
+            decoder,
+        };
+        let s_all = model.normalizer.apply_host(cond, device)?;
+        let a_all = Tensor::from_slice(&ds.actions, (n, ad), device)?;
+        let mut vars = model.encoder.vars();
+        vars.extend(model.decoder.vars());
+        let mut opt = Adam::new(vars, config.learning_rate)?;
+        let window = (config.iterations / 20).max(1);
+        let (mut rec_sum, mut kl_sum, mut count) = (0.0, 0.0, 0usize);
+        for it in 0..config.iterations {
+            let idx: Vec<u32> = (0..config.batch_size)
+                .map(|_| rng.random_range(0..n as u32))
+                .collect();
+            let idx = Tensor::from_vec(idx, config.batch_size, device)?;
+            let s = s_all.index_select(&idx, 0)?;
+            let a = a_all.index_select(&idx, 0)?;
+            let noise = init::standard_normal(&mut rng, &[config.batch_size, ld], device)?;
+            let (rec, kl) = model.losses(&s, &a, &noise)?;
+            let loss = (&rec + (&kl * config.kl_weight)?)?;
+            opt.backward_step(&loss)?;
+            rec_sum += rec.to_scalar::<f32>()? as f64;
+            kl_sum += kl.to_scalar::<f32>()? as f64;
+            count += 1;
+            if (it + 1) % window == 0 || it + 1 == config.iterations {
+                model
+                    .report
+                    .curve
+                    .push((it + 1, rec_sum / count as f64, kl_sum / count as f64));
+                (rec_sum, kl_sum, count) = (0.0, 0.0, 0);
+            }
+        }
+        tracing::info!(
+            "{} CVAE: {} iterations, final reconstruction {:?}",
+            direction.as_str(),
+            config.iterations,
+            model.report.curve.last()
+        );
+        Ok(model)
+    }
+
+    /// Reconstruction (mean squared error, BCQ's `F.mse_loss`) and KL (mean over elements
+    /// of −½(1 + log σ² − μ² − σ²)) for standardised states `s`, actions `a`, noise `ε`.
+    fn losses(&self, s: &Tensor, a: &Tensor, noise: &Tensor) -> Result<(Tensor, Tensor)> {
+        let ld = self.latent_dim;
+        let h = self.encoder.forward(&Tensor::cat(&[s, a], 1)?)?;
+        let mean = h.narrow(D::Minus1, 0, ld)?;
+        let log_std = h
+            .narrow(D::Minus1, ld, ld)?
+            .clamp(self.config.log_std_min, self.config.log_std_max)?;
+        let std = log_std.exp()?;
+        let z = (&mean + (&std * noise)?)?;
+        let recon = self.decode(s, &z)?;
+        let rec = (recon - a)?.sqr()?.mean_all()?;
+        let kl = (((((log_std * 2.0)? + 1.0)? - mean.sqr()?)? - std.sqr()?)?.mean_all()? * -0.5)?;
+        Ok((rec, kl))
+    }
+
+    /// Actions for `states` (`[B, obs_dim]`, conditioning states: s for forward, s' for
+    /// backward): decode z ~ N(0, I) clipped to ±latent_clip, noise from `rng`.
+    pub fn sample(&self, states: &[f32], rng: &mut impl Rng) -> Result<Vec<f32>> {
+        let od = self.obs_dim;
+        if states.is_empty() || !states.len().is_multiple_of(od) {
+            return Err(ModelError::Dims(format!(
+                "got {} state values; the CVAE takes rows of {od}-dim states",
+                states.len()
+            )));
+        }
+        let rows = states.len() / od;
+        let s = self.normalizer.apply_host(states, self.device())?;
+        let c = self.config.latent_clip;
+        let z =
+            init::standard_normal(rng, &[rows, self.latent_dim], self.device())?.clamp(-c, c)?;
+        Ok(self.decode(&s, &z)?.flatten_all()?.to_vec1()?)
+    }
+
+    /// Reconstruction error of the dataset's own actions through encoder and decoder
+    /// (z at the encoder's mean): how well the policy fits the behaviour.
+    pub fn reconstruction_mse(&self, states: &[f32], actions: &[f32]) -> Result<f64> {
+        let rows = states.len() / self.obs_dim;
+        let s = self.normalizer.apply_host(states, self.device())?;
+        let a = Tensor::from_slice(actions, (rows, self.act_dim), self.device())?;
+        let h = self.encoder.forward(&Tensor::cat(&[&s, &a], 1)?)?;
+        let z = h.narrow(D::Minus1, 0, self.latent_dim)?;
+        Ok((self.decode(&s, &z)? - a)?
+            .sqr()?
+            .mean_all()?
+            .to_scalar::<f32>()? as f64)
+    }
+
+    pub fn save(&self, dir: &Path) -> Result<()> {
+        let mut t = BTreeMap::new();
+        t.extend(self.encoder.named("encoder"));
+        t.extend(self.decoder.named("decoder"));
+        save_tensors(&t, &dir.join(WEIGHTS_FILE))?;
+        let meta = Meta {
+            direction: self.direction,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            latent_dim: self.latent_dim,
+            config: self.config.clone(),
+            action_low: self.action_low.clone(),
+            action_high: self.action_high.clone(),
+            normalizer: self.normalizer.clone(),
+            report: self.report.clone(),
+        };
+        save_json(&meta, &dir.join(META_FILE))?;
+        Ok(())
+    }
+
+    pub fn load(dir: &Path, device: &Device) -> Result<Cvae> {
+        let meta: Meta = load_json(&dir.join(META_FILE))?;
+        let wpath = dir.join(WEIGHTS_FILE);
+        let mut tensors = load_tensors(&wpath, device)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let (encoder, decoder) = Self::build(
+            (meta.obs_dim, meta.act_dim, meta.latent_dim),
+            &meta.config,
+            &mut rng,
+            device,
+        )?;
+        for (prefix, net) in [("encoder", &encoder), ("decoder", &decoder)] {
+            for (i, l) in net.layers.iter().enumerate() {
+                l.weight.set(&take(
+                    &mut tensors,
+                    &wpath,
+                    &format!("{prefix}.{i}.weight"),
+                    l.weight.as_tensor().dims(),
+                )?)?;
+                l.bias.set(&take(
+                    &mut tensors,
+                    &wpath,
+                    &format!("{prefix}.{i}.bias"),
+                    l.bias.as_tensor().dims(),
+                )?)?;
+            }
+        }
+        Ok(Cvae {
+            direction: meta.direction,
+            obs_dim: meta.obs_dim,
+            act_dim: meta.act_dim,
+            latent_dim: meta.latent_dim,
+            config: meta.config,
+            action_low: meta.action_low,
+            action_high: meta.action_high,
+            normalizer: meta.normalizer,
+            report: meta.report,
+            encoder,
+            decoder,
+        })
+    }
+}

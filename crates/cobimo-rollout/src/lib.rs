@@ -1,0 +1,23 @@
+//! # cobimo-rollout
+//!
+//! Conservative bidirectional rollouts, the heart of COBiMO (paper §3.2, definitions 3.1,
+//! 3.2, A.1, A.2; Algorithms 1 and 4), and the model buffer they fill.
+//!
+//! - [`RolloutConfig`] / [`Variant`]: k1, k2, C, N and the ablation (`cobimo`, `bimo`,
+//!   `forward-only`, `backward-only`) as one field.
+//! - [`rollout`]: start states from D; C candidates per direction advance as one batch per
+//!   step; each is scored by its reconstruction error under the other direction's model;
+//!   the best per direction are joined at s0. Forward candidates stop at terminal states;
+//!   backward candidates end at states the environment could not be in.
+//! - [`Dynamics`] and [`Policy`]: what a rollout needs of the models (implemented by
+//!   `Ensemble` and `Cvae`, and by exact models in the tests).
+//!
+//! The buffer is a [`cobimo_data::Dataset`] of kind `buffer` with the extra columns
+//! `direction`, `offset` (−k2 … k1−1 relative to s0), `origin` (row of s0 in D),
+//! `candidate`, `recon_error`, `member` and `trajectory`.
+
+pub mod config;
+pub mod rollout;
+
+pub use config::{RolloutConfig, Variant};
+pub use rollout::{Components, DirectionStats, Dynamics, Policy, RolloutStats, rollout, select};

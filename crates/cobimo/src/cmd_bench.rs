@@ -1,0 +1,225 @@
+//! `cobimo bench`: throughput of each stage on synthetic data of the peers' shapes (seeded),
+//! with warm-up and repeats; medians with min/max. `cargo xtask bench` runs it in release.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use cobimo_cvae::{Cvae, CvaeConfig};
+use cobimo_data::{Dataset, DatasetMeta};
+use cobimo_models::{Direction, Ensemble, EnsembleConfig};
+use cobimo_nn::Adam;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+/// Hopper's dimensions, the peers' benchmark shape.
+const OBS: usize = 11;
+const ACT: usize = 3;
+
+#[derive(clap::Args)]
+pub struct BenchCmd {
+    /// Timed repeats per figure (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    repeats: usize,
+    /// Only figures whose name contains this.
+    #[arg(long)]
+    only: Option<String>,
+    /// Also write the figures as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+struct Figure {
+    name: String,
+    value: f64,
+    unit: &'static str,
+    median: f64,
+    min: f64,
+    max: f64,
+    repeats: usize,
+}
+
+/// Runs `work` (which does `units` units of work) once to warm up, then `repeats` times.
+fn measure(
+    name: &str,
+    unit: &'static str,
+    units: f64,
+    repeats: usize,
+    mut work: impl FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<Figure> {
+    // Two warm-ups: the first run after start-up also pays the allocator's first growth.
+    work()?;
+    work()?;
+    let mut rates = Vec::with_capacity(repeats);
+    for _ in 0..repeats {
+        let t = Instant::now();
+        work()?;
+        rates.push(units / t.elapsed().as_secs_f64());
+    }
+    rates.sort_by(f64::total_cmp);
+    let median = rates[rates.len() / 2];
+    let fig = Figure {
+        name: name.to_string(),
+        value: median,
+        unit,
+        median,
+        min: rates[0],
+        max: *rates.last().unwrap(),
+        repeats,
+    };
+    println!(
+        "{:<36} {:>12.1} {unit:<16} (min {:.1}, max {:.1}, {repeats} repeats)",
+        fig.name, fig.median, fig.min, fig.max
+    );
+    Ok(fig)
+}
+
+fn random_tensor(rng: &mut ChaCha8Rng, shape: &[usize]) -> anyhow::Result<Tensor> {
+    Ok(cobimo_nn::init::standard_normal(rng, shape, &Device::Cpu)?)
+}
+
+impl BenchCmd {
+    pub fn run(self) -> anyhow::Result<ExitCode> {
+        let want = |name: &str| self.only.as_deref().is_none_or(|o| name.contains(o));
+        let r = self.repeats.max(1);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let mut figures = Vec::new();
+        let paper = EnsembleConfig::default();
+        let (e, bs) = (paper.members, paper.batch_size);
+
+        if want("ensemble_train_steps_per_s") {
+            // One Adam step of the 7 × (14 → 200×4 → 2·12) ensemble, batch 256 per member.
+            let model = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 0, &Device::Cpu)?;
+            let mut opt = Adam::new(model.vars(), paper.learning_rate)?;
+            let x = random_tensor(&mut rng, &[e, bs, OBS + ACT])?;
+            let y = random_tensor(&mut rng, &[e, bs, OBS + 1])?;
+            let steps = 20;
+            figures.push(measure(
+                "ensemble_train_steps_per_s",
+                "steps/s",
+                steps as f64,
+                r,
+                || {
+                    for _ in 0..steps {
+                        opt.backward_step(&model.loss(&x, &y)?)?;
+                    }
+                    Ok(())
+                },
+            )?);
+        }
+        if want("ensemble_forward_rows_per_s") {
+            // Means and variances of all 7 members for 50k rows each.
+            let model = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 0, &Device::Cpu)?;
+            let rows = 50_000;
+            let s: Vec<f32> = (0..rows * OBS)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            let a: Vec<f32> = (0..rows * ACT)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            figures.push(measure(
+                "ensemble_forward_rows_per_s",
+                "rows·members/s",
+                (rows * e) as f64,
+                r,
+                || {
+                    model.predict_tensors(&s, &a)?;
+                    Ok(())
+                },
+            )?);
+        }
+        if want("cvae_train_steps_per_s") {
+            // BCQ's VAE (750-750) on hopper dimensions, batch 100.
+            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
+            for _ in 0..10_000 {
+                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
+                ds.push(&s, &a, 0.0, &s, false, false);
+            }
+            let iterations = 50;
+            let cfg = CvaeConfig {
+                iterations,
+                ..Default::default()
+            };
+            figures.push(measure(
+                "cvae_train_steps_per_s",
+                "steps/s",
+                iterations as f64,
+                r,
+                || {
+                    Cvae::train(&ds, Direction::Forward, &cfg, 0, &Device::Cpu)?;
+                    Ok(())
+                },
+            )?);
+        }
+        if want("rollout_transitions_per_s") {
+            // Algorithm 4 at B = 10 000 starts, C = 5, k1 = k2 = 5, hopper dimensions, with
+            // untrained paper-size ensembles and CVAEs (the cost does not depend on training).
+            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
+            for _ in 0..10_000 {
+                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
+                ds.push(&s, &a, 0.0, &s, false, false);
+            }
+            let fm = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 1, &Device::Cpu)?;
+            let bm = Ensemble::new(OBS, ACT, Direction::Backward, &paper, 2, &Device::Cpu)?;
+            let cfg = CvaeConfig {
+                iterations: 0,
+                ..Default::default()
+            };
+            let fp = Cvae::train(&ds, Direction::Forward, &cfg, 3, &Device::Cpu)?;
+            let bp = Cvae::train(&ds, Direction::Backward, &cfg, 4, &Device::Cpu)?;
+            let comps = cobimo_rollout::Components {
+                forward_model: &fm,
+                backward_model: &bm,
+                forward_policy: &fp,
+                backward_policy: &bp,
+                termination: &cobimo_env::NeverTerminal,
+            };
+            let rcfg = cobimo_rollout::RolloutConfig {
+                size: Some(100_000),
+                range_margin: 1e6,
+                ..Default::default()
+            };
+            // 10 000 starts × (5 + 5 steps) × 5 candidates, each step also reconstructed.
+            let (_, stats) = cobimo_rollout::rollout(&ds, &comps, &rcfg, 0)?;
+            let queries = stats.model_queries as f64;
+            figures.push(measure(
+                "rollout_transitions_per_s",
+                "transitions/s",
+                queries,
+                r.min(3),
+                || {
+                    cobimo_rollout::rollout(&ds, &comps, &rcfg, 0)?;
+                    Ok(())
+                },
+            )?);
+        }
+        for id in cobimo_env::known_ids() {
+            let name = format!("env_steps_per_s/{id}");
+            if !want(&name) {
+                continue;
+            }
+            let mut env = cobimo_env::make(id)?;
+            let steps = 100_000;
+            let dim = env.action_space().dim();
+            env.reset(Some(0));
+            figures.push(measure(&name, "steps/s", steps as f64, r, || {
+                for i in 0..steps {
+                    let a = vec![((i % 7) as f32 - 3.0) / 3.0; dim];
+                    if env.step(&a)?.truncated {
+                        env.reset(None);
+                    }
+                }
+                Ok(())
+            })?);
+        }
+        if let Some(path) = &self.json {
+            std::fs::write(path, serde_json::to_string_pretty(&figures)?)?;
+        }
+        Ok(ExitCode::SUCCESS)
+    }
+}

@@ -1,0 +1,165 @@
+//! `cobimo rollout`: the four components (trained or fetched) and a model buffer from them.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use cobimo_cvae::{Cvae, CvaeConfig};
+use cobimo_env::{NeverTerminal, Termination};
+use cobimo_models::{Direction, Ensemble, EnsembleConfig};
+use cobimo_rollout::{Components, RolloutConfig, Variant};
+use cobimo_store::{Artifact, Spec, Store, derive_seed};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::artifacts::{
+    BUFFER_FILE, BUFFER_SCHEMA, DATASET_FILE, dataset_artifact, report, with_overrides,
+};
+use crate::cmd_train::{train_cvae, train_dynamics};
+
+/// Everything a buffer depends on besides the data and the seed; `--set` paths start with
+/// `dynamics.`, `cvae.` or `rollout.`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BufferJob {
+    pub dynamics: EnsembleConfig,
+    pub cvae: CvaeConfig,
+    pub rollout: RolloutConfig,
+}
+
+#[derive(clap::Args)]
+pub struct RolloutCmd {
+    /// The dataset D (Parquet).
+    #[arg(long)]
+    data: PathBuf,
+    /// Forward steps (default: the paper's for the environment: 1 for walker2d, else 5).
+    #[arg(long)]
+    k1: Option<usize>,
+    /// Backward steps (default as k1).
+    #[arg(long)]
+    k2: Option<usize>,
+    /// Candidates per direction (paper: 5).
+    #[arg(long)]
+    candidates: Option<usize>,
+    /// Transitions in the buffer (default |D|).
+    #[arg(long)]
+    size: Option<usize>,
+    /// cobimo, bimo, forward-only (the paper's COBiMO-bwd) or backward-only (COBiMO-fwd).
+    #[arg(long)]
+    variant: Option<Variant>,
+    /// Override any field: `--set dynamics.hidden=[64,64] --set cvae.iterations=2000`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Also copy the buffer here.
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+impl RolloutCmd {
+    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+        let store = Store::open(root)?;
+        let (meta, _) = cobimo_data::read_parquet_meta(&self.data)?;
+        let mut job = BufferJob {
+            rollout: RolloutConfig::for_env(&meta.env),
+            ..Default::default()
+        };
+        let r = &mut job.rollout;
+        r.k1 = self.k1.unwrap_or(r.k1);
+        r.k2 = self.k2.unwrap_or(r.k2);
+        r.candidates = self.candidates.unwrap_or(r.candidates);
+        r.size = self.size.or(r.size);
+        r.variant = self.variant.unwrap_or(r.variant);
+        let job = with_overrides(&job, &self.sets)?;
+        job.dynamics.validate()?;
+        let buffer = make_buffer(&store, &self.data, &job, self.seed, &self.device)?;
+        if let Some(out) = &self.out {
+            std::fs::copy(buffer.path(BUFFER_FILE), out)
+                .with_context(|| format!("copying the buffer to {}", out.display()))?;
+        }
+        println!("{}", buffer.key());
+        Ok(ExitCode::SUCCESS)
+    }
+}
+
+/// The termination rule of the dataset's environment, or none with a warning.
+fn termination_for(env: &str) -> Box<dyn Termination> {
+    match cobimo_env::termination_rule(env) {
+        Ok(t) => t,
+        Err(_) => {
+            tracing::warn!(
+                "no termination rule known for '{env}': model rollouts will not stop at terminal states"
+            );
+            Box::new(NeverTerminal)
+        }
+    }
+}
+
+/// Trains or fetches the four components and makes (or fetches) the buffer.
+pub fn make_buffer(
+    store: &Store,
+    data: &Path,
+    job: &BufferJob,
+    seed: u64,
+    device: &str,
+) -> anyhow::Result<Artifact> {
+    let dataset = dataset_artifact(store, data)?;
+    let fdyn = train_dynamics(store, data, Direction::Forward, &job.dynamics, seed, device)?;
+    let bdyn = train_dynamics(
+        store,
+        data,
+        Direction::Backward,
+        &job.dynamics,
+        seed,
+        device,
+    )?;
+    let fpol = train_cvae(store, data, Direction::Forward, &job.cvae, seed, device)?;
+    let bpol = train_cvae(store, data, Direction::Backward, &job.cvae, seed, device)?;
+    let rseed = derive_seed(seed, "rollout");
+    let spec = Spec::new(
+        "buffer",
+        BUFFER_SCHEMA,
+        &json!({ "rollout": job.rollout }),
+        rseed,
+    )?
+    .input(dataset.key())
+    .input(fdyn.key())
+    .input(bdyn.key())
+    .input(fpol.key())
+    .input(bpol.key());
+    let dev = cobimo_nn::device(device)?;
+    let (artifact, outcome) = store
+        .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
+            let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
+            let forward_model = Ensemble::load(&fdyn.dir, &dev)?;
+            let backward_model = Ensemble::load(&bdyn.dir, &dev)?;
+            forward_model.check_dataset(&ds)?;
+            let forward_policy = Cvae::load(&fpol.dir, &dev)?;
+            let backward_policy = Cvae::load(&bpol.dir, &dev)?;
+            let termination = termination_for(&ds.meta.env);
+            let comps = Components {
+                forward_model: &forward_model,
+                backward_model: &backward_model,
+                forward_policy: &forward_policy,
+                backward_policy: &backward_policy,
+                termination: termination.as_ref(),
+            };
+            let started = std::time::Instant::now();
+            let (buffer, stats) = cobimo_rollout::rollout(&ds, &comps, &job.rollout, rseed)?;
+            let secs = started.elapsed().as_secs_f64();
+            cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
+            tracing::info!(
+                "buffer: {} transitions from {} start states, {:.0} model transitions/s",
+                buffer.len(),
+                stats.starts,
+                stats.model_queries as f64 / secs
+            );
+            Ok(json!({ "stats": stats, "rows": buffer.len(), "model_transitions_per_s": stats.model_queries as f64 / secs }))
+        })
+        .context("making the model buffer")?;
+    report("buffer", &artifact, outcome);
+    Ok(artifact)
+}
