@@ -38,6 +38,19 @@ impl Adam {
         })
     }
 
+    /// The moments (first, second) of every parameter, for checkpoints.
+    pub fn moments(&self) -> (&[Tensor], &[Tensor]) {
+        (&self.m, &self.v)
+    }
+
+    /// Restores moments and step count saved from an optimiser over the same parameters.
+    pub fn set_moments(&mut self, m: Vec<Tensor>, v: Vec<Tensor>, step: u64) {
+        debug_assert_eq!(m.len(), self.vars.len());
+        self.m = m;
+        self.v = v;
+        self.step = step;
+    }
+
     /// One update from the gradients of `loss`.
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
         let grads = loss.backward()?;

@@ -1,0 +1,130 @@
+//! Minibatches from D ∪ B without copying the union: uniform over all rows (Algorithm 1 adds
+//! B to D), or a fixed fraction of real rows per batch (MOPO/COMBO's `real_ratio`).
+
+use candle_core::{Device, Tensor};
+use cobimo_data::Dataset;
+use rand::Rng;
+
+use crate::error::{LearnError, Result};
+
+/// A minibatch as tensors: s `[B, od]`, a `[B, ad]`, r `[B]`, s' `[B, od]`, done `[B]`
+/// (1 for terminal), and which rows came from the model buffer.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub obs: Tensor,
+    pub actions: Tensor,
+    pub rewards: Tensor,
+    pub next_obs: Tensor,
+    pub dones: Tensor,
+    pub model_fraction: f64,
+}
+
+pub struct UnionSampler<'a> {
+    real: &'a Dataset,
+    model: Option<&'a Dataset>,
+    /// None: uniform over D ∪ B; Some(f): round(f·batch) rows from D, the rest from B.
+    real_ratio: Option<f64>,
+    device: Device,
+}
+
+impl<'a> UnionSampler<'a> {
+    pub fn new(
+        real: &'a Dataset,
+        model: Option<&'a Dataset>,
+        real_ratio: Option<f64>,
+        device: &Device,
+    ) -> Result<Self> {
+        if let Some(m) = model
+            && (m.obs_dim(), m.act_dim()) != (real.obs_dim(), real.act_dim())
+        {
+            return Err(LearnError::Dims(format!(
+                "the buffer has {}-dim observations and {}-dim actions, the dataset {} and {}",
+                m.obs_dim(),
+                m.act_dim(),
+                real.obs_dim(),
+                real.act_dim()
+            )));
+        }
+        if real.is_empty() {
+            return Err(LearnError::Dims("the dataset is empty".into()));
+        }
+        if let Some(f) = real_ratio
+            && !(0.0..=1.0).contains(&f)
+        {
+            return Err(LearnError::Config {
+                field: "real_ratio".into(),
+                what: format!("must be in [0, 1], got {f}"),
+            });
+        }
+        Ok(UnionSampler {
+            real,
+            model: model.filter(|m| !m.is_empty()),
+            real_ratio,
+            device: device.clone(),
+        })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.real.obs_dim()
+    }
+    pub fn act_dim(&self) -> usize {
+        self.real.act_dim()
+    }
+
+    /// Draws `n` rows with replacement.
+    pub fn sample(&self, n: usize, rng: &mut impl Rng) -> Result<Batch> {
+        let (nr, nm) = (self.real.len(), self.model.map_or(0, |m| m.len()));
+        let picks: Vec<(bool, usize)> = match (self.model, self.real_ratio) {
+            (None, _) => (0..n).map(|_| (false, rng.random_range(0..nr))).collect(),
+            (Some(_), None) => (0..n)
+                .map(|_| {
+                    let i = rng.random_range(0..nr + nm);
+                    if i < nr { (false, i) } else { (true, i - nr) }
+                })
+                .collect(),
+            (Some(_), Some(f)) => {
+                let k = (f * n as f64).round() as usize;
+                (0..n)
+                    .map(|j| {
+                        if j < k {
+                            (false, rng.random_range(0..nr))
+                        } else {
+                            (true, rng.random_range(0..nm))
+                        }
+                    })
+                    .collect()
+            }
+        };
+        let (od, ad) = (self.obs_dim(), self.act_dim());
+        let (mut s, mut a, mut r, mut s2, mut d) = (
+            Vec::with_capacity(n * od),
+            Vec::with_capacity(n * ad),
+            Vec::with_capacity(n),
+            Vec::with_capacity(n * od),
+            Vec::with_capacity(n),
+        );
+        let mut from_model = 0;
+        for (is_model, i) in picks {
+            let src = if is_model {
+                self.model.expect("model rows only with a buffer")
+            } else {
+                self.real
+            };
+            from_model += is_model as usize;
+            s.extend_from_slice(src.observation(i));
+            a.extend_from_slice(src.action(i));
+            r.push(src.rewards[i]);
+            s2.extend_from_slice(src.next_observation(i));
+            d.push(src.terminals[i] as u8 as f32);
+        }
+        let dev = &self.device;
+        Ok(Batch {
+            obs: Tensor::from_vec(s, (n, od), dev)?,
+            actions: Tensor::from_vec(a, (n, ad), dev)?,
+            rewards: Tensor::from_vec(r, n, dev)?,
+            next_obs: Tensor::from_vec(s2, (n, od), dev)?,
+            dones: Tensor::from_vec(d, n, dev)?,
+            model_fraction: from_model as f64 / n as f64,
+        })
+    }
+}

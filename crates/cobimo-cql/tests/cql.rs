@@ -1,0 +1,244 @@
+//! CQL against hand computations and a bandit whose good actions are out of the data.
+
+use candle_core::{Device, Tensor};
+use cobimo_cql::{Cql, CqlConfig, PenaltyInputs, UnionSampler, cql_penalty};
+use cobimo_data::{Dataset, DatasetMeta};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn t(v: &[f32], shape: (usize, usize)) -> Tensor {
+    Tensor::from_slice(v, shape, &Device::Cpu).unwrap()
+}
+
+fn penalty(inputs: &PenaltyInputs, temperature: f64) -> f32 {
+    cql_penalty(inputs, temperature)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn penalty_matches_a_hand_computation() {
+    // One state, one action per group: values 2 − ln ½, 1 − 0, 3 − 1 = 2.6931, 1, 2.
+    // log(e^2.6931 + e^1 + e^2) = log(14.7781 + 2.7183 + 7.3891) = log(24.8855) = 3.21428;
+    // minus Q(s, a_data) = 1 gives 2.21428.
+    let p = penalty(
+        &PenaltyInputs {
+            q_data: &Tensor::new(&[1f32], &Device::Cpu).unwrap(),
+            q_rand: &t(&[2.0], (1, 1)),
+            log_uniform: 0.5f64.ln(),
+            q_next: &t(&[1.0], (1, 1)),
+            logp_next: &t(&[0.0], (1, 1)),
+            q_curr: &t(&[3.0], (1, 1)),
+            logp_curr: &t(&[1.0], (1, 1)),
+        },
+        1.0,
+    );
+    assert!((p - 2.21428).abs() < 1e-4, "{p}");
+}
+
+#[test]
+fn log_sum_exp_runs_over_all_three_groups_of_ten() {
+    // All 30 values equal c per state: log Σ exp = c + log 30 (not log 10, the value a
+    // reshape that drops two groups would give). With Q(s, a_data) = c the penalty is log 30.
+    let c = [0.7f32, -1.3];
+    let q = t(&[[c[0]; 10], [c[1]; 10]].concat(), (2, 10));
+    let zeros = t(&[0.0; 20], (2, 10));
+    let q_data = Tensor::new(&c, &Device::Cpu).unwrap();
+    let inputs = PenaltyInputs {
+        q_data: &q_data,
+        q_rand: &q,
+        log_uniform: 0.0,
+        q_next: &q,
+        logp_next: &zeros,
+        q_curr: &q,
+        logp_curr: &zeros,
+    };
+    let p = penalty(&inputs, 1.0);
+    assert!(
+        (p - 30f32.ln()).abs() < 1e-5,
+        "{p} vs ln 30 = {}",
+        30f32.ln()
+    );
+    // Temperature T: T·log Σ exp(x/T) = c + T·log 30 for equal values.
+    assert!((penalty(&inputs, 2.0) - 2.0 * 30f32.ln()).abs() < 1e-5);
+}
+
+/// A one-state bandit: s = 0, actions in [−1, −0.5] only (the good ones, near +1, are
+/// never tried), reward 1 − (a − 1)²/4 — from 0 to 0.44 in the data, 1 at a = 1; every
+/// step terminal, so Q(s, a) = r(a).
+fn bandit(rows: usize) -> Dataset {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut ds = Dataset::empty(DatasetMeta::new("bandit", 1, 1, "test"));
+    for _ in 0..rows {
+        let a: f32 = rng.random_range(-1.0..-0.5);
+        ds.push(
+            &[0.0],
+            &[a],
+            1.0 - (a - 1.0).powi(2) / 4.0,
+            &[0.0],
+            true,
+            false,
+        );
+    }
+    ds
+}
+
+fn train(cfg: &CqlConfig, steps: usize, seed: u64) -> Cql {
+    let ds = bandit(2000);
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let mut cql = Cql::new(1, 1, cfg, seed, &Device::Cpu).unwrap();
+    for _ in 0..steps {
+        let b = sampler.sample(cfg.batch_size, cql.rng()).unwrap();
+        cql.update(&b).unwrap();
+    }
+    cql
+}
+
+fn small() -> CqlConfig {
+    CqlConfig {
+        hidden: vec![64, 64],
+        batch_size: 64,
+        actor_lr: 1e-3,
+        critic_lr: 1e-3,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn cql_is_conservative_where_sac_extrapolates() {
+    let sac = train(
+        &CqlConfig {
+            cql_weight: 0.0,
+            ..small()
+        },
+        600,
+        1,
+    );
+    let cql = train(&small(), 600, 1);
+    let data_actions = [-0.9f32, -0.75, -0.6];
+    let ood = [0.5f32, 0.8, 1.0];
+    let mean = |m: &Cql, acts: &[f32]| {
+        m.q_values(&vec![0.0; acts.len()], acts)
+            .unwrap()
+            .iter()
+            .sum::<f32>()
+            / acts.len() as f32
+    };
+    let (sac_data, sac_ood) = (mean(&sac, &data_actions), mean(&sac, &ood));
+    let (cql_data, cql_ood) = (mean(&cql, &data_actions), mean(&cql, &ood));
+    println!(
+        "SAC: data {sac_data:.3}, out of data {sac_ood:.3}; CQL: data {cql_data:.3}, out of data {cql_ood:.3}"
+    );
+    // At the probe actions r = 0.0975, 0.234, 0.36: mean 0.23, the data-supported value.
+    // SAC's critic extrapolates upwards out of the data (its actor then chases those
+    // actions); CQL's stays below the data's value there.
+    assert!(
+        (sac_data - 0.23).abs() < 0.1,
+        "SAC fits the data: {sac_data}"
+    );
+    assert!(
+        cql_ood < cql_data,
+        "CQL Q out of data {cql_ood} ≥ in data {cql_data}"
+    );
+    assert!(
+        cql_ood < sac_ood - 0.1,
+        "CQL {cql_ood} not below SAC {sac_ood} out of data"
+    );
+    // And CQL's deterministic policy stays near the data's actions.
+    let a = cql.clone_act();
+    assert!(a < 0.0, "CQL's action {a} left the data's side");
+}
+
+trait CloneAct {
+    fn clone_act(&self) -> f32;
+}
+
+impl CloneAct for Cql {
+    fn clone_act(&self) -> f32 {
+        let dir = tempfile::tempdir().unwrap();
+        self.save(dir.path()).unwrap();
+        let mut c = Cql::load(dir.path(), &Device::Cpu).unwrap();
+        c.act(&[0.0], true).unwrap()[0]
+    }
+}
+
+#[test]
+fn same_seed_same_weights_and_resume_equals_uninterrupted() {
+    let cfg = CqlConfig {
+        hidden: vec![32, 32],
+        batch_size: 32,
+        with_lagrange: true,
+        ..Default::default()
+    };
+    let ds = bandit(300);
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let run = |steps: usize, cql: &mut Cql| {
+        for _ in 0..steps {
+            let b = sampler.sample(cfg.batch_size, cql.rng()).unwrap();
+            cql.update(&b).unwrap();
+        }
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let bytes = |cql: &Cql, name: &str| {
+        let d = dir.path().join(name);
+        std::fs::create_dir_all(&d).unwrap();
+        cql.save(&d).unwrap();
+        std::fs::read(d.join("cql.safetensors")).unwrap()
+    };
+    let mut a = Cql::new(1, 1, &cfg, 5, &Device::Cpu).unwrap();
+    run(20, &mut a);
+    let mut b = Cql::new(1, 1, &cfg, 5, &Device::Cpu).unwrap();
+    run(20, &mut b);
+    assert_eq!(
+        bytes(&a, "a"),
+        bytes(&b, "b"),
+        "same seed, different weights"
+    );
+    let mut c = Cql::new(1, 1, &cfg, 6, &Device::Cpu).unwrap();
+    run(20, &mut c);
+    assert_ne!(bytes(&a, "a"), bytes(&c, "c"));
+
+    // Interrupted after 8 steps, resumed from the checkpoint for 12 more.
+    let mut d = Cql::new(1, 1, &cfg, 5, &Device::Cpu).unwrap();
+    run(8, &mut d);
+    bytes(&d, "ckpt");
+    let mut e = Cql::load(&dir.path().join("ckpt"), &Device::Cpu).unwrap();
+    assert_eq!(e.steps(), 8);
+    run(12, &mut e);
+    assert_eq!(
+        bytes(&e, "e"),
+        bytes(&a, "a"),
+        "resume differs from an uninterrupted run"
+    );
+}
+
+#[test]
+fn union_sampling_and_bad_inputs() {
+    let d = bandit(100);
+    let mut b = bandit(300);
+    b.terminals = vec![false; 300];
+    let s = UnionSampler::new(&d, Some(&b), None, &Device::Cpu).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let batch = s.sample(4000, &mut rng).unwrap();
+    // Uniform over D ∪ B: 300 of 400 rows are the buffer's.
+    assert!(
+        (batch.model_fraction - 0.75).abs() < 0.03,
+        "{}",
+        batch.model_fraction
+    );
+    let fixed = UnionSampler::new(&d, Some(&b), Some(0.5), &Device::Cpu)
+        .unwrap()
+        .sample(256, &mut rng)
+        .unwrap();
+    assert_eq!(fixed.model_fraction, 0.5);
+    let other = Dataset::empty(DatasetMeta::new("x", 3, 1, "test"));
+    assert!(UnionSampler::new(&d, Some(&other), None, &Device::Cpu).is_err());
+    assert!(UnionSampler::new(&d, None, Some(1.5), &Device::Cpu).is_err());
+    let mut cql = Cql::new(1, 1, &small(), 0, &Device::Cpu).unwrap();
+    assert!(cql.act(&[0.0, 1.0, 2.0], true).is_ok());
+    let bad = Cql::new(2, 1, &small(), 0, &Device::Cpu)
+        .unwrap()
+        .act(&[0.0; 3], true);
+    assert!(bad.unwrap_err().to_string().contains("rows of 2"));
+}
