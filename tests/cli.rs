@@ -1,9 +1,7 @@
 //! End-to-end tests of the `cobimo` binary: every command a user types, with its exit code
 //! and what it prints, including the failures.
 
-use std::path::Path;
-#[cfg(feature = "hdf5")]
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use cobimo_store::{Spec, Store};
@@ -629,4 +627,149 @@ fn rollout_reuses_components_across_k1_and_variants() {
         );
     }
     assert_clean_failure(&run(&["--variant", "sideways"]), &["sideways"]);
+}
+
+fn smoke_config() -> String {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../experiments/smoke.toml")
+        .display()
+        .to_string()
+}
+
+#[test]
+fn run_smoke_twice_makes_nothing_the_second_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = smoke_config();
+    let first = cobimo(&["--store", s, "run", &config]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    assert!(
+        stderr(&first).contains("normalised score"),
+        "{}",
+        stderr(&first)
+    );
+    let result: Value = serde_json::from_str(stdout(&first).lines().last().unwrap()).unwrap();
+    assert!(result["score"].is_number());
+    let second = cobimo(&["--store", s, "run", &config]);
+    assert!(second.status.success());
+    assert!(
+        !stderr(&second).contains("made"),
+        "second run made something: {}",
+        stderr(&second)
+    );
+    assert_eq!(stdout(&second), stdout(&first), "same score, same keys");
+    // A new seed remakes everything downstream of the data recipe's seed.
+    let third = cobimo(&["--store", s, "run", &config, "--seed", "1"]);
+    assert!(stderr(&third).contains("policy: made"));
+    // Bad configs are one-line errors naming the field.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        std::fs::read_to_string(&config)
+            .unwrap()
+            .replace("[rollout]", "[rollout]\nk3 = 1"),
+    )
+    .unwrap();
+    assert_clean_failure(
+        &cobimo(&["--store", s, "run", bad.to_str().unwrap()]),
+        &["k3"],
+    );
+    assert_clean_failure(
+        &cobimo(&["--store", s, "run", &config, "--set", "learner.stepz=3"]),
+        &["stepz"],
+    );
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_artifacts() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let long = [
+        "--set",
+        "learner.steps=400",
+        "--set",
+        "learner.checkpoint_every=40",
+    ];
+    let whole = dir.path().join("whole");
+    let o = cobimo(
+        &[
+            &["--store", whole.to_str().unwrap(), "run", &config][..],
+            &long[..],
+        ]
+        .concat(),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let killed = dir.path().join("killed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cobimo"))
+        .args(
+            [
+                &["--store", killed.to_str().unwrap(), "run", &config][..],
+                &long[..],
+            ]
+            .concat(),
+        )
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait for the learner's first checkpoint, then SIGKILL mid-training.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    let has_checkpoint = || {
+        std::fs::read_dir(killed.join(".checkpoints"))
+            .map(|d| d.flatten().any(|e| e.path().join("latest").exists()))
+            .unwrap_or(false)
+    };
+    while !has_checkpoint() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no checkpoint appeared"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it could be killed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let st = Store::open(&killed).unwrap();
+    assert!(
+        st.list().unwrap().iter().all(|m| m.kind != "policy"),
+        "no policy yet"
+    );
+    assert!(
+        st.verify().unwrap().problems.is_empty(),
+        "the kill left the store inconsistent"
+    );
+
+    let o = cobimo(
+        &[
+            &["--store", killed.to_str().unwrap(), "run", &config][..],
+            &long[..],
+        ]
+        .concat(),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("resuming the learner"),
+        "{}",
+        stderr(&o)
+    );
+    let policy = |root: &Path| {
+        let st = Store::open(root).unwrap();
+        let m = st
+            .list()
+            .unwrap()
+            .into_iter()
+            .find(|m| m.kind == "policy")
+            .unwrap();
+        (m.key, m.files["cql.safetensors"].blake3.clone())
+    };
+    assert_eq!(
+        policy(&killed),
+        policy(&whole),
+        "resumed policy differs from the uninterrupted one"
+    );
 }

@@ -14,6 +14,8 @@ pub const DATASET_SCHEMA: u32 = 1;
 pub const DYNAMICS_SCHEMA: u32 = 1;
 pub const CVAE_SCHEMA: u32 = 1;
 pub const BUFFER_SCHEMA: u32 = 1;
+pub const POLICY_SCHEMA: u32 = 1;
+pub const COLLECT_SCHEMA: u32 = 1;
 
 /// The file name of a model buffer inside its artifact.
 pub const BUFFER_FILE: &str = "buffer.parquet";
@@ -80,7 +82,7 @@ pub fn with_overrides<T: Serialize + DeserializeOwned>(
     serde_json::from_value(v).map_err(|e| anyhow::anyhow!("config after --set: {e}"))
 }
 
-/// Logs whether an artifact was found or made, and prints its key on stdout.
+/// Logs whether an artifact was found or made.
 pub fn report(kind: &str, artifact: &Artifact, outcome: Outcome) {
     match outcome {
         Outcome::Cached => tracing::info!("{kind}: cached {}", artifact.key()),
@@ -90,5 +92,12 @@ pub fn report(kind: &str, artifact: &Artifact, outcome: Outcome) {
             artifact.manifest.wall_time_s
         ),
     }
-    println!("{}", artifact.key());
+}
+
+/// The Parquet table inside a dataset, collect or buffer artifact.
+pub fn table_file(artifact: &Artifact) -> std::path::PathBuf {
+    match artifact.manifest.kind.as_str() {
+        "buffer" => artifact.path(BUFFER_FILE),
+        _ => artifact.path(DATASET_FILE),
+    }
 }

@@ -121,7 +121,7 @@ impl StoreCmd {
 }
 
 /// A full key, or a prefix that names exactly one artifact.
-fn resolve(store: &Store, text: &str) -> anyhow::Result<Key> {
+pub fn resolve(store: &Store, text: &str) -> anyhow::Result<Key> {
     if let Ok(k) = text.parse::<Key>() {
         return Ok(k);
     }

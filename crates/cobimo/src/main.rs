@@ -1,8 +1,10 @@
 //! `cobimo`: one subcommand per stage of the pipeline.
 //!
+//! - `cobimo run CONFIG.toml` — the whole pipeline (cmd_run.rs)
 //! - `cobimo data import | collect | info` — datasets (cmd_data.rs)
 //! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
 //! - `cobimo rollout` — the four components and a model buffer (cmd_rollout.rs)
+//! - `cobimo learn`, `cobimo eval` — the offline learner and its evaluation (cmd_learn.rs)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
 //! - `cobimo bench` — throughput of each stage (cmd_bench.rs; `cargo xtask bench`)
 //!
@@ -13,7 +15,9 @@
 mod artifacts;
 mod cmd_bench;
 mod cmd_data;
+mod cmd_learn;
 mod cmd_rollout;
+mod cmd_run;
 mod cmd_store;
 mod cmd_train;
 
@@ -57,6 +61,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run a whole experiment: data, components, buffer, policy, evaluation.
+    Run(cmd_run::RunCmd),
     /// Import and inspect datasets.
     #[command(subcommand)]
     Data(cmd_data::DataCmd),
@@ -65,6 +71,10 @@ enum Command {
     Train(cmd_train::TrainCmd),
     /// Conservative bidirectional rollouts into a model buffer (trains what it needs).
     Rollout(cmd_rollout::RolloutCmd),
+    /// Train an offline learner on D ∪ B.
+    Learn(cmd_learn::LearnCmd),
+    /// Evaluate a policy in its environment.
+    Eval(cmd_learn::EvalCmd),
     /// Measure the throughput of each stage on synthetic data.
     Bench(cmd_bench::BenchCmd),
     /// Inspect, verify and clean the artifact store.
@@ -92,12 +102,32 @@ fn main() -> ExitCode {
         Command::Store(cmd) => cmd.run(&cli.store),
         Command::Bench(cmd) => cmd.run(),
         Command::Rollout(cmd) => cmd.run(&cli.store),
+        Command::Run(cmd) => cmd.run(&cli.store),
+        Command::Learn(cmd) => cmd.run(&cli.store),
+        Command::Eval(cmd) => cmd.run(&cli.store),
     };
     match result {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", one_line(&e));
             ExitCode::FAILURE
         }
     }
+}
+
+/// The error and its causes on one line, leaving out a cause whose text the line already
+/// holds (our error types print their source inside their own message).
+fn one_line(e: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line.replace('\n', " ")
 }

@@ -1,0 +1,191 @@
+//! `cobimo run CONFIG.toml`: the whole job. Dataset (collected or imported) → four
+//! components → buffer → policy → evaluation, every stage an artifact of the store, so a
+//! second run makes nothing and a killed run continues where it stopped.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context, bail};
+use cobimo_cvae::CvaeConfig;
+use cobimo_env::CollectConfig;
+use cobimo_models::EnsembleConfig;
+use cobimo_rollout::RolloutConfig;
+use cobimo_store::{Artifact, Spec, Store, derive_seed};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::artifacts::{COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, report, with_overrides};
+use crate::cmd_learn::{LearnerConfig, learn_policy, print_eval};
+use crate::cmd_rollout::{BufferJob, make_buffer};
+
+/// Where D comes from: a collection recipe (made once, kept in the store) or a file.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    pub collect: Option<CollectConfig>,
+    pub path: Option<PathBuf>,
+}
+
+/// Everything a run is: what the experiment TOML deserialises into.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// The run seed; every component's seed is derived from it.
+    pub seed: u64,
+    /// cpu or cuda:N (not part of any key).
+    pub device: String,
+    pub data: DataConfig,
+    pub dynamics: EnsembleConfig,
+    pub cvae: CvaeConfig,
+    pub rollout: RolloutConfig,
+    /// false: the learner trains on D alone (the baseline without model data).
+    pub use_buffer: bool,
+    pub learner: LearnerConfig,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig {
+            seed: 0,
+            device: "cpu".into(),
+            data: DataConfig::default(),
+            dynamics: EnsembleConfig::default(),
+            cvae: CvaeConfig::default(),
+            rollout: RolloutConfig::default(),
+            use_buffer: true,
+            learner: LearnerConfig::default(),
+        }
+    }
+}
+
+#[derive(clap::Args)]
+pub struct RunCmd {
+    /// The experiment (TOML), e.g. experiments/quickstart.toml.
+    config: PathBuf,
+    /// Override any field: `--set rollout.k1=3 --set learner.steps=1000`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    sets: Vec<String>,
+    #[arg(long)]
+    seed: Option<u64>,
+}
+
+pub fn load_config(path: &Path, sets: &[String], seed: Option<u64>) -> anyhow::Result<RunConfig> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    let cfg: RunConfig = toml::from_str(&text).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: {}",
+            path.display(),
+            e.to_string().lines().collect::<Vec<_>>().join(" ")
+        )
+    })?;
+    let mut cfg = with_overrides(&cfg, sets)?;
+    if let Some(s) = seed {
+        cfg.seed = s;
+    }
+    // A relative data path is relative to the config file.
+    if let Some(p) = &cfg.data.path
+        && p.is_relative()
+    {
+        cfg.data.path = Some(path.parent().unwrap_or(Path::new(".")).join(p));
+    }
+    match (&cfg.data.collect, &cfg.data.path) {
+        (Some(_), None) | (None, Some(_)) => {}
+        _ => bail!(
+            "{}: [data] needs exactly one of `collect` or `path`",
+            path.display()
+        ),
+    }
+    cfg.dynamics.validate()?;
+    Ok(cfg)
+}
+
+/// The dataset file of a run: collected into the store by its recipe, or the given file.
+fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
+    if let Some(p) = &cfg.data.path {
+        return Ok(p.clone());
+    }
+    let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
+    let seed = derive_seed(cfg.seed, "data");
+    let spec = Spec::new("collect", COLLECT_SCHEMA, recipe, seed)?;
+    let (a, outcome): (Artifact, _) =
+        store.get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
+            let ds = cobimo_env::collect(recipe, seed)?;
+            cobimo_data::write_parquet(&ds, &dir.join(DATASET_FILE))?;
+            Ok(json!({ "rows": ds.len(), "episodes": ds.episodes().len() }))
+        })?;
+    report("collect", &a, outcome);
+    Ok(a.path(DATASET_FILE))
+}
+
+impl RunCmd {
+    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+        let cfg = load_config(&self.config, &self.sets, self.seed)?;
+        let store = Store::open(root)?;
+        let started = std::time::Instant::now();
+        let file = dataset_file(&store, &cfg)?;
+        let data = dataset_artifact(&store, &file)?;
+        let buffer = if cfg.use_buffer {
+            let job = BufferJob {
+                dynamics: cfg.dynamics.clone(),
+                cvae: cfg.cvae.clone(),
+                rollout: cfg.rollout.clone(),
+            };
+            Some(make_buffer(&store, &file, &job, cfg.seed, &cfg.device)?)
+        } else {
+            None
+        };
+        let policy = learn_policy(
+            &store,
+            &data,
+            buffer.as_ref(),
+            &cfg.learner,
+            cfg.seed,
+            &cfg.device,
+            None,
+        )?;
+
+        // The summary: score, per-stage wall time (of the making, for cached stages too), keys.
+        let m = &policy.manifest.metrics;
+        eprintln!();
+        print_eval(&m["final"]);
+        if let Some(best) = m["best_score"].as_f64() {
+            eprintln!("best evaluation during training: {best:.2}");
+        }
+        let mut stages = vec![("dataset", data.clone())];
+        for inp in buffer.iter().flat_map(|b| b.manifest.inputs.clone()) {
+            if let Some(a) = store.get(&inp)?
+                && a.manifest.kind != "dataset"
+            {
+                let kind = format!(
+                    "{} ({})",
+                    a.manifest.kind,
+                    a.manifest.config["direction"].as_str().unwrap_or("")
+                );
+                stages.push((Box::leak(kind.into_boxed_str()), a));
+            }
+        }
+        if let Some(b) = &buffer {
+            stages.push(("buffer", b.clone()));
+        }
+        stages.push(("policy", policy.clone()));
+        for (name, a) in &stages {
+            eprintln!(
+                "  {name:<22} {}  {:>8.1}s",
+                a.key().short(),
+                a.manifest.wall_time_s
+            );
+        }
+        eprintln!("run finished in {:.1}s", started.elapsed().as_secs_f64());
+        println!(
+            "{}",
+            json!({
+                "policy": policy.key().to_string(),
+                "score": m["final"]["mean_score"],
+                "score_std": m["final"]["std_score"],
+                "return": m["final"]["mean_return"],
+                "best_score": m["best_score"],
+            })
+        );
+        Ok(ExitCode::SUCCESS)
+    }
+}
