@@ -93,26 +93,14 @@ impl EnsembleMlp {
 
     /// `x`: `[E, B, in]` → `[E, B, out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h)?;
-            if i + 1 < self.layers.len() {
-                h = self.activation.apply(&h)?;
-            }
-        }
-        Ok(h)
+        chain(&self.layers, self.activation, x, |l, h| l.forward(h))
     }
 
     /// Only the members `idx` (`[K]` u32), each on its own rows: `[K, B, in]` → `[K, B, out]`.
     pub fn forward_members(&self, x: &Tensor, idx: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward_members(&h, idx)?;
-            if i + 1 < self.layers.len() {
-                h = self.activation.apply(&h)?;
-            }
-        }
-        Ok(h)
+        chain(&self.layers, self.activation, x, |l, h| {
+            l.forward_members(h, idx)
+        })
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -171,14 +159,7 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut h = x.clone();
-        for (i, l) in self.layers.iter().enumerate() {
-            h = l.forward(&h)?;
-            if i + 1 < self.layers.len() {
-                h = self.activation.apply(&h)?;
-            }
-        }
-        Ok(h)
+        chain(&self.layers, self.activation, x, |l, h| l.forward(h))
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -201,6 +182,23 @@ impl Mlp {
             })
             .collect()
     }
+}
+
+/// Applies `layer` through `layers` with `activation` between them (not after the last).
+fn chain<L>(
+    layers: &[L],
+    activation: Activation,
+    x: &Tensor,
+    layer: impl Fn(&L, &Tensor) -> Result<Tensor>,
+) -> Result<Tensor> {
+    let mut h = x.clone();
+    for (i, l) in layers.iter().enumerate() {
+        h = layer(l, &h)?;
+        if i + 1 < layers.len() {
+            h = activation.apply(&h)?;
+        }
+    }
+    Ok(h)
 }
 
 /// Numerically stable softplus: relu(x) + log(1 + exp(−|x|)).

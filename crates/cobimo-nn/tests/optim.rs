@@ -12,7 +12,8 @@ fn first_adam_steps_match_the_closed_form() {
     let x = Var::from_tensor(&Tensor::new(&[1f32], &Device::Cpu).unwrap()).unwrap();
     let mut opt = Adam::new(vec![x.clone()], 0.1).unwrap();
     for _ in 0..2 {
-        opt.backward_step(&x.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+        opt.backward_step(&x.as_tensor().sqr().unwrap().sum_all().unwrap())
+            .unwrap();
     }
     let v = x.as_tensor().to_vec1::<f32>().unwrap()[0];
     assert!((v - 0.800412).abs() < 1e-5, "{v}");
@@ -24,7 +25,11 @@ fn moments_carry_no_autograd_history() {
     // all activations alive (that ran a 50k-row ensemble training out of 24 GB).
     let x = Var::from_tensor(&Tensor::new(&[1f32, 2.0], &Device::Cpu).unwrap()).unwrap();
     let mut opt = Adam::new(vec![x.clone()], 0.01).unwrap();
-    opt.backward_step(&x.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+    opt.backward_step(&x.as_tensor().sqr().unwrap().sum_all().unwrap())
+        .unwrap();
     let (m, v) = opt.moments();
-    assert!(!m[0].track_op() && !v[0].track_op(), "optimiser state tracks the graph");
+    assert!(
+        !m[0].track_op() && !v[0].track_op(),
+        "optimiser state tracks the graph"
+    );
 }

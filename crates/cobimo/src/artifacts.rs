@@ -48,6 +48,20 @@ pub fn dataset_artifact(store: &Store, path: &Path) -> anyhow::Result<Artifact> 
     Ok(artifact)
 }
 
+/// The flags every training stage shares.
+#[derive(clap::Args, Debug, Clone)]
+pub struct StageArgs {
+    /// Override a config field (a dot-separated path): `--set hidden=[64,64]`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Run seed; each component's own seed is derived from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// cpu or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
 /// Applies `key=value` overrides to a config: `key` is a dot-separated path into the JSON,
 /// `value` is JSON (`3`, `[64,64]`, `true`, `null`) or else a plain string. The result must
 /// deserialise back into `T`, so unknown fields and wrong types are errors naming them.

@@ -198,6 +198,36 @@ impl BenchCmd {
                 },
             )?);
         }
+        for (name, hidden) in [
+            ("cql_updates_per_s", vec![256usize; 3]),
+            ("cql_updates_per_s/2x128", vec![128; 2]),
+        ] {
+            if !want(name) {
+                continue;
+            }
+            // One CQL update at batch 256 on hopper dimensions (CORL's and OfflineRL-Kit's
+            // benchmark shape is 3 × 256).
+            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
+            for _ in 0..10_000 {
+                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
+                ds.push(&s, &a, rng.random(), &s, false, false);
+            }
+            let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, &Device::Cpu)?;
+            let cfg = cobimo_cql::CqlConfig {
+                hidden,
+                ..Default::default()
+            };
+            let mut cql = cobimo_cql::Cql::new(OBS, ACT, &cfg, 0, &Device::Cpu)?;
+            let updates = 5;
+            figures.push(measure(name, "updates/s", updates as f64, r, || {
+                for _ in 0..updates {
+                    let b = sampler.sample(cfg.batch_size, cql.rng())?;
+                    cql.update(&b)?;
+                }
+                Ok(())
+            })?);
+        }
         for id in cobimo_env::known_ids() {
             let name = format!("env_steps_per_s/{id}");
             if !want(&name) {

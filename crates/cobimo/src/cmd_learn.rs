@@ -67,13 +67,8 @@ pub struct LearnCmd {
     buffer: Option<PathBuf>,
     #[arg(long)]
     steps: Option<usize>,
-    /// `--set cql.cql_weight=10 --set real_ratio=0.5 …`
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    sets: Vec<String>,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    #[command(flatten)]
+    stage: crate::artifacts::StageArgs,
     /// Environment to evaluate in (default: the dataset's).
     #[arg(long)]
     env: Option<String>,
@@ -89,7 +84,7 @@ impl LearnCmd {
         if let Some(s) = self.steps {
             cfg.steps = s;
         }
-        let cfg: LearnerConfig = with_overrides(&cfg, &self.sets)?;
+        let cfg: LearnerConfig = with_overrides(&cfg, &self.stage.sets)?;
         let data = dataset_artifact(&store, &self.data)?;
         let buffer = self
             .buffer
@@ -101,8 +96,8 @@ impl LearnCmd {
             &data,
             buffer.as_ref(),
             &cfg,
-            self.seed,
-            &self.device,
+            self.stage.seed,
+            &self.stage.device,
             self.env.as_deref(),
         )?;
         print_eval(&policy.manifest.metrics["final"]);

@@ -47,13 +47,8 @@ pub struct RolloutCmd {
     /// cobimo, bimo, forward-only (the paper's COBiMO-bwd) or backward-only (COBiMO-fwd).
     #[arg(long)]
     variant: Option<Variant>,
-    /// Override any field: `--set dynamics.hidden=[64,64] --set cvae.iterations=2000`.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    sets: Vec<String>,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    #[command(flatten)]
+    stage: crate::artifacts::StageArgs,
     /// Also copy the buffer here.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -73,9 +68,15 @@ impl RolloutCmd {
         r.candidates = self.candidates.unwrap_or(r.candidates);
         r.size = self.size.or(r.size);
         r.variant = self.variant.unwrap_or(r.variant);
-        let job = with_overrides(&job, &self.sets)?;
+        let job = with_overrides(&job, &self.stage.sets)?;
         job.dynamics.validate()?;
-        let buffer = make_buffer(&store, &self.data, &job, self.seed, &self.device)?;
+        let buffer = make_buffer(
+            &store,
+            &self.data,
+            &job,
+            self.stage.seed,
+            &self.stage.device,
+        )?;
         if let Some(out) = &self.out {
             std::fs::copy(buffer.path(BUFFER_FILE), out)
                 .with_context(|| format!("copying the buffer to {}", out.display()))?;

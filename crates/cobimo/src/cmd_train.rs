@@ -22,15 +22,8 @@ pub struct Common {
     /// forward or backward.
     #[arg(long)]
     direction: Direction,
-    /// Override a config field: `--set hidden=[64,64] --set max_epochs=20`.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    sets: Vec<String>,
-    /// Run seed; the component's own seed is derived from it.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// cpu or cuda:N.
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    #[command(flatten)]
+    stage: crate::artifacts::StageArgs,
 }
 
 #[derive(Subcommand)]
@@ -46,14 +39,29 @@ impl TrainCmd {
         let store = Store::open(root)?;
         match self {
             TrainCmd::Dynamics(c) => {
-                let config: EnsembleConfig = with_overrides(&EnsembleConfig::default(), &c.sets)?;
+                let config: EnsembleConfig =
+                    with_overrides(&EnsembleConfig::default(), &c.stage.sets)?;
                 config.validate()?;
-                let a = train_dynamics(&store, &c.data, c.direction, &config, c.seed, &c.device)?;
+                let a = train_dynamics(
+                    &store,
+                    &c.data,
+                    c.direction,
+                    &config,
+                    c.stage.seed,
+                    &c.stage.device,
+                )?;
                 println!("{}", a.key());
             }
             TrainCmd::Cvae(c) => {
-                let config: CvaeConfig = with_overrides(&CvaeConfig::default(), &c.sets)?;
-                let a = train_cvae(&store, &c.data, c.direction, &config, c.seed, &c.device)?;
+                let config: CvaeConfig = with_overrides(&CvaeConfig::default(), &c.stage.sets)?;
+                let a = train_cvae(
+                    &store,
+                    &c.data,
+                    c.direction,
+                    &config,
+                    c.stage.seed,
+                    &c.stage.device,
+                )?;
                 println!("{}", a.key());
             }
         }
