@@ -69,6 +69,38 @@ impl TrainCmd {
     }
 }
 
+/// A component of the dataset at `data` in the store: kind, schema and keyed config, with
+/// its seed derived as `<kind>/<direction>`; `make` trains it on the dataset into a folder.
+#[allow(clippy::too_many_arguments)]
+fn component(
+    store: &Store,
+    data: &Path,
+    (kind, schema): (&str, u32),
+    config: serde_json::Value,
+    direction: Direction,
+    seed: u64,
+    device: &str,
+    make: impl FnOnce(
+        &cobimo_data::Dataset,
+        u64,
+        &candle_core::Device,
+        &Path,
+    ) -> anyhow::Result<serde_json::Value>,
+) -> anyhow::Result<cobimo_store::Artifact> {
+    let dataset = dataset_artifact(store, data)?;
+    let seed = derive_seed(seed, &format!("{kind}/{}", direction.as_str()));
+    let spec = Spec::new(kind, schema, &config, seed)?.input(dataset.key());
+    let dev = cobimo_nn::device(device)?;
+    let (artifact, outcome) = store
+        .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
+            let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
+            make(&ds, seed, &dev, dir)
+        })
+        .with_context(|| format!("training the {} {kind}", direction.as_str()))?;
+    report(kind, &artifact, outcome);
+    Ok(artifact)
+}
+
 pub fn train_dynamics(
     store: &Store,
     data: &Path,
@@ -77,20 +109,17 @@ pub fn train_dynamics(
     seed: u64,
     device: &str,
 ) -> anyhow::Result<cobimo_store::Artifact> {
-    let dataset = dataset_artifact(store, data)?;
-    let seed = derive_seed(seed, &format!("dynamics/{}", direction.as_str()));
-    let spec = Spec::new(
-        "dynamics",
-        DYNAMICS_SCHEMA,
-        &json!({"direction": direction, "ensemble": config}),
+    let keyed = json!({"direction": direction, "ensemble": config});
+    component(
+        store,
+        data,
+        ("dynamics", DYNAMICS_SCHEMA),
+        keyed,
+        direction,
         seed,
-    )?
-    .input(dataset.key());
-    let dev = cobimo_nn::device(device)?;
-    let (artifact, outcome) = store
-        .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
-            let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
-            let model = Ensemble::train(&ds, direction, config, seed, &dev)?;
+        device,
+        |ds, seed, dev, dir| {
+            let model = Ensemble::train(ds, direction, config, seed, dev)?;
             model.save(dir)?;
             let r = &model.report;
             Ok(json!({
@@ -102,10 +131,8 @@ pub fn train_dynamics(
                 "best_holdout_mse": r.best_holdout_mse,
                 "final_holdout_nll": r.curve.last().map(|c| c.holdout_nll),
             }))
-        })
-        .with_context(|| format!("training the {} dynamics ensemble", direction.as_str()))?;
-    report("dynamics", &artifact, outcome);
-    Ok(artifact)
+        },
+    )
 }
 
 pub fn train_cvae(
@@ -116,30 +143,27 @@ pub fn train_cvae(
     seed: u64,
     device: &str,
 ) -> anyhow::Result<cobimo_store::Artifact> {
-    let dataset = dataset_artifact(store, data)?;
-    let seed = derive_seed(seed, &format!("cvae/{}", direction.as_str()));
-    let spec = Spec::new(
-        "cvae",
-        CVAE_SCHEMA,
-        &json!({"direction": direction, "cvae": config}),
+    let keyed = json!({"direction": direction, "cvae": config});
+    component(
+        store,
+        data,
+        ("cvae", CVAE_SCHEMA),
+        keyed,
+        direction,
         seed,
-    )?
-    .input(dataset.key());
-    let dev = cobimo_nn::device(device)?;
-    let (artifact, outcome) = store.get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
-        let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
-        let model = Cvae::train(&ds, direction, config, seed, &dev)?;
-        model.save(dir)?;
-        Ok(json!({
-            "iterations": model.report.iterations,
-            "curve": model.report.curve,
-            "reconstruction_mse": model.reconstruction_mse(
-                match direction { Direction::Forward => &ds.observations, Direction::Backward => &ds.next_observations },
-                &ds.actions,
-            )?,
-        }))
-    })
-    .with_context(|| format!("training the {} CVAE", direction.as_str()))?;
-    report("cvae", &artifact, outcome);
-    Ok(artifact)
+        device,
+        |ds, seed, dev, dir| {
+            let model = Cvae::train(ds, direction, config, seed, dev)?;
+            model.save(dir)?;
+            let cond = match direction {
+                Direction::Forward => &ds.observations,
+                Direction::Backward => &ds.next_observations,
+            };
+            Ok(json!({
+                "iterations": model.report.iterations,
+                "curve": model.report.curve,
+                "reconstruction_mse": model.reconstruction_mse(cond, &ds.actions)?,
+            }))
+        },
+    )
 }
