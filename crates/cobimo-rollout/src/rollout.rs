@@ -326,46 +326,46 @@ pub fn rollout(
             .iter()
             .flat_map(|&o| ds.observation(o).iter().copied())
             .collect();
-        let fwd = if k1 > 0 {
+        // Candidates of one direction, scored by the other direction's model.
+        let branch = |forward: bool,
+                      k: usize,
+                      rng: &mut ChaCha8Rng,
+                      queries: &mut usize|
+         -> Result<Option<Branch>> {
+            if k == 0 {
+                return Ok(None);
+            }
+            let (model, policy, other) = if forward {
+                (
+                    comps.forward_model,
+                    comps.forward_policy,
+                    comps.backward_model,
+                )
+            } else {
+                (
+                    comps.backward_model,
+                    comps.backward_policy,
+                    comps.forward_model,
+                )
+            };
             let mut br = grow(
-                true,
+                forward,
                 &starts,
                 c,
-                k1,
+                k,
                 (od, ad),
-                comps.forward_model,
-                comps.forward_policy,
+                model,
+                policy,
                 comps.termination,
                 &bounds,
-                &mut rng,
+                rng,
             )?;
-            stats.model_queries += br.len.iter().sum::<usize>();
-            stats.model_queries +=
-                reconstruct(&mut br, comps.backward_model, cfg.recon_samples, &mut rng)?;
-            Some(br)
-        } else {
-            None
+            *queries += br.len.iter().sum::<usize>();
+            *queries += reconstruct(&mut br, other, cfg.recon_samples, rng)?;
+            Ok(Some(br))
         };
-        let bwd = if k2 > 0 {
-            let mut br = grow(
-                false,
-                &starts,
-                c,
-                k2,
-                (od, ad),
-                comps.backward_model,
-                comps.backward_policy,
-                comps.termination,
-                &bounds,
-                &mut rng,
-            )?;
-            stats.model_queries += br.len.iter().sum::<usize>();
-            stats.model_queries +=
-                reconstruct(&mut br, comps.forward_model, cfg.recon_samples, &mut rng)?;
-            Some(br)
-        } else {
-            None
-        };
+        let fwd = branch(true, k1, &mut rng, &mut stats.model_queries)?;
+        let bwd = branch(false, k2, &mut rng, &mut stats.model_queries)?;
         let fsel = fwd.as_ref().map(|br| select(&br.error, &br.len, c));
         let bsel = bwd.as_ref().map(|br| select(&br.error, &br.len, c));
         if let Some(br) = &fwd {
