@@ -151,23 +151,19 @@ impl RunCmd {
         if let Some(best) = m["best_score"].as_f64() {
             eprintln!("best evaluation during training: {best:.2}");
         }
-        let mut stages = vec![("dataset", data.clone())];
+        let mut stages = vec![("dataset".to_string(), data.clone())];
         for inp in buffer.iter().flat_map(|b| b.manifest.inputs.clone()) {
             if let Some(a) = store.get(&inp)?
                 && a.manifest.kind != "dataset"
             {
-                let kind = format!(
-                    "{} ({})",
-                    a.manifest.kind,
-                    a.manifest.config["direction"].as_str().unwrap_or("")
-                );
-                stages.push((Box::leak(kind.into_boxed_str()), a));
+                let direction = a.manifest.config["direction"].as_str().unwrap_or("");
+                stages.push((format!("{} ({direction})", a.manifest.kind), a));
             }
         }
         if let Some(b) = &buffer {
-            stages.push(("buffer", b.clone()));
+            stages.push(("buffer".to_string(), b.clone()));
         }
-        stages.push(("policy", policy.clone()));
+        stages.push(("policy".to_string(), policy.clone()));
         for (name, a) in &stages {
             eprintln!(
                 "  {name:<22} {}  {:>8.1}s",
