@@ -682,6 +682,72 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
 }
 
 #[test]
+fn every_learner_runs_on_the_same_components() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = smoke_config();
+    let first = cobimo(&["--store", s, "run", &config]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    for (algo, sets) in [
+        (
+            "bcq",
+            &[
+                "learner.bcq.hidden=[32,32]",
+                "learner.bcq.vae_hidden=[32,32]",
+            ][..],
+        ),
+        (
+            "bear",
+            &[
+                "learner.bear.hidden=[32,32]",
+                "learner.bear.vae_hidden=[32,32]",
+                "learner.bear.warmup_steps=20",
+            ][..],
+        ),
+        ("bc", &["learner.bc.policy=gaussian"][..]),
+    ] {
+        let mut args = vec!["--store", s, "run", &config];
+        let algo_set = format!("learner.algo={algo}");
+        for set in std::iter::once(algo_set.as_str()).chain(sets.iter().copied()) {
+            args.extend(["--set", set]);
+        }
+        let o = cobimo(&args);
+        assert!(o.status.success(), "{algo}: {}", stderr(&o));
+        let err = stderr(&o);
+        // Only the learner is new: dataset, models, CVAEs and buffer come from the store.
+        assert!(err.contains("policy: made"), "{algo}: {err}");
+        for stage in ["dynamics", "cvae", "buffer"] {
+            assert!(
+                !err.contains(&format!("{stage}: made")),
+                "{algo} remade {stage}: {err}"
+            );
+        }
+        let result: Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
+        assert_eq!(result["algo"], algo);
+        let key = result["policy"].as_str().unwrap().to_string();
+        let e = cobimo(&[
+            "--store",
+            s,
+            "eval",
+            &key,
+            "--env",
+            "pointmaze-umaze",
+            "--episodes",
+            "2",
+            "--json",
+        ]);
+        assert!(e.status.success(), "{algo}: {}", stderr(&e));
+        let e: Value = serde_json::from_str(&stdout(&e)).unwrap();
+        assert_eq!(e["episodes"], 2, "{algo}");
+    }
+    assert_clean_failure(
+        &cobimo(&["--store", s, "run", &config, "--set", "learner.algo=sac"]),
+        &["sac"],
+    );
+}
+
+#[test]
 fn a_killed_run_resumes_to_the_same_artifacts() {
     let dir = tempfile::tempdir().unwrap();
     let config = smoke_config();
@@ -765,7 +831,7 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
             .into_iter()
             .find(|m| m.kind == "policy")
             .unwrap();
-        (m.key, m.files["cql.safetensors"].blake3.clone())
+        (m.key, m.files["learner.safetensors"].blake3.clone())
     };
     assert_eq!(
         policy(&killed),

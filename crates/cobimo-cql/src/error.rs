@@ -1,15 +1,30 @@
 //! The learners' one error type.
 
+use std::path::PathBuf;
+
 #[derive(Debug, thiserror::Error)]
 pub enum LearnError {
     #[error(transparent)]
     Nn(#[from] cobimo_nn::NnError),
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+    #[error(transparent)]
+    Model(#[from] cobimo_cvae::CvaeError),
+    #[error(transparent)]
+    Store(#[from] cobimo_store::StoreError),
     #[error("{0}")]
     Dims(String),
     #[error("config field '{field}': {what}")]
     Config { field: String, what: String },
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("checkpoint {}: {what}", path.display())]
+    Checkpoint { path: PathBuf, what: String },
+    #[error("evaluation: {0}")]
+    Eval(String),
 }
 
 pub type Result<T> = std::result::Result<T, LearnError>;

@@ -1,29 +1,49 @@
 //! # cobimo-cql
 //!
 //! The last step of COBiMO's Algorithm 1: a model-free offline learner trained on the
-//! dataset extended by the model buffer.
+//! dataset extended by the model buffer. The crate's name is the design card's; all four
+//! learners the paper reports live here behind one trait.
 //!
+//! - [`OfflineLearner`] ([`learner`]): update, act, state; [`save`] / [`load`] write and
+//!   restore any learner exactly (weights, targets, optimiser moments, generator position).
+//! - [`train()`] ([`train`]): the one training loop — sampling, metrics, evaluation hook,
+//!   checkpoints and resume.
 //! - [`UnionSampler`]: minibatches from D ∪ B without copying the union (uniform over all
 //!   rows, as the paper does, or a fixed real fraction).
-//! - [`Cql`]: CQL(H) on a SAC backbone, one batched critic pass over every sampled action,
-//!   full checkpoints (weights, targets, optimiser moments, generator position).
+//! - [`Cql`]: CQL(H) on a SAC backbone, one batched critic pass over every sampled action.
+//! - [`Bcq`], [`Bear`], [`Bc`]: the paper's Table 3 learners and its baseline.
+//! - [`nets`]: the tanh-Gaussian actor and twin critics they share.
 //!
 //! ```no_run
-//! use cobimo_cql::{Cql, CqlConfig, UnionSampler};
+//! use cobimo_cql::{Cql, CqlConfig, OfflineLearner, UnionSampler};
 //! let d = cobimo_data::read_parquet(std::path::Path::new("umaze.parquet")).unwrap();
 //! let dev = candle_core::Device::Cpu;
 //! let sampler = UnionSampler::new(&d, None, None, &dev).unwrap();
 //! let mut cql = Cql::new(d.obs_dim(), d.act_dim(), &CqlConfig::default(), 0, &dev).unwrap();
 //! for _ in 0..10 {
-//!     let batch = sampler.sample(256, cql.rng()).unwrap();
+//!     let batch = sampler.sample(cql.batch_size(), cql.rng()).unwrap();
 //!     cql.update(&batch).unwrap();
 //! }
 //! ```
 
+pub mod bc;
+pub mod bcq;
+pub mod bear;
 pub mod cql;
 pub mod error;
+pub mod learner;
+pub mod nets;
 pub mod sampler;
+pub mod train;
 
+pub use bc::{Bc, BcConfig, BcPolicy};
+pub use bcq::{Bcq, BcqConfig};
+pub use bear::{Bear, BearConfig, MmdKernel, mmd};
 pub use cql::{Cql, CqlConfig, PenaltyInputs, cql_penalty};
 pub use error::{LearnError, Result};
+pub use learner::{
+    Algo, LearnerState, META_FILE, Metrics, OfflineLearner, WEIGHTS_FILE, build, load, save,
+    saved_algo,
+};
 pub use sampler::{Batch, UnionSampler};
+pub use train::{EvalHook, EvalPoint, LoopConfig, Trained, train};

@@ -70,6 +70,9 @@ impl<'a> UnionSampler<'a> {
     pub fn act_dim(&self) -> usize {
         self.real.act_dim()
     }
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
 
     /// Draws `n` rows with replacement.
     pub fn sample(&self, n: usize, rng: &mut impl Rng) -> Result<Batch> {

@@ -1,9 +1,12 @@
 //! CQL against hand computations and a bandit whose good actions are out of the data.
 
+mod common;
+
 use candle_core::{Device, Tensor};
-use cobimo_cql::{Cql, CqlConfig, PenaltyInputs, UnionSampler, cql_penalty};
+use cobimo_cql::{Cql, CqlConfig, OfflineLearner, PenaltyInputs, UnionSampler, cql_penalty};
 use cobimo_data::{Dataset, DatasetMeta};
-use rand::{Rng, SeedableRng};
+use common::bandit;
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 fn t(v: &[f32], shape: (usize, usize)) -> Tensor {
@@ -64,26 +67,6 @@ fn log_sum_exp_runs_over_all_three_groups_of_ten() {
     assert!((penalty(&inputs, 2.0) - 2.0 * 30f32.ln()).abs() < 1e-5);
 }
 
-/// A one-state bandit: s = 0, actions in [−1, −0.5] only (the good ones, near +1, are
-/// never tried), reward 1 − (a − 1)²/4 — from 0 to 0.44 in the data, 1 at a = 1; every
-/// step terminal, so Q(s, a) = r(a).
-fn bandit(rows: usize) -> Dataset {
-    let mut rng = ChaCha8Rng::seed_from_u64(0);
-    let mut ds = Dataset::empty(DatasetMeta::new("bandit", 1, 1, "test"));
-    for _ in 0..rows {
-        let a: f32 = rng.random_range(-1.0..-0.5);
-        ds.push(
-            &[0.0],
-            &[a],
-            1.0 - (a - 1.0).powi(2) / 4.0,
-            &[0.0],
-            true,
-            false,
-        );
-    }
-    ds
-}
-
 fn train(cfg: &CqlConfig, steps: usize, seed: u64) -> Cql {
     let ds = bandit(2000);
     let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
@@ -115,7 +98,7 @@ fn cql_is_conservative_where_sac_extrapolates() {
         600,
         1,
     );
-    let cql = train(&small(), 600, 1);
+    let mut cql = train(&small(), 600, 1);
     let data_actions = [-0.9f32, -0.75, -0.6];
     let ood = [0.5f32, 0.8, 1.0];
     let mean = |m: &Cql, acts: &[f32]| {
@@ -146,71 +129,11 @@ fn cql_is_conservative_where_sac_extrapolates() {
         "CQL {cql_ood} not below SAC {sac_ood} out of data"
     );
     // And CQL's deterministic policy stays near the data's actions.
-    let a = cql.clone_act();
+    let a = cobimo_cql::load(&saved(&mut cql), &Device::Cpu)
+        .unwrap()
+        .act(&[0.0], true)
+        .unwrap()[0];
     assert!(a < 0.0, "CQL's action {a} left the data's side");
-}
-
-trait CloneAct {
-    fn clone_act(&self) -> f32;
-}
-
-impl CloneAct for Cql {
-    fn clone_act(&self) -> f32 {
-        let dir = tempfile::tempdir().unwrap();
-        self.save(dir.path()).unwrap();
-        let mut c = Cql::load(dir.path(), &Device::Cpu).unwrap();
-        c.act(&[0.0], true).unwrap()[0]
-    }
-}
-
-#[test]
-fn same_seed_same_weights_and_resume_equals_uninterrupted() {
-    let cfg = CqlConfig {
-        hidden: vec![32, 32],
-        batch_size: 32,
-        with_lagrange: true,
-        ..Default::default()
-    };
-    let ds = bandit(300);
-    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
-    let run = |steps: usize, cql: &mut Cql| {
-        for _ in 0..steps {
-            let b = sampler.sample(cfg.batch_size, cql.rng()).unwrap();
-            cql.update(&b).unwrap();
-        }
-    };
-    let dir = tempfile::tempdir().unwrap();
-    let bytes = |cql: &Cql, name: &str| {
-        let d = dir.path().join(name);
-        std::fs::create_dir_all(&d).unwrap();
-        cql.save(&d).unwrap();
-        std::fs::read(d.join("cql.safetensors")).unwrap()
-    };
-    let mut a = Cql::new(1, 1, &cfg, 5, &Device::Cpu).unwrap();
-    run(20, &mut a);
-    let mut b = Cql::new(1, 1, &cfg, 5, &Device::Cpu).unwrap();
-    run(20, &mut b);
-    assert_eq!(
-        bytes(&a, "a"),
-        bytes(&b, "b"),
-        "same seed, different weights"
-    );
-    let mut c = Cql::new(1, 1, &cfg, 6, &Device::Cpu).unwrap();
-    run(20, &mut c);
-    assert_ne!(bytes(&a, "a"), bytes(&c, "c"));
-
-    // Interrupted after 8 steps, resumed from the checkpoint for 12 more.
-    let mut d = Cql::new(1, 1, &cfg, 5, &Device::Cpu).unwrap();
-    run(8, &mut d);
-    bytes(&d, "ckpt");
-    let mut e = Cql::load(&dir.path().join("ckpt"), &Device::Cpu).unwrap();
-    assert_eq!(e.steps(), 8);
-    run(12, &mut e);
-    assert_eq!(
-        bytes(&e, "e"),
-        bytes(&a, "a"),
-        "resume differs from an uninterrupted run"
-    );
 }
 
 #[test]
@@ -241,4 +164,11 @@ fn union_sampling_and_bad_inputs() {
         .unwrap()
         .act(&[0.0; 3], true);
     assert!(bad.unwrap_err().to_string().contains("rows of 2"));
+}
+
+/// Saves a learner to a fresh folder (kept for the test's lifetime).
+fn saved(l: &mut dyn OfflineLearner) -> std::path::PathBuf {
+    let dir = tempfile::tempdir().unwrap().keep();
+    cobimo_cql::save(l, &dir).unwrap();
+    dir
 }

@@ -3,11 +3,13 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{D, Device, Tensor};
+use candle_core::{Device, Tensor};
 use cobimo_data::Dataset;
 use cobimo_models::{Direction, ModelError, Result};
 use cobimo_nn::io::{load_json, load_tensors, save_json, save_tensors, take};
-use cobimo_nn::{Activation, Adam, Mlp, Normalizer, init};
+use cobimo_nn::{Adam, Normalizer, init};
+
+use crate::net::CvaeNet;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -95,8 +97,7 @@ pub struct Cvae {
     pub action_high: Vec<f32>,
     pub normalizer: Normalizer,
     pub report: CvaeReport,
-    encoder: Mlp,
-    decoder: Mlp,
+    net: CvaeNet,
 }
 
 impl std::fmt::Debug for Cvae {
@@ -117,49 +118,8 @@ fn bad(field: &str, what: String) -> ModelError {
 }
 
 impl Cvae {
-    fn build(
-        meta_dims: (usize, usize, usize),
-        config: &CvaeConfig,
-        rng: &mut ChaCha8Rng,
-        device: &Device,
-    ) -> Result<(Mlp, Mlp)> {
-        let (od, ad, ld) = meta_dims;
-        let mut enc = vec![od + ad];
-        enc.extend(&config.hidden);
-        enc.push(2 * ld);
-        let mut dec = vec![od + ld];
-        dec.extend(&config.hidden);
-        dec.push(ad);
-        Ok((
-            Mlp::new(rng, &enc, Activation::Relu, device)?,
-            Mlp::new(rng, &dec, Activation::Relu, device)?,
-        ))
-    }
-
     fn device(&self) -> &Device {
-        self.decoder.layers[0].weight.as_tensor().device()
-    }
-
-    /// Bounds as tensors `[ad]`: (low, high − low).
-    fn bounds(&self) -> Result<(Tensor, Tensor)> {
-        let d = self.device();
-        let low = Tensor::from_slice(&self.action_low, self.act_dim, d)?;
-        let span: Vec<f32> = self
-            .action_high
-            .iter()
-            .zip(&self.action_low)
-            .map(|(h, l)| h - l)
-            .collect();
-        Ok((low, Tensor::from_vec(span, self.act_dim, d)?))
-    }
-
-    /// D(s, z): tanh squashed into [low, high] (BCQ's max_action · tanh for symmetric bounds).
-    fn decode(&self, s: &Tensor, z: &Tensor) -> Result<Tensor> {
-        let h = self.decoder.forward(&Tensor::cat(&[s, z], 1)?)?.tanh()?;
-        let (low, span) = self.bounds()?;
-        Ok(((h + 1.0)? * 0.5)?
-            .broadcast_mul(&span)?
-            .broadcast_add(&low)?)
+        self.net.device()
     }
 
     /// Trains on `ds` (Algorithm 3 with eq. 4/5 as corrected in PAPER-NOTES 7): minibatches
@@ -215,7 +175,8 @@ impl Cvae {
             .unzip();
         let ld = config.latent_dim.unwrap_or(2 * ad);
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let (encoder, decoder) = Self::build((od, ad, ld), config, &mut rng, device)?;
+        let net = CvaeNet::new(&mut rng, (od, ad, ld), &config.hidden, &low, &high, device)?
+            .with_log_std_clamp(config.log_std_min, config.log_std_max);
         let cond = match direction {
             Direction::Forward => &ds.observations,
             Direction::Backward => &ds.next_observations,
@@ -239,14 +200,11 @@ impl Cvae {
                 iterations: config.iterations,
                 curve: Vec::new(),
             },
-            encoder,
-            decoder,
+            net,
         };
         let s_all = model.normalizer.apply_host(cond, device)?;
         let a_all = Tensor::from_slice(&ds.actions, (n, ad), device)?;
-        let mut vars = model.encoder.vars();
-        vars.extend(model.decoder.vars());
-        let mut opt = Adam::new(vars, config.learning_rate)?;
+        let mut opt = Adam::new(model.net.vars(), config.learning_rate)?;
         let window = (config.iterations / 20).max(1);
         let (mut rec_sum, mut kl_sum, mut count) = (0.0, 0.0, 0usize);
         for it in 0..config.iterations {
@@ -257,7 +215,7 @@ impl Cvae {
             let s = s_all.index_select(&idx, 0)?;
             let a = a_all.index_select(&idx, 0)?;
             let noise = init::standard_normal(&mut rng, &[config.batch_size, ld], device)?;
-            let (rec, kl) = model.losses(&s, &a, &noise)?;
+            let (rec, kl) = model.net.losses(&s, &a, &noise)?;
             let loss = (&rec + (&kl * config.kl_weight)?)?;
             opt.backward_step(&loss)?;
             rec_sum += rec.to_scalar::<f32>()? as f64;
@@ -280,23 +238,6 @@ impl Cvae {
         Ok(model)
     }
 
-    /// Reconstruction (mean squared error, BCQ's `F.mse_loss`) and KL (mean over elements
-    /// of −½(1 + log σ² − μ² − σ²)) for standardised states `s`, actions `a`, noise `ε`.
-    fn losses(&self, s: &Tensor, a: &Tensor, noise: &Tensor) -> Result<(Tensor, Tensor)> {
-        let ld = self.latent_dim;
-        let h = self.encoder.forward(&Tensor::cat(&[s, a], 1)?)?;
-        let mean = h.narrow(D::Minus1, 0, ld)?;
-        let log_std = h
-            .narrow(D::Minus1, ld, ld)?
-            .clamp(self.config.log_std_min, self.config.log_std_max)?;
-        let std = log_std.exp()?;
-        let z = (&mean + (&std * noise)?)?;
-        let recon = self.decode(s, &z)?;
-        let rec = (recon - a)?.sqr()?.mean_all()?;
-        let kl = (((((log_std * 2.0)? + 1.0)? - mean.sqr()?)? - std.sqr()?)?.mean_all()? * -0.5)?;
-        Ok((rec, kl))
-    }
-
     /// Actions for `states` (`[B, obs_dim]`, conditioning states: s for forward, s' for
     /// backward): decode z ~ N(0, I) clipped to ±latent_clip, noise from `rng`.
     pub fn sample(&self, states: &[f32], rng: &mut impl Rng) -> Result<Vec<f32>> {
@@ -309,10 +250,10 @@ impl Cvae {
         }
         let rows = states.len() / od;
         let s = self.normalizer.apply_host(states, self.device())?;
-        let c = self.config.latent_clip;
-        let z =
-            init::standard_normal(rng, &[rows, self.latent_dim], self.device())?.clamp(-c, c)?;
-        Ok(self.decode(&s, &z)?.flatten_all()?.to_vec1()?)
+        let z = self
+            .net
+            .clipped_latent(rng, rows, self.config.latent_clip)?;
+        Ok(self.net.decode(&s, &z)?.flatten_all()?.to_vec1()?)
     }
 
     /// Reconstruction error of the dataset's own actions through encoder and decoder
@@ -321,18 +262,15 @@ impl Cvae {
         let rows = states.len() / self.obs_dim;
         let s = self.normalizer.apply_host(states, self.device())?;
         let a = Tensor::from_slice(actions, (rows, self.act_dim), self.device())?;
-        let h = self.encoder.forward(&Tensor::cat(&[&s, &a], 1)?)?;
-        let z = h.narrow(D::Minus1, 0, self.latent_dim)?;
-        Ok((self.decode(&s, &z)? - a)?
+        let (z, _) = self.net.encode(&s, &a)?;
+        Ok((self.net.decode(&s, &z)? - a)?
             .sqr()?
             .mean_all()?
             .to_scalar::<f32>()? as f64)
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
-        let mut t = BTreeMap::new();
-        t.extend(self.encoder.named("encoder"));
-        t.extend(self.decoder.named("decoder"));
+        let t: BTreeMap<String, Tensor> = self.net.named("").into_iter().collect();
         save_tensors(&t, &dir.join(WEIGHTS_FILE))?;
         let meta = Meta {
             direction: self.direction,
@@ -354,27 +292,17 @@ impl Cvae {
         let wpath = dir.join(WEIGHTS_FILE);
         let mut tensors = load_tensors(&wpath, device)?;
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let (encoder, decoder) = Self::build(
-            (meta.obs_dim, meta.act_dim, meta.latent_dim),
-            &meta.config,
+        let net = CvaeNet::new(
             &mut rng,
+            (meta.obs_dim, meta.act_dim, meta.latent_dim),
+            &meta.config.hidden,
+            &meta.action_low,
+            &meta.action_high,
             device,
-        )?;
-        for (prefix, net) in [("encoder", &encoder), ("decoder", &decoder)] {
-            for (i, l) in net.layers.iter().enumerate() {
-                l.weight.set(&take(
-                    &mut tensors,
-                    &wpath,
-                    &format!("{prefix}.{i}.weight"),
-                    l.weight.as_tensor().dims(),
-                )?)?;
-                l.bias.set(&take(
-                    &mut tensors,
-                    &wpath,
-                    &format!("{prefix}.{i}.bias"),
-                    l.bias.as_tensor().dims(),
-                )?)?;
-            }
+        )?
+        .with_log_std_clamp(meta.config.log_std_min, meta.config.log_std_max);
+        for (name, var) in net.named_vars("") {
+            var.set(&take(&mut tensors, &wpath, &name, var.as_tensor().dims())?)?;
         }
         Ok(Cvae {
             direction: meta.direction,
@@ -386,8 +314,7 @@ impl Cvae {
             action_high: meta.action_high,
             normalizer: meta.normalizer,
             report: meta.report,
-            encoder,
-            decoder,
+            net,
         })
     }
 }

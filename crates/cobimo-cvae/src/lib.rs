@@ -16,6 +16,8 @@
 //! ```
 
 pub mod cvae;
+pub mod net;
 
 pub use cobimo_models::{Direction, ModelError as CvaeError, Result};
 pub use cvae::{Cvae, CvaeConfig, CvaeReport};
+pub use net::CvaeNet;

@@ -169,18 +169,47 @@ impl Mlp {
             .collect()
     }
 
-    /// Named tensors for saving: `{prefix}.{i}.weight`, `{prefix}.{i}.bias`.
-    pub fn named(&self, prefix: &str) -> Vec<(String, Tensor)> {
+    /// Parameters by name, `{prefix}.{i}.weight` and `{prefix}.{i}.bias`: what checkpoints
+    /// save and fill back in place.
+    pub fn named_vars(&self, prefix: &str) -> Vec<(String, Var)> {
         self.layers
             .iter()
             .enumerate()
             .flat_map(|(i, l)| {
                 [
-                    (format!("{prefix}.{i}.weight"), l.weight.as_tensor().clone()),
-                    (format!("{prefix}.{i}.bias"), l.bias.as_tensor().clone()),
+                    (format!("{prefix}.{i}.weight"), l.weight.clone()),
+                    (format!("{prefix}.{i}.bias"), l.bias.clone()),
                 ]
             })
             .collect()
+    }
+
+    /// Named tensors for saving.
+    pub fn named(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        self.named_vars(prefix)
+            .into_iter()
+            .map(|(n, v)| (n, v.as_tensor().clone()))
+            .collect()
+    }
+
+    /// A copy with its own storage (target networks start as one).
+    pub fn deep_copy(&self) -> Result<Mlp> {
+        let mut c = self.clone();
+        for l in c.layers.iter_mut() {
+            l.weight = Var::from_tensor(&l.weight.as_tensor().copy()?)?;
+            l.bias = Var::from_tensor(&l.bias.as_tensor().copy()?)?;
+        }
+        Ok(c)
+    }
+
+    /// Polyak averaging towards `source`: θ ← (1 − τ)θ + τθ_source.
+    pub fn soft_update(&self, source: &Mlp, tau: f64) -> Result<()> {
+        for (lt, ls) in self.layers.iter().zip(&source.layers) {
+            for (vt, vs) in [(&lt.weight, &ls.weight), (&lt.bias, &ls.bias)] {
+                vt.set(&((vt.as_tensor() * (1.0 - tau))? + (vs.as_tensor() * tau)?)?)?;
+            }
+        }
+        Ok(())
     }
 }
 

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
+use cobimo_cql::OfflineLearner;
 use cobimo_cvae::{Cvae, CvaeConfig};
 use cobimo_data::{Dataset, DatasetMeta};
 use cobimo_models::{Direction, Ensemble, EnsembleConfig};

@@ -1,14 +1,16 @@
 //! `cobimo learn` and `cobimo eval`: an offline learner on D ∪ B into the store, with
 //! checkpoints that survive a kill, JSON-lines metrics and evaluation in the environment.
 
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
-use std::time::Instant;
 
-use anyhow::{Context, bail};
 use candle_core::Device;
-use cobimo_cql::{Cql, CqlConfig, UnionSampler};
+
+use anyhow::Context;
+use cobimo_cql::{
+    Algo, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, LoopConfig, OfflineLearner,
+    UnionSampler,
+};
 use cobimo_eval::Evaluation;
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
@@ -16,13 +18,8 @@ use serde_json::{Value, json};
 
 use crate::artifacts::{POLICY_SCHEMA, dataset_artifact, report, table_file, with_overrides};
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum Algo {
-    Cql,
-}
-
-/// The learner stage of a run.
+/// The learner stage of a run: which algorithm, how long, how it samples D ∪ B, and each
+/// algorithm's own config (only the chosen one enters the artifact key).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
@@ -38,6 +35,9 @@ pub struct LearnerConfig {
     pub checkpoint_every: usize,
     pub log_every: usize,
     pub cql: CqlConfig,
+    pub bcq: BcqConfig,
+    pub bear: BearConfig,
+    pub bc: BcConfig,
 }
 
 impl Default for LearnerConfig {
@@ -51,14 +51,54 @@ impl Default for LearnerConfig {
             checkpoint_every: 5_000,
             log_every: 1_000,
             cql: CqlConfig::default(),
+            bcq: BcqConfig::default(),
+            bear: BearConfig::default(),
+            bc: BcConfig::default(),
         }
     }
 }
 
+impl LearnerConfig {
+    /// The chosen algorithm's config as JSON.
+    fn algo_config(&self) -> Value {
+        match self.algo {
+            Algo::Cql => serde_json::to_value(&self.cql),
+            Algo::Bcq => serde_json::to_value(&self.bcq),
+            Algo::Bear => serde_json::to_value(&self.bear),
+            Algo::Bc => serde_json::to_value(&self.bc),
+        }
+        .expect("serialisable")
+    }
+
+    /// What determines the result: everything but logging, checkpointing and the
+    /// algorithms not chosen.
+    fn keyed(&self) -> Value {
+        let mut v = serde_json::to_value(self).expect("serialisable");
+        let obj = v.as_object_mut().expect("a struct");
+        for field in ["checkpoint_every", "log_every"] {
+            obj.remove(field);
+        }
+        for algo in Algo::ALL {
+            if algo != self.algo {
+                obj.remove(algo.as_str());
+            }
+        }
+        v
+    }
+}
+
+fn parse_algo(s: &str) -> Result<Algo, String> {
+    serde_json::from_value(Value::String(s.into())).map_err(|_| {
+        let names: Vec<_> = Algo::ALL.iter().map(|a| a.as_str()).collect();
+        format!("unknown algorithm '{s}' (one of {})", names.join(", "))
+    })
+}
+
 #[derive(clap::Args)]
 pub struct LearnCmd {
-    #[arg(long, value_enum, default_value = "cql")]
-    algo: Algo,
+    /// cql, bcq, bear or bc (default: cql).
+    #[arg(long, value_parser = parse_algo)]
+    algo: Option<Algo>,
     /// The dataset D.
     #[arg(long)]
     data: PathBuf,
@@ -77,10 +117,10 @@ pub struct LearnCmd {
 impl LearnCmd {
     pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
         let store = Store::open(root)?;
-        let mut cfg = LearnerConfig {
-            algo: self.algo,
-            ..Default::default()
-        };
+        let mut cfg = LearnerConfig::default();
+        if let Some(a) = self.algo {
+            cfg.algo = a;
+        }
         if let Some(s) = self.steps {
             cfg.steps = s;
         }
@@ -126,9 +166,14 @@ pub fn print_eval(e: &Value) {
     );
 }
 
-/// Evaluates a CQL policy (deterministic actions) in `env`.
-fn evaluate(cql: &mut Cql, env: &str, episodes: usize, seed: u64) -> anyhow::Result<Evaluation> {
-    let mut policy = |o: &[f32]| -> anyhow::Result<Vec<f32>> { Ok(cql.act(o, true)?) };
+/// Evaluates a policy (deterministic actions) in `env`.
+fn evaluate(
+    learner: &mut dyn OfflineLearner,
+    env: &str,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<Evaluation> {
+    let mut policy = |o: &[f32]| -> anyhow::Result<Vec<f32>> { Ok(learner.act(o, true)?) };
     cobimo_eval::evaluate(env, &mut policy, episodes, seed)
 }
 
@@ -156,14 +201,10 @@ pub fn learn_policy(
     env: Option<&str>,
 ) -> anyhow::Result<Artifact> {
     let lseed = derive_seed(seed, "learner");
-    let mut keyed = serde_json::to_value(cfg)?;
-    for field in ["checkpoint_every", "log_every"] {
-        keyed.as_object_mut().expect("a struct").remove(field);
-    }
     let mut spec = Spec::new(
         "policy",
         POLICY_SCHEMA,
-        &json!({ "learner": keyed, "eval_env": env }),
+        &json!({ "learner": cfg.keyed(), "eval_env": env }),
         lseed,
     )?
     .input(data.key());
@@ -196,6 +237,18 @@ pub fn learn_policy(
     Ok(artifact)
 }
 
+/// The largest |action| of the data per dimension, at least 1 (D4RL's bounds).
+fn data_max_action(d: &cobimo_data::Dataset) -> Vec<f32> {
+    let ad = d.act_dim();
+    let mut m = vec![1f32; ad];
+    for a in d.actions.chunks_exact(ad) {
+        for j in 0..ad {
+            m[j] = m[j].max(a[j].abs());
+        }
+    }
+    m
+}
+
 #[allow(clippy::too_many_arguments)]
 fn train(
     store: &Store,
@@ -209,125 +262,57 @@ fn train(
     out: &Path,
 ) -> anyhow::Result<Value> {
     let sampler = UnionSampler::new(d, b, cfg.real_ratio, dev)?;
-    let mut cql_cfg = cfg.cql.clone();
-    if cql_cfg.max_action.is_none() {
-        // The largest |action| of the data per dimension, at least 1 (D4RL's bounds).
-        let ad = d.act_dim();
-        let mut m = vec![1f32; ad];
-        for a in d.actions.chunks_exact(ad) {
-            for j in 0..ad {
-                m[j] = m[j].max(a[j].abs());
-            }
-        }
-        cql_cfg.max_action = Some(m);
+    let mut algo_cfg = cfg.algo_config();
+    if algo_cfg["max_action"].is_null() {
+        algo_cfg["max_action"] = json!(data_max_action(d));
     }
-    let ckpt = store.root().join(".checkpoints").join(key);
-    std::fs::create_dir_all(&ckpt).with_context(|| format!("{}", ckpt.display()))?;
-    let metrics_path = ckpt.join("metrics.jsonl");
-    let latest = ckpt.join("latest");
-    let mut cql = match std::fs::read_to_string(&latest) {
-        Ok(name) => {
-            let c = Cql::load(&ckpt.join(name.trim()), dev)?;
-            tracing::info!(
-                "resuming the learner from its checkpoint at step {}",
-                c.steps()
-            );
-            c
-        }
-        Err(_) => Cql::new(d.obs_dim(), d.act_dim(), &cql_cfg, seed, dev)?,
-    };
-    // Metrics logged after the checkpoint belong to the lost part of the run.
-    let kept: Vec<String> = std::fs::read_to_string(&metrics_path)
-        .unwrap_or_default()
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<Value>(l)
-                .ok()
-                .and_then(|v| v["step"].as_u64())
-                .is_some_and(|s| s <= cql.steps())
-        })
-        .map(String::from)
-        .collect();
-    let mut log = std::fs::File::create(&metrics_path)?;
-    for l in &kept {
-        writeln!(log, "{l}")?;
-    }
+    let work = store.root().join(".checkpoints").join(key);
     let eval_seed = derive_seed(seed, "eval") % 1_000_000;
-    let (mut best, mut t0, mut last) = (None::<f64>, Instant::now(), cql.steps());
-    while (cql.steps() as usize) < cfg.steps {
-        let batch = sampler.sample(cql_cfg.batch_size, cql.rng())?;
-        let mut m = cql.update(&batch)?;
-        let step = cql.steps();
-        if step % cfg.log_every.max(1) as u64 == 0 || step as usize == cfg.steps {
-            let rate = (step - last) as f64 / t0.elapsed().as_secs_f64();
-            (t0, last) = (Instant::now(), step);
-            m.insert("steps_per_s".into(), rate);
-            let mut line = json!({ "step": step });
-            line.as_object_mut()
-                .unwrap()
-                .extend(m.into_iter().map(|(k, v)| (k, json!(v))));
-            if cfg.eval_every > 0
-                && step % cfg.eval_every as u64 == 0
-                && let Some(env) = env
-            {
-                let e = evaluate(&mut cql, env, cfg.eval_episodes, eval_seed)?;
-                line["eval_return"] = json!(e.mean_return);
-                line["eval_score"] = json!(e.mean_score);
-                best = Some(
-                    best.map_or(e.mean_score.unwrap_or(e.mean_return), |b: f64| {
-                        b.max(e.mean_score.unwrap_or(e.mean_return))
-                    }),
-                );
-            }
-            writeln!(log, "{line}")?;
-            tracing::info!(
-                "learner step {step}/{}: q1 {:.3}, cql penalty {:.3}, {rate:.1} steps/s",
-                cfg.steps,
-                line["q1"].as_f64().unwrap_or(f64::NAN),
-                line["cql_penalty1"].as_f64().unwrap_or(f64::NAN)
-            );
-        }
-        if step % cfg.checkpoint_every.max(1) as u64 == 0 && (step as usize) < cfg.steps {
-            let name = format!("step-{step}");
-            let dir = ckpt.join(&name);
-            std::fs::create_dir_all(&dir)?;
-            cql.save(&dir)?;
-            cobimo_store::write_atomic(&latest, |f| f.write_all(name.as_bytes()))?;
-            log.sync_all()?;
-            for e in std::fs::read_dir(&ckpt)?.flatten() {
-                let n = e.file_name().to_string_lossy().to_string();
-                if n.starts_with("step-") && n != name {
-                    let _ = std::fs::remove_dir_all(e.path());
-                }
-            }
-        }
-    }
-    drop(log);
-    if cql.steps() as usize != cfg.steps {
-        bail!(
-            "the checkpoint is at step {}, past the {} steps asked for",
-            cql.steps(),
-            cfg.steps
-        );
-    }
-    cql.save(out)?;
-    std::fs::copy(&metrics_path, out.join("metrics.jsonl"))?;
+    let episodes = cfg.eval_episodes;
+    let mut hook = |l: &mut dyn OfflineLearner| -> Result<EvalPoint, String> {
+        let env = env.expect("hooked only with an environment");
+        let e = evaluate(l, env, episodes, eval_seed).map_err(|e| format!("{e:#}"))?;
+        Ok(EvalPoint {
+            mean_return: e.mean_return,
+            mean_score: e.mean_score,
+        })
+    };
+    let loop_cfg = LoopConfig {
+        steps: cfg.steps as u64,
+        log_every: cfg.log_every as u64,
+        eval_every: cfg.eval_every as u64,
+        checkpoint_every: cfg.checkpoint_every as u64,
+    };
+    let fresh = || cobimo_cql::build(cfg.algo, d.obs_dim(), d.act_dim(), &algo_cfg, seed, dev);
+    let hook = env
+        .is_some()
+        .then_some(&mut hook as &mut cobimo_cql::EvalHook);
+    let mut trained = cobimo_cql::train(fresh, &sampler, &loop_cfg, &work, hook)?;
+    let learner = trained.learner.as_mut();
+    cobimo_cql::save(learner, out)?;
+    std::fs::copy(&trained.metrics, out.join("metrics.jsonl"))?;
     let final_eval = match env {
-        Some(env) => serde_json::to_value(evaluate(&mut cql, env, cfg.eval_episodes, eval_seed)?)?,
+        Some(env) => serde_json::to_value(evaluate(learner, env, cfg.eval_episodes, eval_seed)?)?,
         None => Value::Null,
     };
-    let summary = json!({ "steps": cfg.steps, "final": final_eval, "best_score": best });
+    let summary = json!({
+        "algo": cfg.algo,
+        "steps": cfg.steps,
+        "final": final_eval,
+        "best_score": trained.best,
+    });
     std::fs::write(
         out.join("summary.json"),
         serde_json::to_string_pretty(&summary)?,
     )?;
-    let _ = std::fs::remove_dir_all(&ckpt);
+    let _ = std::fs::remove_dir_all(&work);
     Ok(summary)
 }
 
 #[derive(clap::Args)]
 pub struct EvalCmd {
-    /// A policy artifact key (or prefix), or a folder with cql.json and cql.safetensors.
+    /// A policy artifact key (or prefix), or a folder with learner.json and
+    /// learner.safetensors.
     policy: String,
     #[arg(long)]
     env: String,
@@ -341,7 +326,7 @@ pub struct EvalCmd {
 
 impl EvalCmd {
     pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
-        let dir = if Path::new(&self.policy).join("cql.json").exists() {
+        let dir = if Path::new(&self.policy).join(cobimo_cql::META_FILE).exists() {
             PathBuf::from(&self.policy)
         } else {
             let store = Store::open(root)?;
@@ -351,8 +336,8 @@ impl EvalCmd {
                 .with_context(|| format!("no artifact {key}"))?
                 .dir
         };
-        let mut cql = Cql::load(&dir, &Device::Cpu)?;
-        let e = evaluate(&mut cql, &self.env, self.episodes, self.seed)?;
+        let mut learner = cobimo_cql::load(&dir, &Device::Cpu)?;
+        let e = evaluate(learner.as_mut(), &self.env, self.episodes, self.seed)?;
         if self.json {
             println!("{}", serde_json::to_string_pretty(&e)?);
         } else {

@@ -172,10 +172,21 @@ impl RunCmd {
             );
         }
         eprintln!("run finished in {:.1}s", started.elapsed().as_secs_f64());
+        let keys: serde_json::Map<String, serde_json::Value> = stages
+            .iter()
+            .map(|(name, a)| (name.clone(), json!(a.key().to_string())))
+            .collect();
+        let times: serde_json::Map<String, serde_json::Value> = stages
+            .iter()
+            .map(|(name, a)| (name.clone(), json!(a.manifest.wall_time_s)))
+            .collect();
         println!(
             "{}",
             json!({
                 "policy": policy.key().to_string(),
+                "algo": cfg.learner.algo,
+                "keys": keys,
+                "stage_seconds": times,
                 "score": m["final"]["mean_score"],
                 "score_std": m["final"]["std_score"],
                 "return": m["final"]["mean_return"],

@@ -1,0 +1,194 @@
+//! Behaviour cloning, the baseline of the paper's tables: regress the data's actions on
+//! its states. Defaults are d3rlpy's `BCConfig`: 256-256 ReLU, lr 1e-3, batch 100, and
+//! either a deterministic policy m·tanh(f(s)) trained by mean squared error or a Gaussian
+//! policy N(m·tanh(μ(s)), σ(s)²) trained by negative log-likelihood.
+
+use candle_core::{D, Device, Tensor};
+use cobimo_nn::{Activation, Adam, Mlp};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+use crate::learner::{Algo, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of};
+use crate::nets::{noise, scalar, sizes};
+use crate::sampler::Batch;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BcPolicy {
+    /// m·tanh(f(s)), mean squared error.
+    Deterministic,
+    /// N(m·tanh(μ(s)), σ(s)²), log σ in [−20, 2], negative log-likelihood.
+    Gaussian,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BcConfig {
+    pub policy: BcPolicy,
+    /// [256, 256] (d3rlpy).
+    pub hidden: Vec<usize>,
+    /// 1e-3 (d3rlpy).
+    pub lr: f64,
+    /// 100 (d3rlpy).
+    pub batch_size: usize,
+    /// Action bounds m; none means 1 per dimension.
+    pub max_action: Option<Vec<f32>>,
+}
+
+impl Default for BcConfig {
+    fn default() -> Self {
+        BcConfig {
+            policy: BcPolicy::Deterministic,
+            hidden: vec![256, 256],
+            lr: 1e-3,
+            batch_size: 100,
+            max_action: None,
+        }
+    }
+}
+
+pub struct Bc {
+    pub config: BcConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    max_action: Vec<f32>,
+    net: Mlp,
+    opt: Adam,
+    rng: ChaCha8Rng,
+    steps: u64,
+    device: Device,
+}
+
+impl Bc {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        config: &BcConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Bc> {
+        let max_action = resolve_max_action(&config.max_action, act_dim)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let out = match config.policy {
+            BcPolicy::Deterministic => act_dim,
+            BcPolicy::Gaussian => 2 * act_dim,
+        };
+        let net = Mlp::new(
+            &mut rng,
+            &sizes(obs_dim, &config.hidden, out),
+            Activation::Relu,
+            device,
+        )?;
+        Ok(Bc {
+            opt: Adam::new(net.vars(), config.lr)?,
+            config: config.clone(),
+            obs_dim,
+            act_dim,
+            max_action,
+            net,
+            rng,
+            steps: 0,
+            device: device.clone(),
+        })
+    }
+
+    /// (mean action, log σ if Gaussian) for states `[B, od]`.
+    fn forward(&self, s: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        let ad = self.act_dim;
+        let m = Tensor::from_slice(&self.max_action, ad, &self.device)?;
+        let h = self.net.forward(s)?;
+        let mean = h.narrow(D::Minus1, 0, ad)?.tanh()?.broadcast_mul(&m)?;
+        let log_std = match self.config.policy {
+            BcPolicy::Deterministic => None,
+            BcPolicy::Gaussian => Some(h.narrow(D::Minus1, ad, ad)?.clamp(-20f32, 2f32)?),
+        };
+        Ok((mean, log_std))
+    }
+
+    /// The policy's σ per action dimension at `obs` (Gaussian only; for tests).
+    pub fn std(&self, obs: &[f32]) -> Result<Option<Vec<f32>>> {
+        let rows = rows_of(obs, self.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        Ok(match self.forward(&s)?.1 {
+            Some(l) => Some(l.exp()?.flatten_all()?.to_vec1()?),
+            None => None,
+        })
+    }
+}
+
+impl OfflineLearner for Bc {
+    fn algo(&self) -> Algo {
+        Algo::Bc
+    }
+
+    fn dims(&self) -> (usize, usize) {
+        (self.obs_dim, self.act_dim)
+    }
+
+    fn config_value(&self) -> serde_json::Value {
+        let mut c = self.config.clone();
+        c.max_action = Some(self.max_action.clone());
+        serde_json::to_value(c).expect("serialisable")
+    }
+
+    fn batch_size(&self) -> usize {
+        self.config.batch_size
+    }
+
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        let (mean, log_std) = self.forward(&batch.obs)?;
+        let err = (mean - &batch.actions)?;
+        let loss = match &log_std {
+            None => err.sqr()?.mean_all()?,
+            // −log N(a; μ, σ²) per dimension, summed over dimensions, averaged over rows.
+            Some(l) => {
+                let z2 = (err / l.exp()?)?.sqr()?;
+                let nll = ((z2 * 0.5)? + l)? + 0.5 * (2.0 * std::f64::consts::PI).ln();
+                nll?.sum(D::Minus1)?.mean_all()?
+            }
+        };
+        self.opt.backward_step(&loss)?;
+        self.steps += 1;
+        let mut metrics = Metrics::new();
+        metrics.insert("bc_loss".into(), scalar(&loss)?);
+        metrics.insert("model_fraction".into(), batch.model_fraction);
+        Ok(metrics)
+    }
+
+    /// The mean action, or (Gaussian) a sample clipped to the action bounds.
+    fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
+        let rows = rows_of(obs, self.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        let (mean, log_std) = self.forward(&s)?;
+        let a = match (deterministic, log_std) {
+            (false, Some(l)) => {
+                let m = Tensor::from_slice(&self.max_action, self.act_dim, &self.device)?;
+                let eps = noise(&mut self.rng, rows, self.act_dim, &self.device)?;
+                (mean + (l.exp()? * eps)?)?
+                    .broadcast_maximum(&m.neg()?)?
+                    .broadcast_minimum(&m)?
+            }
+            _ => mean,
+        };
+        Ok(a.flatten_all()?.to_vec1()?)
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn rng(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
+    }
+
+    fn state(&mut self) -> LearnerState<'_> {
+        LearnerState {
+            params: self.net.named_vars("policy"),
+            optimisers: vec![("policy", &mut self.opt)],
+            rng: &mut self.rng,
+            steps: &mut self.steps,
+        }
+    }
+}

@@ -1,0 +1,309 @@
+//! BCQ (Fujimoto, Meger & Precup 2019), continuous version: a CVAE of the behaviour
+//! policy proposes actions, a perturbation network ξ_φ(s, a) ∈ [−Φ, Φ]·m nudges them, and
+//! twin critics pick among them. Defaults are the authors' code (`BCQ.py`): VAE 750-750 with
+//! latent 2·|A|, actor and critics 400-300, all learning rates 1e-3, batch 100, γ = 0.99,
+//! τ = 0.005, λ = 0.75, Φ = 0.05, 10 proposals for the target, 100 for acting.
+
+use candle_core::{D, Device, Tensor};
+use cobimo_cvae::CvaeNet;
+use cobimo_nn::{Activation, Adam, Mlp};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+use crate::learner::{Algo, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of};
+use crate::nets::{TwinCritic, noise, repeat_rows, scalar, sizes};
+use crate::sampler::Batch;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BcqConfig {
+    /// [400, 300] — perturbation network and critics (BCQ).
+    pub hidden: Vec<usize>,
+    /// [750, 750] — the behaviour CVAE's encoder and decoder (BCQ).
+    pub vae_hidden: Vec<usize>,
+    /// None — latent size; none means 2·|A| (BCQ).
+    pub latent_dim: Option<usize>,
+    /// 1e-3 — actor, critic and VAE learning rates (BCQ).
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub vae_lr: f64,
+    /// 0.5 — KL weight of the VAE loss (BCQ).
+    pub kl_weight: f64,
+    /// 0.99 (BCQ).
+    pub gamma: f64,
+    /// 0.005 (BCQ).
+    pub tau: f64,
+    /// 0.75 — weight of the minimum in the soft clipped double-Q target (BCQ).
+    pub lambda: f64,
+    /// 0.05 — the perturbation's bound Φ, as a fraction of the action bound (BCQ).
+    pub phi: f64,
+    /// 100 (BCQ).
+    pub batch_size: usize,
+    /// 10 — proposals per next state for the target (BCQ).
+    pub target_samples: usize,
+    /// 100 — proposals per state when acting (BCQ's `select_action`).
+    pub act_samples: usize,
+    /// 0.5 — z clipped to ±this when the VAE proposes (BCQ).
+    pub latent_clip: f32,
+    /// Action bounds m (actions in [−m, m]); none means 1 per dimension.
+    pub max_action: Option<Vec<f32>>,
+}
+
+impl Default for BcqConfig {
+    fn default() -> Self {
+        BcqConfig {
+            hidden: vec![400, 300],
+            vae_hidden: vec![750, 750],
+            latent_dim: None,
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            vae_lr: 1e-3,
+            kl_weight: 0.5,
+            gamma: 0.99,
+            tau: 0.005,
+            lambda: 0.75,
+            phi: 0.05,
+            batch_size: 100,
+            target_samples: 10,
+            act_samples: 100,
+            latent_clip: 0.5,
+            max_action: None,
+        }
+    }
+}
+
+/// ξ_φ(s, a) = a + Φ·m·tanh(f(s, a)), clamped to [−m, m].
+#[derive(Debug, Clone)]
+struct Perturbation {
+    net: Mlp,
+    target: Mlp,
+}
+
+pub struct Bcq {
+    pub config: BcqConfig,
+    obs_dim: usize,
+    act_dim: usize,
+    max_action: Vec<f32>,
+    actor: Perturbation,
+    critic: TwinCritic,
+    vae: CvaeNet,
+    actor_opt: Adam,
+    critic_opt: Adam,
+    vae_opt: Adam,
+    rng: ChaCha8Rng,
+    steps: u64,
+    device: Device,
+}
+
+impl Bcq {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        config: &BcqConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Bcq> {
+        let max_action = resolve_max_action(&config.max_action, act_dim)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let net = Mlp::new(
+            &mut rng,
+            &sizes(obs_dim + act_dim, &config.hidden, act_dim),
+            Activation::Relu,
+            device,
+        )?;
+        let actor = Perturbation {
+            target: net.deep_copy()?,
+            net,
+        };
+        let critic = TwinCritic::new(&mut rng, obs_dim, act_dim, &config.hidden, device)?;
+        let low: Vec<f32> = max_action.iter().map(|m| -m).collect();
+        let vae = CvaeNet::new(
+            &mut rng,
+            (obs_dim, act_dim, config.latent_dim.unwrap_or(2 * act_dim)),
+            &config.vae_hidden,
+            &low,
+            &max_action,
+            device,
+        )?;
+        Ok(Bcq {
+            actor_opt: Adam::new(actor.net.vars(), config.actor_lr)?,
+            critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
+            vae_opt: Adam::new(vae.vars(), config.vae_lr)?,
+            config: config.clone(),
+            obs_dim,
+            act_dim,
+            max_action,
+            actor,
+            critic,
+            vae,
+            rng,
+            steps: 0,
+            device: device.clone(),
+        })
+    }
+
+    fn perturb(&self, net: &Mlp, s: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let m = Tensor::from_slice(&self.max_action, self.act_dim, &self.device)?;
+        let delta = net
+            .forward(&Tensor::cat(&[s, a], 1)?)?
+            .tanh()?
+            .broadcast_mul(&(&m * self.config.phi)?)?;
+        Ok((a + delta)?
+            .broadcast_maximum(&m.neg()?)?
+            .broadcast_minimum(&m)?)
+    }
+
+    /// VAE proposals for states `s` (one per row), z from `rng`.
+    fn propose(&self, s: &Tensor, rng: &mut ChaCha8Rng) -> Result<Tensor> {
+        let z = self
+            .vae
+            .clipped_latent(rng, s.dims2()?.0, self.config.latent_clip)?;
+        Ok(self.vae.decode(s, &z)?)
+    }
+
+    /// Perturbed proposals: `[B, od]` → `[B·n, ad]` candidates and their Q1, `[B, n]`.
+    fn candidates(&self, s: &Tensor, n: usize, rng: &mut ChaCha8Rng) -> Result<(Tensor, Tensor)> {
+        let b = s.dims2()?.0;
+        let s_rep = repeat_rows(s, n)?;
+        let a = self.perturb(&self.actor.net, &s_rep, &self.propose(&s_rep, rng)?)?;
+        let q = TwinCritic::value(&self.critic.q[0], &s_rep, &a)?.reshape((b, n))?;
+        Ok((a, q))
+    }
+}
+
+impl OfflineLearner for Bcq {
+    fn algo(&self) -> Algo {
+        Algo::Bcq
+    }
+
+    fn dims(&self) -> (usize, usize) {
+        (self.obs_dim, self.act_dim)
+    }
+
+    fn config_value(&self) -> serde_json::Value {
+        let mut c = self.config.clone();
+        c.max_action = Some(self.max_action.clone());
+        serde_json::to_value(c).expect("serialisable")
+    }
+
+    fn batch_size(&self) -> usize {
+        self.config.batch_size
+    }
+
+    /// BCQ's `train` step: VAE, critics, actor, then both targets.
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        let cfg = self.config.clone();
+        let b = batch.rewards.dims1()?;
+        let (s, a) = (&batch.obs, &batch.actions);
+        let mut metrics = Metrics::new();
+
+        let eps = noise(&mut self.rng, b, self.vae.latent_dim, &self.device)?;
+        let (rec, kl) = self.vae.losses(s, a, &eps)?;
+        self.vae_opt
+            .backward_step(&(&rec + (&kl * cfg.kl_weight)?)?)?;
+        metrics.insert("vae_reconstruction".into(), scalar(&rec)?);
+        metrics.insert("vae_kl".into(), scalar(&kl)?);
+
+        // y = r + γ(1 − done)·max over n proposals of λ·min Q̄ + (1 − λ)·max Q̄.
+        let n = cfg.target_samples;
+        let mut rng = self.rng.clone();
+        let s2_rep = repeat_rows(&batch.next_obs, n)?;
+        let a2 = self.perturb(
+            &self.actor.target,
+            &s2_rep,
+            &self.propose(&s2_rep, &mut rng)?,
+        )?;
+        self.rng = rng;
+        let q2 = TwinCritic::mix(&self.critic.targets(&s2_rep, &a2)?, cfg.lambda)?
+            .reshape((b, n))?
+            .max(D::Minus1)?;
+        let not_done = (batch.dones.neg()? + 1.0)?;
+        let y = (&batch.rewards + ((not_done * q2)? * cfg.gamma)?)?.detach();
+        let [q1, q2] = self.critic.both(s, a)?;
+        let critic_loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
+        self.critic_opt.backward_step(&critic_loss)?;
+        metrics.insert("q1".into(), scalar(&q1.mean_all()?)?);
+        metrics.insert("q2".into(), scalar(&q2.mean_all()?)?);
+        metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
+
+        // Actor: maximise Q1 of the perturbed proposal; the VAE is not trained by it.
+        let mut rng = self.rng.clone();
+        let proposal = self.propose(s, &mut rng)?.detach();
+        self.rng = rng;
+        let perturbed = self.perturb(&self.actor.net, s, &proposal)?;
+        let actor_loss = TwinCritic::value(&self.critic.q[0], s, &perturbed)?
+            .mean_all()?
+            .neg()?;
+        let grads = actor_loss.backward()?;
+        self.actor_opt.apply(&grads)?;
+        metrics.insert("actor_loss".into(), scalar(&actor_loss)?);
+
+        self.critic.soft_update(cfg.tau)?;
+        self.actor.target.soft_update(&self.actor.net, cfg.tau)?;
+        metrics.insert("model_fraction".into(), batch.model_fraction);
+        self.steps += 1;
+        Ok(metrics)
+    }
+
+    /// BCQ's `select_action`: `act_samples` perturbed proposals per state, the one of
+    /// highest Q1. Deterministic mode draws the proposals from a generator seeded by the
+    /// step count, so it is repeatable and leaves the training stream alone.
+    fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
+        let rows = rows_of(obs, self.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        let n = self.config.act_samples.max(1);
+        let mut rng = if deterministic {
+            ChaCha8Rng::seed_from_u64(self.steps)
+        } else {
+            self.rng.clone()
+        };
+        let (a, q) = self.candidates(&s, n, &mut rng)?;
+        if !deterministic {
+            self.rng = rng;
+        }
+        pick_best(&a, &q, self.act_dim)
+    }
+
+    fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    fn rng(&mut self) -> &mut ChaCha8Rng {
+        &mut self.rng
+    }
+
+    fn state(&mut self) -> LearnerState<'_> {
+        let mut params = self.actor.net.named_vars("actor");
+        params.extend(self.actor.target.named_vars("actor_target"));
+        params.extend(self.critic.named_vars());
+        params.extend(self.vae.named_vars("vae."));
+        LearnerState {
+            params,
+            optimisers: vec![
+                ("actor", &mut self.actor_opt),
+                ("critic", &mut self.critic_opt),
+                ("vae", &mut self.vae_opt),
+            ],
+            rng: &mut self.rng,
+            steps: &mut self.steps,
+        }
+    }
+}
+
+/// Per state, the candidate of highest value: `a` `[B·n, ad]`, `q` `[B, n]` → `B·ad`
+/// values.
+pub(crate) fn pick_best(a: &Tensor, q: &Tensor, act_dim: usize) -> Result<Vec<f32>> {
+    let (b, n) = q.dims2()?;
+    let best = q.argmax(D::Minus1)?.to_vec1::<u32>()?;
+    let idx: Vec<u32> = best
+        .iter()
+        .enumerate()
+        .map(|(i, j)| (i * n) as u32 + j)
+        .collect();
+    let idx = Tensor::from_vec(idx, b, a.device())?;
+    let out = a.index_select(&idx, 0)?;
+    debug_assert_eq!(out.dims(), &[b, act_dim]);
+    Ok(out.flatten_all()?.to_vec1()?)
+}

@@ -1,0 +1,202 @@
+//! The training loop every learner shares: minibatches from D ∪ B, JSON-lines metrics,
+//! periodic evaluation through a caller's hook, and checkpoints that let a killed run
+//! resume and end with the same weights as an uninterrupted one.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use serde_json::{Value, json};
+
+use crate::error::{LearnError, Result};
+use crate::learner::{self, Metrics, OfflineLearner};
+use crate::sampler::UnionSampler;
+
+/// When the loop logs, evaluates and checkpoints (none of it changes the result).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct LoopConfig {
+    /// Gradient steps in all.
+    pub steps: u64,
+    pub log_every: u64,
+    /// 0: never during training.
+    pub eval_every: u64,
+    /// 0: never (a killed run starts over).
+    pub checkpoint_every: u64,
+}
+
+/// What an evaluation hook reports: the mean return and, where the environment has
+/// reference scores, the mean normalised score.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EvalPoint {
+    pub mean_return: f64,
+    pub mean_score: Option<f64>,
+}
+
+impl EvalPoint {
+    /// The figure "best" is taken over: the score where there is one.
+    pub fn figure(&self) -> f64 {
+        self.mean_score.unwrap_or(self.mean_return)
+    }
+}
+
+/// Runs a policy in its environment; supplied by the caller (this crate knows no
+/// environments).
+pub type EvalHook<'a> =
+    dyn FnMut(&mut dyn OfflineLearner) -> std::result::Result<EvalPoint, String> + 'a;
+
+pub struct Trained {
+    pub learner: Box<dyn OfflineLearner>,
+    /// Best evaluation figure during training (over the whole run, resumed parts included).
+    pub best: Option<f64>,
+    /// The step a checkpoint resumed from.
+    pub resumed_from: Option<u64>,
+    /// `metrics.jsonl` in the work folder: one JSON object per logged step.
+    pub metrics: PathBuf,
+}
+
+const LATEST: &str = "latest";
+
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnError + '_ {
+    move |source| LearnError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Trains to `cfg.steps` gradient steps. `workdir` holds the checkpoints (`step-N/` and an
+/// atomically replaced `latest`) and `metrics.jsonl`; if it has a checkpoint the run
+/// resumes from it, else `fresh` makes the learner. Each batch is drawn from the learner's
+/// own generator, so the checkpointed generator resumes the sampling stream as well.
+pub fn train(
+    fresh: impl FnOnce() -> Result<Box<dyn OfflineLearner>>,
+    sampler: &UnionSampler,
+    cfg: &LoopConfig,
+    workdir: &Path,
+    mut eval: Option<&mut EvalHook>,
+) -> Result<Trained> {
+    std::fs::create_dir_all(workdir).map_err(io(workdir))?;
+    let latest = workdir.join(LATEST);
+    let (mut learner, resumed_from) = match std::fs::read_to_string(&latest) {
+        Ok(name) => {
+            let l = learner::load(&workdir.join(name.trim()), sampler.device())?;
+            tracing::info!(
+                "resuming the learner from its checkpoint at step {}",
+                l.steps()
+            );
+            let at = l.steps();
+            (l, Some(at))
+        }
+        Err(_) => (fresh()?, None),
+    };
+    if learner.dims() != (sampler.obs_dim(), sampler.act_dim()) {
+        return Err(LearnError::Dims(format!(
+            "the learner takes {:?} (observation, action) dimensions, the data has {:?}",
+            learner.dims(),
+            (sampler.obs_dim(), sampler.act_dim())
+        )));
+    }
+    // Metrics logged after the checkpoint belong to the lost part of the run.
+    let metrics_path = workdir.join("metrics.jsonl");
+    let kept: Vec<Value> = std::fs::read_to_string(&metrics_path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["step"].as_u64().is_some_and(|s| s <= learner.steps()))
+        .collect();
+    let mut best = kept
+        .iter()
+        .filter_map(|v| v["eval_figure"].as_f64())
+        .reduce(f64::max);
+    let mut log = std::fs::File::create(&metrics_path).map_err(io(&metrics_path))?;
+    for v in &kept {
+        writeln!(log, "{v}").map_err(io(&metrics_path))?;
+    }
+    let (mut t0, mut last) = (Instant::now(), learner.steps());
+    while learner.steps() < cfg.steps {
+        let batch = sampler.sample(learner.batch_size(), learner.rng())?;
+        let m = learner.update(&batch)?;
+        let step = learner.steps();
+        if step % cfg.log_every.max(1) == 0 || step == cfg.steps {
+            let rate = (step - last) as f64 / t0.elapsed().as_secs_f64();
+            (t0, last) = (Instant::now(), step);
+            let mut line = metrics_line(step, &m, rate);
+            if cfg.eval_every > 0
+                && step % cfg.eval_every == 0
+                && let Some(hook) = eval.as_deref_mut()
+            {
+                let e = hook(learner.as_mut()).map_err(LearnError::Eval)?;
+                line["eval_return"] = json!(e.mean_return);
+                line["eval_score"] = json!(e.mean_score);
+                line["eval_figure"] = json!(e.figure());
+                best = Some(best.map_or(e.figure(), |b| b.max(e.figure())));
+            }
+            writeln!(log, "{line}").map_err(io(&metrics_path))?;
+            tracing::info!(
+                "{} step {step}/{}: {}, {rate:.1} steps/s",
+                learner.algo(),
+                cfg.steps,
+                headline(&m)
+            );
+        }
+        if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.steps {
+            checkpoint(learner.as_mut(), workdir, &mut log, &metrics_path)?;
+        }
+    }
+    if learner.steps() != cfg.steps {
+        return Err(LearnError::Checkpoint {
+            path: latest,
+            what: format!(
+                "the checkpoint is at step {}, past the {} steps asked for",
+                learner.steps(),
+                cfg.steps
+            ),
+        });
+    }
+    log.sync_all().map_err(io(&metrics_path))?;
+    Ok(Trained {
+        learner,
+        best,
+        resumed_from,
+        metrics: metrics_path,
+    })
+}
+
+fn metrics_line(step: u64, m: &Metrics, rate: f64) -> Value {
+    let mut line = json!({ "step": step, "steps_per_s": rate });
+    let obj = line.as_object_mut().expect("an object");
+    obj.extend(m.iter().map(|(k, v)| (k.clone(), json!(v))));
+    line
+}
+
+/// Two figures that say how training goes, whichever the algorithm.
+fn headline(m: &Metrics) -> String {
+    ["q1", "cql_penalty1", "mmd", "bc_loss", "critic_loss"]
+        .iter()
+        .filter_map(|k| m.get(*k).map(|v| format!("{k} {v:.3}")))
+        .take(2)
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Saves `step-N/`, then points `latest` at it atomically, then removes older ones: a kill
+/// at any moment leaves a complete checkpoint behind `latest`.
+fn checkpoint(
+    learner: &mut dyn OfflineLearner,
+    workdir: &Path,
+    log: &mut std::fs::File,
+    metrics_path: &Path,
+) -> Result<()> {
+    let name = format!("step-{}", learner.steps());
+    let dir = workdir.join(&name);
+    std::fs::create_dir_all(&dir).map_err(io(&dir))?;
+    learner::save(learner, &dir)?;
+    log.sync_all().map_err(io(metrics_path))?;
+    cobimo_store::write_atomic(&workdir.join(LATEST), |f| f.write_all(name.as_bytes()))?;
+    for e in std::fs::read_dir(workdir).map_err(io(workdir))?.flatten() {
+        let n = e.file_name().to_string_lossy().to_string();
+        if n.starts_with("step-") && n != name {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+    Ok(())
+}

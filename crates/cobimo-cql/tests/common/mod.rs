@@ -1,0 +1,43 @@
+//! Datasets the learner tests share.
+#![allow(dead_code)] // each test binary uses some of these
+
+use cobimo_data::{Dataset, DatasetMeta};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// A one-state bandit: s = 0, actions in [−1, −0.5] only (the good ones, near +1, are
+/// never tried), reward 1 − (a − 1)²/4 — from 0 to 0.44 in the data, 1 at a = 1; every
+/// step terminal, so Q(s, a) = r(a).
+pub fn bandit(rows: usize) -> Dataset {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    let mut ds = Dataset::empty(DatasetMeta::new("bandit", 1, 1, "test"));
+    for _ in 0..rows {
+        let a: f32 = rng.random_range(-1.0..-0.5);
+        ds.push(
+            &[0.0],
+            &[a],
+            1.0 - (a - 1.0).powi(2) / 4.0,
+            &[0.0],
+            true,
+            false,
+        );
+    }
+    ds
+}
+
+/// States uniform in [−1, 1]², actions `behaviour(s) + N(0, noise²)`; next states random,
+/// rewards zero (behaviour cloning ignores both).
+pub fn behaviour_data(rows: usize, noise: f32, behaviour: impl Fn(&[f32]) -> f32) -> Dataset {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut ds = Dataset::empty(DatasetMeta::new("behaviour", 2, 1, "test"));
+    for _ in 0..rows {
+        let s = [
+            rng.random_range(-1.0f32..1.0),
+            rng.random_range(-1.0f32..1.0),
+        ];
+        let eps: f32 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+        let a = behaviour(&s) + noise * eps;
+        ds.push(&s, &[a], 0.0, &s, false, false);
+    }
+    ds
+}
