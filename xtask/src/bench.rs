@@ -1,20 +1,32 @@
-//! `cargo xtask bench [--json FILE] [--only NAME] [--repeats N]`: builds the release
-//! `cobimo` binary and runs `cobimo bench`, so benchmarks always measure optimised code.
+//! `cargo xtask bench [--json FILE] [--only NAME] [--repeats N] [--torch]`: builds the release
+//! `cobimo` binary and runs `cobimo bench`, so benchmarks always measure optimised code;
+//! with `--torch`, then runs the PyTorch reference (`bench/torch_reference.py`) on the same
+//! workloads and prints the ratio of each figure.
 
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::{Context, bail};
+use serde_json::Value;
 
 #[derive(clap::Args)]
 pub struct Bench {
     /// Write the figures as JSON (one object per figure) here.
     #[arg(long)]
-    json: Option<String>,
+    json: Option<PathBuf>,
     /// Only figures whose name contains this.
     #[arg(long)]
     only: Option<String>,
     #[arg(long, default_value_t = 5)]
     repeats: usize,
+    /// Also run the PyTorch reference (skipped with a message when PyTorch is missing).
+    #[arg(long)]
+    torch: bool,
+}
+
+fn read_figures(path: &Path) -> anyhow::Result<Vec<Value>> {
+    let text = std::fs::read_to_string(path).with_context(|| format!("{}", path.display()))?;
+    Ok(serde_json::from_str(&text)?)
 }
 
 impl Bench {
@@ -26,18 +38,14 @@ impl Bench {
         if !status.success() {
             bail!("building the release binary failed");
         }
-        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let tmp = tempfile_dir()?;
+        let ours_json = tmp.join("cobimo.json");
         let mut cmd = Command::new(root.join("target/release/cobimo"));
-        cmd.args([
-            "--log-level",
-            "warn",
-            "bench",
-            "--repeats",
-            &self.repeats.to_string(),
-        ]);
-        if let Some(j) = &self.json {
-            cmd.args(["--json", j]);
-        }
+        cmd.args(["--log-level", "warn", "bench", "--repeats"])
+            .arg(self.repeats.to_string())
+            .arg("--json")
+            .arg(&ours_json);
         if let Some(o) = &self.only {
             cmd.args(["--only", o]);
         }
@@ -45,6 +53,85 @@ impl Bench {
         if !status.success() {
             bail!("cobimo bench failed");
         }
+        let mut figures = read_figures(&ours_json)?;
+        if self.torch {
+            figures.extend(self.torch_figures(&root, &tmp, &figures)?);
+        }
+        if let Some(j) = &self.json {
+            std::fs::write(j, serde_json::to_string_pretty(&figures)?)
+                .with_context(|| format!("{}", j.display()))?;
+        }
+        let _ = std::fs::remove_dir_all(&tmp);
         Ok(())
     }
+
+    /// Runs the PyTorch reference; returns its figures plus one `ratio/NAME` figure per
+    /// workload both sides measured (ours ÷ PyTorch's; above 1 means faster).
+    fn torch_figures(&self, root: &Path, tmp: &Path, ours: &[Value]) -> anyhow::Result<Vec<Value>> {
+        let python = std::env::var("PYTHON").unwrap_or_else(|_| "python3".into());
+        let has_torch = Command::new(&python)
+            .args(["-c", "import torch"])
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if !has_torch {
+            eprintln!(
+                "PyTorch is not installed for {python}: skipping the reference (pip install torch)"
+            );
+            return Ok(Vec::new());
+        }
+        let torch_json = tmp.join("torch.json");
+        let mut cmd = Command::new(&python);
+        cmd.arg(root.join("bench/torch_reference.py"))
+            .args(["--repeats", &self.repeats.to_string(), "--json"])
+            .arg(&torch_json);
+        if let Some(o) = &self.only {
+            cmd.args(["--only", o]);
+        }
+        if !cmd
+            .status()
+            .context("running the PyTorch reference")?
+            .success()
+        {
+            bail!("bench/torch_reference.py failed");
+        }
+        let theirs = read_figures(&torch_json)?;
+        let mut out = theirs.clone();
+        println!(
+            "\n{:<36} {:>12} {:>12} {:>8}",
+            "figure", "cobimo", "PyTorch", "ratio"
+        );
+        for t in &theirs {
+            let name = t["name"]
+                .as_str()
+                .unwrap_or("")
+                .trim_start_matches("torch/");
+            let Some(o) = ours.iter().find(|o| o["name"] == name) else {
+                continue;
+            };
+            let (a, b) = (
+                o["median"].as_f64().unwrap_or(0.0),
+                t["median"].as_f64().unwrap_or(1.0),
+            );
+            println!("{name:<36} {a:>12.1} {b:>12.1} {:>7.2}×", a / b);
+            out.push(serde_json::json!({
+                "name": format!("ratio/{name}"),
+                "value": a / b,
+                "unit": "cobimo ÷ PyTorch",
+                "median": a / b,
+                "min": o["min"].as_f64().unwrap_or(0.0) / t["max"].as_f64().unwrap_or(1.0),
+                "max": o["max"].as_f64().unwrap_or(0.0) / t["min"].as_f64().unwrap_or(1.0),
+                "repeats": o["repeats"],
+            }));
+        }
+        Ok(out)
+    }
+}
+
+/// A fresh scratch folder under the target directory.
+fn tempfile_dir() -> anyhow::Result<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../target/tmp")
+        .join(format!("bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
+    Ok(dir)
 }

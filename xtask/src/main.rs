@@ -4,7 +4,8 @@
 //! - `setup`: installs what a fresh machine lacks for the full build and test suite
 //!   (Debian's libhdf5 for the `hdf5` feature; h5py, pyarrow and minari for the tests that
 //!   write reference files with the real Python packages).
-//! - `bench`: builds the release binary and runs `cobimo bench` (throughput per stage).
+//! - `bench`: builds the release binary and runs `cobimo bench` (throughput per stage);
+//!   `--torch` adds the PyTorch reference and the ratios.
 
 mod bench;
 mod setup;

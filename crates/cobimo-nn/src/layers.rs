@@ -6,6 +6,7 @@ use rand::Rng;
 
 use crate::error::Result;
 use crate::init::{truncated_normal, uniform};
+use crate::ops::affine;
 
 /// Hidden activations.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -55,17 +56,22 @@ impl EnsembleLinear {
         })
     }
 
-    /// `x`: `[E, B, in]` → `[E, B, out]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(self.weight.as_tensor())?
-            .broadcast_add(self.bias.as_tensor())?)
+    /// `x`: `[E, B, in]` → `[E, B, out]`; `act` is applied to `x` first (the previous
+    /// layer's activation, fused into this layer's op).
+    pub fn forward(&self, x: &Tensor, act: Option<Activation>) -> Result<Tensor> {
+        affine(x, self.weight.as_tensor(), self.bias.as_tensor(), act)
     }
 
     /// Only the members `idx` (`[K]` u32): `x` `[K, B, in]` → `[K, B, out]`.
-    pub fn forward_members(&self, x: &Tensor, idx: &Tensor) -> Result<Tensor> {
+    pub fn forward_members(
+        &self,
+        x: &Tensor,
+        idx: &Tensor,
+        act: Option<Activation>,
+    ) -> Result<Tensor> {
         let w = self.weight.as_tensor().index_select(idx, 0)?;
         let b = self.bias.as_tensor().index_select(idx, 0)?;
-        Ok(x.matmul(&w)?.broadcast_add(&b)?)
+        affine(x, &w, &b, act)
     }
 }
 
@@ -93,13 +99,15 @@ impl EnsembleMlp {
 
     /// `x`: `[E, B, in]` → `[E, B, out]`.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        chain(&self.layers, self.activation, x, |l, h| l.forward(h))
+        chain(&self.layers, self.activation, x, |l, h, act| {
+            l.forward(h, act)
+        })
     }
 
     /// Only the members `idx` (`[K]` u32), each on its own rows: `[K, B, in]` → `[K, B, out]`.
     pub fn forward_members(&self, x: &Tensor, idx: &Tensor) -> Result<Tensor> {
-        chain(&self.layers, self.activation, x, |l, h| {
-            l.forward_members(h, idx)
+        chain(&self.layers, self.activation, x, |l, h, act| {
+            l.forward_members(h, idx, act)
         })
     }
 
@@ -130,10 +138,9 @@ impl Linear {
         })
     }
 
-    /// `x`: `[B, in]` → `[B, out]`.
-    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        Ok(x.matmul(self.weight.as_tensor())?
-            .broadcast_add(self.bias.as_tensor())?)
+    /// `x`: `[B, in]` → `[B, out]`; `act` is applied to `x` first (fused, see [`affine`]).
+    pub fn forward(&self, x: &Tensor, act: Option<Activation>) -> Result<Tensor> {
+        affine(x, self.weight.as_tensor(), self.bias.as_tensor(), act)
     }
 }
 
@@ -159,7 +166,9 @@ impl Mlp {
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        chain(&self.layers, self.activation, x, |l, h| l.forward(h))
+        chain(&self.layers, self.activation, x, |l, h, act| {
+            l.forward(h, act)
+        })
     }
 
     pub fn vars(&self) -> Vec<Var> {
@@ -213,19 +222,17 @@ impl Mlp {
     }
 }
 
-/// Applies `layer` through `layers` with `activation` between them (not after the last).
+/// Applies `layer` through `layers` with `activation` between them (not after the last):
+/// each layer after the first applies it to its input, inside its fused op.
 fn chain<L>(
     layers: &[L],
     activation: Activation,
     x: &Tensor,
-    layer: impl Fn(&L, &Tensor) -> Result<Tensor>,
+    layer: impl Fn(&L, &Tensor, Option<Activation>) -> Result<Tensor>,
 ) -> Result<Tensor> {
     let mut h = x.clone();
     for (i, l) in layers.iter().enumerate() {
-        h = layer(l, &h)?;
-        if i + 1 < layers.len() {
-            h = activation.apply(&h)?;
-        }
+        h = layer(l, &h, (i > 0).then_some(activation))?;
     }
     Ok(h)
 }

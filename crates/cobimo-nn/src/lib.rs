@@ -7,6 +7,8 @@
 //! - [`layers`]: [`Linear`], [`Mlp`], and [`EnsembleLinear`] / [`EnsembleMlp`], which run
 //!   E members as one batched matmul over `[E, in, out]` weights.
 //! - [`Normalizer`]: input standardisation fitted on training rows.
+//! - [`ops`]: the fused affine op every layer runs on the CPU (one op for act(x)·W + b and a
+//!   gemm-shaped backward), with the stock-candle composition elsewhere.
 //! - [`Adam`]: the optimiser, with inspectable moments.
 //! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
 //!
@@ -26,6 +28,7 @@ pub mod init;
 pub mod io;
 pub mod layers;
 pub mod normalizer;
+pub mod ops;
 pub mod optim;
 
 pub use device::device;

@@ -1,0 +1,302 @@
+#!/usr/bin/env python3
+"""PyTorch reference for `cargo xtask bench --torch`: the same workloads as `cobimo bench`,
+written the way the PyTorch peers (OfflineRL-Kit, CORL) write them, computing what our
+code computes, on the same shapes, threads and repeat scheme.
+
+- ensemble_train_steps_per_s: one Adam step of the 7 x (14 -> 200x4 -> 2*12) swish
+  ensemble (MBPO's Gaussian NLL with inverse-variance weighting, soft log-variance bounds,
+  the bound penalty 0.01 and per-layer weight decay), batch 256 per member.
+- ensemble_forward_rows_per_s: means and variances of all 7 members for 50k rows each.
+- rollout_transitions_per_s: COBiMO's conservative bidirectional rollout (B = 10,000
+  starts, C = 5 candidates, k1 = k2 = 5, one reconstruction sample per step) with BCQ-size
+  CVAEs; as the peers do, every member is evaluated for every row and the row's elite
+  picked afterwards. Counted as ours: every candidate step plus every reconstruction query.
+- cql_updates_per_s: one CQL(H) update at batch 256 on hopper dimensions with 3 x 256
+  actor and twin critics, 10 actions per group, in the order and batching of cobimo-cql
+  (actor and temperature first, one no-grad actor pass for the target and both penalty
+  groups, one critic pass per critic over data + uniform + current + next actions).
+
+Prints one line per figure and, with --json FILE, writes the figures as objects with
+name, value, unit, median, min, max, repeats (names prefixed "torch/").
+"""
+
+import argparse
+import json
+import math
+import sys
+import time
+
+import torch
+import torch.nn.functional as F
+
+OBS, ACT = 11, 3
+
+
+def measure(name, unit, units, repeats, work):
+    work()
+    work()
+    rates = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        work()
+        rates.append(units / (time.perf_counter() - t))
+    rates.sort()
+    fig = {
+        "name": "torch/" + name,
+        "value": rates[len(rates) // 2],
+        "unit": unit,
+        "median": rates[len(rates) // 2],
+        "min": rates[0],
+        "max": rates[-1],
+        "repeats": repeats,
+    }
+    print(f"{fig['name']:<42} {fig['median']:>12.1f} {unit:<16} "
+          f"(min {fig['min']:.1f}, max {fig['max']:.1f}, {repeats} repeats)", flush=True)
+    return fig
+
+
+class Ensemble(torch.nn.Module):
+    """E members as one batched matmul per layer ([E, in, out] weights), MBPO's layout."""
+
+    def __init__(self, members, din, dout, hidden=(200, 200, 200, 200),
+                 weight_decay=(2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)):
+        super().__init__()
+        sizes = [din, *hidden, 2 * dout]
+        self.w = torch.nn.ParameterList()
+        self.b = torch.nn.ParameterList()
+        for i, o in zip(sizes[:-1], sizes[1:]):
+            w = torch.empty(members, i, o)
+            torch.nn.init.trunc_normal_(w, std=1 / (2 * math.sqrt(i)), a=-2 / (2 * math.sqrt(i)),
+                                        b=2 / (2 * math.sqrt(i)))
+            self.w.append(torch.nn.Parameter(w))
+            self.b.append(torch.nn.Parameter(torch.zeros(members, 1, o)))
+        self.dout = dout
+        self.wd = weight_decay
+        self.max_logvar = torch.nn.Parameter(torch.full((1, 1, dout), 0.5))
+        self.min_logvar = torch.nn.Parameter(torch.full((1, 1, dout), -10.0))
+
+    def forward(self, x):
+        h = x
+        for i, (w, b) in enumerate(zip(self.w, self.b)):
+            h = torch.baddbmm(b, h, w)
+            if i + 1 < len(self.w):
+                h = F.silu(h)
+        mean, raw = h[..., :self.dout], h[..., self.dout:]
+        lv = self.max_logvar - F.softplus(self.max_logvar - raw)
+        lv = self.min_logvar + F.softplus(lv - self.min_logvar)
+        return mean, lv
+
+    def loss(self, x, y):
+        mean, lv = self(x)
+        fit = ((mean - y) ** 2 * torch.exp(-lv)).mean(-1).mean(-1)
+        spread = lv.mean(-1).mean(-1)
+        loss = (fit + spread).sum()
+        loss = loss + 0.01 * (self.max_logvar.sum() - self.min_logvar.sum())
+        for w, wd in zip(self.w, self.wd):
+            loss = loss + 0.5 * wd * (w ** 2).sum()
+        return loss
+
+
+def mlp(sizes):
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(torch.nn.Linear(a, b))
+        if i + 2 < len(sizes):
+            layers.append(torch.nn.ReLU())
+    return torch.nn.Sequential(*layers)
+
+
+class Cvae(torch.nn.Module):
+    """BCQ's VAE decoder (750-750), used for sampling only here."""
+
+    def __init__(self, od, ad, hidden=(750, 750)):
+        super().__init__()
+        self.ld = 2 * ad
+        self.enc = mlp([od + ad, *hidden, 2 * self.ld])
+        self.dec = mlp([od + self.ld, *hidden, ad])
+
+    def sample(self, s):
+        z = torch.randn(s.shape[0], self.ld).clamp(-0.5, 0.5)
+        return torch.tanh(self.dec(torch.cat([s, z], 1)))
+
+
+def ensemble_step(model, s, a, elites):
+    """Every member on every row, then each row's random elite: (next, member)."""
+    x = torch.cat([s, a], 1).unsqueeze(0).expand(model.w[0].shape[0], -1, -1)
+    mean, lv = model(x)
+    pick = elites[torch.randint(len(elites), (s.shape[0],))]
+    rows = torch.arange(s.shape[0])
+    mean, lv = mean[pick, rows], lv[pick, rows]
+    out = mean + torch.exp(0.5 * lv) * torch.randn_like(mean)
+    return s + out[:, :OBS], out[:, OBS]
+
+
+def cobimo_rollout(fm, bm, fp, bp, starts, c, k1, k2, elites):
+    """Algorithm 4: C candidates per start and direction, the least reconstruction error
+    kept, both sides joined at the start. Returns the joined states."""
+    b = starts.shape[0]
+    s0 = starts.repeat_interleave(c, 0)
+    chosen = []
+    for model, other, policy, k in ((fm, bm, fp, k1), (bm, fm, bp, k2)):
+        s, err, traj = s0, torch.zeros(b * c), []
+        for _ in range(k):
+            a = policy.sample(s)
+            s2, _r = ensemble_step(model, s, a, elites)
+            rec, _ = ensemble_step(other, s2, a, elites)
+            err += (rec - s).norm(dim=1)
+            traj.append(s2)
+            s = s2
+        best = (err / k).view(b, c).argmin(1) + torch.arange(b) * c
+        chosen.append(torch.stack(traj, 1)[best])
+    return torch.cat([chosen[1].flip(1), starts.unsqueeze(1), chosen[0]], 1)
+
+
+class Cql:
+    """CQL(H) on SAC, as cobimo-cql's `Cql::update` computes it."""
+
+    def __init__(self, od, ad, hidden=(256, 256, 256)):
+        self.ad = ad
+        self.actor = mlp([od, *hidden, 2 * ad])
+        self.q = [mlp([od + ad, *hidden, 1]) for _ in range(2)]
+        self.q_t = [mlp([od + ad, *hidden, 1]) for _ in range(2)]
+        for t, q in zip(self.q_t, self.q):
+            t.load_state_dict(q.state_dict())
+            t.requires_grad_(False)
+        self.log_alpha = torch.zeros(1, requires_grad=True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-4)
+        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=1e-4)
+
+    def policy(self, s):
+        h = self.actor(s)
+        mu, log_std = h[:, :self.ad], h[:, self.ad:].clamp(-20, 2)
+        eps = torch.randn_like(mu)
+        u = mu + log_std.exp() * eps
+        a = torch.tanh(u)
+        logp = (-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+                - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return a, logp
+
+    def qv(self, net, s, a):
+        return net(torch.cat([s, a], 1)).squeeze(1)
+
+    def update(self, s, a, r, s2, d, n=10, gamma=0.99, tau=0.005, weight=5.0):
+        b = s.shape[0]
+        a_pi, logp_pi = self.policy(s)
+        alpha = self.log_alpha.exp().detach()
+        q_pi = torch.min(self.qv(self.q[0], s, a_pi), self.qv(self.q[1], s, a_pi))
+        actor_loss = (alpha * logp_pi - q_pi).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        alpha_loss = -(self.log_alpha * (logp_pi.detach() - self.ad)).mean()
+        self.alpha_opt.zero_grad()
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        alpha = self.log_alpha.exp().detach()
+
+        s_rep = s.repeat_interleave(n, 0)
+        s2_rep = s2.repeat_interleave(n, 0)
+        with torch.no_grad():
+            acts, logps = self.policy(torch.cat([s2, s_rep, s2_rep], 0))
+            a2, logp2 = acts[:b], logps[:b]
+            a_curr, logp_curr = acts[b:b + b * n], logps[b:b + b * n].view(b, n)
+            a_next, logp_next = acts[b + b * n:], logps[b + b * n:].view(b, n)
+            q_next = torch.min(self.qv(self.q_t[0], s2, a2), self.qv(self.q_t[1], s2, a2))
+            y = r + gamma * (1 - d) * (q_next - alpha * logp2)
+        a_rand = torch.empty(b * n, self.ad).uniform_(-1, 1)
+        log_u = -self.ad * math.log(2.0)
+        s_all = torch.cat([s, s_rep, s_rep, s_rep], 0)
+        a_all = torch.cat([a, a_rand, a_curr, a_next], 0)
+        loss = 0
+        for net in self.q:
+            q = self.qv(net, s_all, a_all)
+            q_data = q[:b]
+            q_rand = q[b:b + b * n].view(b, n)
+            q_curr = q[b + b * n:b + 2 * b * n].view(b, n)
+            q_nxt = q[b + 2 * b * n:].view(b, n)
+            cat = torch.cat([q_rand - log_u, q_nxt - logp_next, q_curr - logp_curr], 1)
+            pen = torch.logsumexp(cat, 1).mean() - q_data.mean()
+            loss = loss + F.mse_loss(q_data, y) + weight * pen
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        with torch.no_grad():
+            for t, q in zip(self.q_t, self.q):
+                for pt, pq in zip(t.parameters(), q.parameters()):
+                    pt.mul_(1 - tau).add_(pq, alpha=tau)
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--only")
+    ap.add_argument("--json")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    want = lambda n: args.only is None or args.only in n
+    r = max(1, args.repeats)
+    figs = []
+    e, bs = 7, 256
+
+    if want("ensemble_train_steps_per_s"):
+        model = Ensemble(e, OBS + ACT, OBS + 1)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        x, y = torch.randn(e, bs, OBS + ACT), torch.randn(e, bs, OBS + 1)
+
+        def work():
+            for _ in range(20):
+                opt.zero_grad()
+                model.loss(x, y).backward()
+                opt.step()
+        figs.append(measure("ensemble_train_steps_per_s", "steps/s", 20, r, work))
+
+    if want("ensemble_forward_rows_per_s"):
+        model = Ensemble(e, OBS + ACT, OBS + 1)
+        rows = 50_000
+        x = torch.rand(rows, OBS + ACT) * 2 - 1
+
+        def work():
+            with torch.no_grad():
+                model(x.unsqueeze(0).expand(e, -1, -1))
+        figs.append(measure("ensemble_forward_rows_per_s", "rows·members/s", rows * e, r, work))
+
+    if want("rollout_transitions_per_s"):
+        fm, bm = Ensemble(e, OBS + ACT, OBS + 1), Ensemble(e, OBS + ACT, OBS + 1)
+        fp, bp = Cvae(OBS, ACT), Cvae(OBS, ACT)
+        starts = torch.rand(10_000, OBS) * 2 - 1
+        elites = torch.arange(5)
+        b, c, k1, k2 = 10_000, 5, 5, 5
+        queries = b * c * (k1 + k2) * 2
+
+        def work():
+            with torch.no_grad():
+                cobimo_rollout(fm, bm, fp, bp, starts, c, k1, k2, elites)
+        figs.append(measure("rollout_transitions_per_s", "transitions/s", queries, min(r, 3), work))
+
+    for name, hidden in (("cql_updates_per_s", (256, 256, 256)),
+                         ("cql_updates_per_s/2x128", (128, 128))):
+        if not want(name):
+            continue
+        cql = Cql(OBS, ACT, hidden)
+        n_data = 10_000
+        data = (torch.rand(n_data, OBS) * 2 - 1, torch.rand(n_data, ACT) * 2 - 1,
+                torch.rand(n_data), torch.zeros(n_data))
+
+        def work():
+            for _ in range(5):
+                idx = torch.randint(n_data, (256,))
+                s, a, rew, d = (t[idx] for t in data)
+                cql.update(s, a, rew, s, d)
+        figs.append(measure(name, "updates/s", 5, r, work))
+
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(figs, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
