@@ -748,6 +748,135 @@ fn every_learner_runs_on_the_same_components() {
 }
 
 #[test]
+fn a_sweep_shares_components_records_results_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let out = dir.path().join("results");
+    let sweep = dir.path().join("two-by-two.toml");
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[set]\n\"learner.eval_every\" = 20\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"bimo\"]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    let args = |extra: &[&str]| {
+        let mut a = vec![
+            "--store",
+            store.to_str().unwrap(),
+            "sweep",
+            sweep.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        a.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let run = |a: Vec<String>| cobimo(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = run(args(&["--jobs", "2"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    // Each seed's four components were made exactly once, by one of its two runs.
+    let logs: String = std::fs::read_dir(out.join("logs"))
+        .unwrap()
+        .map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap())
+        .collect();
+    for (stage, want) in [
+        ("collect", 2),
+        ("dynamics", 4),
+        ("cvae", 4),
+        ("buffer", 4),
+        ("policy", 4),
+    ] {
+        let made = logs.matches(&format!("{stage}: made")).count();
+        assert_eq!(made, want, "{stage} made {made} times:\n{logs}");
+    }
+    let st = Store::open(&store).unwrap();
+    let kinds: Vec<String> = st.list().unwrap().into_iter().map(|m| m.kind).collect();
+    for (kind, want) in [("dynamics", 4), ("cvae", 4), ("buffer", 4), ("policy", 4)] {
+        assert_eq!(
+            kinds.iter().filter(|k| *k == kind).count(),
+            want,
+            "{kind} in the store"
+        );
+    }
+
+    // The results table: four rows, every axis, scores and keys.
+    let file = std::fs::File::open(out.join("results.parquet")).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
+    assert_eq!(batches.iter().map(|b| b.num_rows()).sum::<usize>(), 4);
+    let schema = batches[0].schema();
+    for col in [
+        "run_id",
+        "status",
+        "seed",
+        "axis.variant",
+        "axis.seed",
+        "score",
+        "best_score",
+        "key.policy",
+        "seconds.policy",
+    ] {
+        assert!(schema.field_with_name(col).is_ok(), "no column {col}");
+    }
+    let status = batches[0]
+        .column_by_name("status")
+        .unwrap()
+        .as_any()
+        .downcast_ref::<arrow_array::StringArray>()
+        .unwrap()
+        .iter()
+        .map(|s| s.unwrap().to_string())
+        .collect::<Vec<_>>();
+    assert!(status.iter().all(|s| s == "ok"), "{status:?}");
+
+    // Again: everything is complete, nothing runs.
+    let again = run(args(&[]));
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert!(
+        stderr(&again).contains("4 already complete, 0 to run"),
+        "{}",
+        stderr(&again)
+    );
+
+    // The report: the paper's layout with both variants, and the learning-curve plot.
+    let o = cobimo(&[
+        "--store",
+        store.to_str().unwrap(),
+        "report",
+        sweep.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("| dataset / setting | COBiMO | BiMO (no selection) |"),
+        "{md}"
+    );
+    assert!(md.contains("| pointmaze-umaze |"), "{md}");
+    assert!(md.contains("(2) |"), "two seeds per cell: {md}");
+    let svg = std::fs::read_to_string(out.join("curves-pointmaze-umaze.svg")).unwrap();
+    assert!(svg.contains("<polyline") && svg.contains("COBiMO"), "{svg}");
+
+    // A bad axis fails before anything runs, naming the field.
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[axes]\n\"rollout.k9\" = [1]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    assert_clean_failure(&run(args(&[])), &["k9"]);
+}
+
+#[test]
 fn a_killed_run_resumes_to_the_same_artifacts() {
     let dir = tempfile::tempdir().unwrap();
     let config = smoke_config();

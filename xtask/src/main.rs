@@ -6,8 +6,11 @@
 //!   write reference files with the real Python packages).
 //! - `bench`: builds the release binary and runs `cobimo bench` (throughput per stage);
 //!   `--torch` adds the PyTorch reference and the ratios.
+//! - `sweep`, `report`: the release `cobimo sweep` / `cobimo report` (grids of runs, and
+//!   their tables and plots).
 
 mod bench;
+mod delegate;
 mod setup;
 
 use clap::{Parser, Subcommand};
@@ -23,13 +26,27 @@ struct Cli {
 enum Command {
     /// Install system and Python packages the tests need (idempotent).
     Setup(setup::Setup),
-    /// Benchmark every stage (release build): `--json FILE`, `--only NAME`, `--repeats N`.
+    /// Benchmark every stage (release build): `--json FILE`, `--only NAME`, `--repeats N`,
+    /// `--torch`.
     Bench(bench::Bench),
+    /// `cobimo sweep SWEEP.toml [--jobs N] [--out DIR] [--dry-run]` on the release build
+    /// (global flags such as `--store` go first: `cargo xtask sweep --store S SWEEP.toml`).
+    Sweep {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
+    /// `cobimo report SWEEP.toml [--out DIR]` on the release build.
+    Report {
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+        args: Vec<String>,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Setup(cmd) => cmd.run(),
         Command::Bench(cmd) => cmd.run(),
+        Command::Sweep { args } => delegate::release_cobimo("sweep", &args),
+        Command::Report { args } => delegate::release_cobimo("report", &args),
     }
 }

@@ -5,6 +5,8 @@
 //! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
 //! - `cobimo rollout` — the four components and a model buffer (cmd_rollout.rs)
 //! - `cobimo learn`, `cobimo eval` — the offline learner and its evaluation (cmd_learn.rs)
+//! - `cobimo sweep`, `cobimo report` — grids of runs on one store, and their tables and
+//!   plots (cmd_sweep.rs, cmd_report.rs; `cargo xtask sweep | report`)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
 //! - `cobimo bench` — throughput of each stage (cmd_bench.rs; `cargo xtask bench`)
 //!
@@ -16,9 +18,11 @@ mod artifacts;
 mod cmd_bench;
 mod cmd_data;
 mod cmd_learn;
+mod cmd_report;
 mod cmd_rollout;
 mod cmd_run;
 mod cmd_store;
+mod cmd_sweep;
 mod cmd_train;
 
 use std::path::PathBuf;
@@ -77,6 +81,10 @@ enum Command {
     Eval(cmd_learn::EvalCmd),
     /// Measure the throughput of each stage on synthetic data.
     Bench(cmd_bench::BenchCmd),
+    /// Run a grid of experiments (seeds, variants, k1/k2, learners, datasets) on one store.
+    Sweep(cmd_sweep::SweepCmd),
+    /// Tables (the paper's layout) and plots of a sweep's results.
+    Report(cmd_report::ReportCmd),
     /// Inspect, verify and clean the artifact store.
     #[command(subcommand)]
     Store(cmd_store::StoreCmd),
@@ -94,6 +102,10 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(
+            std::io::IsTerminal::is_terminal(&std::io::stderr())
+                && std::env::var_os("NO_COLOR").is_none(),
+        )
         .with_target(false)
         .init();
     let result = match cli.command {
@@ -105,6 +117,8 @@ fn main() -> ExitCode {
         Command::Run(cmd) => cmd.run(&cli.store),
         Command::Learn(cmd) => cmd.run(&cli.store),
         Command::Eval(cmd) => cmd.run(&cli.store),
+        Command::Sweep(cmd) => cmd.run(&cli.store),
+        Command::Report(cmd) => cmd.run(&cli.store),
     };
     match result {
         Ok(code) => code,

@@ -1,0 +1,510 @@
+//! `cobimo report SWEEP.toml`: Markdown tables in the layout of the paper's Tables 1–3
+//! (rows: dataset and learner; columns: the variants; cells: mean ± std of the final
+//! normalised score over seeds — the paper reports no spread, we do), a k1 × k2 grid per
+//! variant, and SVG plots: learning curves per variant (from each policy's metrics) and the
+//! k1 × k2 score grid. `cargo xtask report` builds the release binary and runs this.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use cobimo_store::{Key, Store};
+use serde_json::Value;
+
+use crate::cmd_run::load_config;
+use crate::cmd_sweep::{RunResult, read_results, read_sweep, sweep_dir};
+
+/// The variants in the paper's column order, with the paper's names.
+const VARIANTS: [(&str, &str); 5] = [
+    ("cobimo", "COBiMO"),
+    ("bimo", "BiMO (no selection)"),
+    ("backward-only", "backward-only (COBiMO-fwd)"),
+    ("forward-only", "forward-only (COBiMO-bwd)"),
+    ("none", "learner on D alone"),
+];
+
+#[derive(clap::Args)]
+pub struct ReportCmd {
+    /// The sweep file whose results to report.
+    sweep: PathBuf,
+    /// Results folder (default: the sweep's, `sweeps/<name>/` beside the store).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+fn text(v: &Value) -> String {
+    v.as_str().map_or(v.to_string(), String::from)
+}
+
+fn mean_std(xs: &[f64]) -> (f64, f64) {
+    let n = xs.len() as f64;
+    let m = xs.iter().sum::<f64>() / n;
+    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    (m, var.sqrt())
+}
+
+/// The variant of a run: its `variant` axis, else the base config's.
+fn variant_of(r: &RunResult, base_variant: &str) -> String {
+    r.axes
+        .get("variant")
+        .or_else(|| r.axes.get("rollout.variant"))
+        .map(text)
+        .unwrap_or_else(|| base_variant.to_string())
+}
+
+/// The row a run belongs to: dataset, then every other axis but seed, variant, k1 and k2.
+fn row_of(r: &RunResult, base_dataset: &str) -> String {
+    let mut parts = Vec::new();
+    let data: Vec<String> = r
+        .axes
+        .iter()
+        .filter(|(k, _)| k.starts_with("data."))
+        .map(|(_, v)| text(v))
+        .collect();
+    parts.push(if data.is_empty() {
+        base_dataset.to_string()
+    } else {
+        data.join(" ")
+    });
+    for (k, v) in &r.axes {
+        if !(k.starts_with("data.")
+            || matches!(
+                k.as_str(),
+                "seed" | "variant" | "rollout.variant" | "rollout.k1" | "rollout.k2"
+            ))
+        {
+            parts.push(format!("{}={}", k.trim_start_matches("learner."), text(v)));
+        }
+    }
+    parts.join(", ")
+}
+
+impl ReportCmd {
+    pub fn run(self, store_root: &Path) -> anyhow::Result<ExitCode> {
+        let (_sweep, base) = read_sweep(&self.sweep)?;
+        let cfg = load_config(&base, &[], None)?;
+        let base_dataset = match (&cfg.data.collect, &cfg.data.path) {
+            (Some(c), _) => c.env.clone(),
+            (None, Some(p)) => p
+                .file_stem()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_default(),
+            (None, None) => "dataset".into(),
+        };
+        let base_variant = if cfg.use_buffer {
+            cfg.rollout.variant.as_str().to_string()
+        } else {
+            "none".into()
+        };
+        let dir = sweep_dir(&self.sweep, store_root, self.out.as_deref());
+        let results = read_results(&dir)?;
+        if results.is_empty() {
+            anyhow::bail!("{}: no results yet (run the sweep first)", dir.display());
+        }
+        let ok: Vec<&RunResult> = results.iter().filter(|r| r.status == "ok").collect();
+        let failed: Vec<&RunResult> = results.iter().filter(|r| r.status != "ok").collect();
+        let store = Store::open(store_root)?;
+
+        // (row, variant) → final scores over seeds, and best scores.
+        let mut cells: BTreeMap<(String, String), (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+        for r in &ok {
+            let e = cells
+                .entry((row_of(r, &base_dataset), variant_of(r, &base_variant)))
+                .or_default();
+            if let Some(s) = r.score {
+                e.0.push(s);
+            }
+            if let Some(b) = r.best_score {
+                e.1.push(b);
+            }
+        }
+        let rows: BTreeSet<&String> = cells.keys().map(|(r, _)| r).collect();
+        let present: BTreeSet<&String> = cells.keys().map(|(_, v)| v).collect();
+        let columns: Vec<(&str, &str)> = VARIANTS
+            .iter()
+            .copied()
+            .filter(|(v, _)| present.iter().any(|p| p.as_str() == *v))
+            .collect();
+
+        let mut md = String::new();
+        writeln!(md, "# Sweep report: {}\n", self.sweep.display())?;
+        writeln!(
+            md,
+            "{} runs complete, {} failed. Final normalised score (D4RL formula, ×100), mean ± \
+             std over seeds (n); best score during training in the second table. The paper's \
+             names in the headers: forward-only is its COBiMO-bwd, backward-only its \
+             COBiMO-fwd.\n",
+            ok.len(),
+            failed.len()
+        )?;
+        for (title, pick) in [("Final score", 0), ("Best score during training", 1)] {
+            writeln!(md, "## {title}\n")?;
+            let mut header = String::from("| dataset / setting |");
+            let mut rule = String::from("| --- |");
+            for (_, name) in &columns {
+                write!(header, " {name} |")?;
+                rule.push_str(" --- |");
+            }
+            writeln!(md, "{header}\n{rule}")?;
+            for row in &rows {
+                let stats: Vec<Option<(f64, f64, usize)>> = columns
+                    .iter()
+                    .map(|(v, _)| {
+                        cells.get(&((*row).clone(), v.to_string())).and_then(|c| {
+                            let xs = if pick == 0 { &c.0 } else { &c.1 };
+                            (!xs.is_empty()).then(|| {
+                                let (m, s) = mean_std(xs);
+                                (m, s, xs.len())
+                            })
+                        })
+                    })
+                    .collect();
+                let best = stats
+                    .iter()
+                    .flatten()
+                    .map(|s| s.0)
+                    .fold(f64::NEG_INFINITY, f64::max);
+                let mut line = format!("| {row} |");
+                for s in &stats {
+                    match s {
+                        Some((m, sd, n)) if *m == best => {
+                            write!(line, " **{m:.1} ± {sd:.1}** ({n}) |")?
+                        }
+                        Some((m, sd, n)) => write!(line, " {m:.1} ± {sd:.1} ({n}) |")?,
+                        None => line.push_str(" – |"),
+                    }
+                }
+                writeln!(md, "{line}")?;
+            }
+            writeln!(md)?;
+        }
+
+        // k1 × k2 grids (mean final score), a table and a heat map per variant.
+        let k = |r: &RunResult, axis: &str, fallback: usize| -> Option<String> {
+            match r.axes.get(axis) {
+                Some(v) if v == "-" => None,
+                Some(v) => Some(text(v)),
+                None => Some(fallback.to_string()),
+            }
+        };
+        let mut plots = Vec::new();
+        let varies = |axis: &str| {
+            ok.iter()
+                .filter_map(|r| r.axes.get(axis).map(Value::to_string))
+                .collect::<BTreeSet<_>>()
+                .len()
+                > 1
+        };
+        if varies("rollout.k1") || varies("rollout.k2") {
+            writeln!(md, "## Final score over k1 × k2\n")?;
+            for (v, name) in columns.iter().filter(|(v, _)| *v != "none") {
+                let mut grid: BTreeMap<(usize, usize), Vec<f64>> = BTreeMap::new();
+                for r in ok.iter().filter(|r| variant_of(r, &base_variant) == *v) {
+                    let (Some(a), Some(b), Some(s)) = (
+                        k(r, "rollout.k1", cfg.rollout.k1),
+                        k(r, "rollout.k2", cfg.rollout.k2),
+                        r.score,
+                    ) else {
+                        continue;
+                    };
+                    if let (Ok(a), Ok(b)) = (a.parse(), b.parse()) {
+                        grid.entry((a, b)).or_default().push(s);
+                    }
+                }
+                let k1s: BTreeSet<usize> = grid.keys().map(|(a, _)| *a).collect();
+                let k2s: BTreeSet<usize> = grid.keys().map(|(_, b)| *b).collect();
+                writeln!(md, "### {name}\n")?;
+                let mut header = String::from("| k1 \\ k2 |");
+                let mut rule = String::from("| --- |");
+                for b in &k2s {
+                    write!(header, " {b} |")?;
+                    rule.push_str(" --- |");
+                }
+                writeln!(md, "{header}\n{rule}")?;
+                let mut values = Vec::new();
+                for a in &k1s {
+                    let mut line = format!("| {a} |");
+                    let mut row = Vec::new();
+                    for b in &k2s {
+                        let m = grid.get(&(*a, *b)).map(|xs| mean_std(xs).0);
+                        match m {
+                            Some(m) => write!(line, " {m:.1} |")?,
+                            None => line.push_str(" – |"),
+                        }
+                        row.push(m);
+                    }
+                    writeln!(md, "{line}")?;
+                    values.push(row);
+                }
+                writeln!(md)?;
+                let file = format!("k-grid-{v}.svg");
+                let svg = heatmap(
+                    &format!("{name}: final score over k1 × k2"),
+                    &k1s.iter().map(|a| format!("k1={a}")).collect::<Vec<_>>(),
+                    &k2s.iter().map(|b| format!("k2={b}")).collect::<Vec<_>>(),
+                    &values,
+                );
+                plots.push((file, svg, format!("{name}, k1 × k2")));
+            }
+        }
+
+        // Learning curves: the evaluation score logged during training, mean over seeds.
+        for row in &rows {
+            let mut series = Vec::new();
+            for (v, name) in &columns {
+                let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+                for r in ok.iter().filter(|r| {
+                    variant_of(r, &base_variant) == *v && row_of(r, &base_dataset) == **row
+                }) {
+                    for (step, s) in curve(&store, r)? {
+                        by_step.entry(step).or_default().push(s);
+                    }
+                }
+                if !by_step.is_empty() {
+                    let pts = by_step
+                        .into_iter()
+                        .map(|(s, xs)| (s as f64, mean_std(&xs).0))
+                        .collect();
+                    series.push((name.to_string(), pts));
+                }
+            }
+            if !series.is_empty() {
+                let slug: String = row
+                    .chars()
+                    .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+                    .collect();
+                plots.push((
+                    format!("curves-{slug}.svg"),
+                    line_chart(
+                        &format!("{row}: evaluation during training"),
+                        "step",
+                        "normalised score",
+                        &series,
+                    ),
+                    format!("{row}, learning curves"),
+                ));
+            }
+        }
+        if !plots.is_empty() {
+            writeln!(md, "## Plots\n")?;
+            for (file, svg, caption) in &plots {
+                let path = dir.join(file);
+                std::fs::write(&path, svg).with_context(|| format!("{}", path.display()))?;
+                writeln!(md, "![{caption}]({file})\n")?;
+            }
+        }
+        writeln!(md, "## Runs\n")?;
+        writeln!(md, "| run | settings | status | score | best | wall (s) |")?;
+        writeln!(md, "| --- | --- | --- | --- | --- | --- |")?;
+        for r in &results {
+            let f = |x: Option<f64>| x.map_or("–".into(), |v| format!("{v:.2}"));
+            let status = match &r.error {
+                Some(e) => format!("failed: {}", e.replace('|', "/")),
+                None => r.status.clone(),
+            };
+            writeln!(
+                md,
+                "| {} | {} | {status} | {} | {} | {:.0} |",
+                r.run_id,
+                crate::cmd_sweep::label(&r.axes),
+                f(r.score),
+                f(r.best_score),
+                r.wall_s
+            )?;
+        }
+        let path = dir.join("report.md");
+        cobimo_store::write_atomic(&path, |f| std::io::Write::write_all(f, md.as_bytes()))?;
+        println!("{}", path.display());
+        Ok(ExitCode::SUCCESS)
+    }
+}
+
+/// (step, evaluation score) of a run's policy, from its metrics in the store.
+fn curve(store: &Store, r: &RunResult) -> anyhow::Result<Vec<(u64, f64)>> {
+    let Some(key) = r.keys.get("policy").and_then(|k| k.parse::<Key>().ok()) else {
+        return Ok(Vec::new());
+    };
+    let Some(a) = store.get(&key)? else {
+        return Ok(Vec::new());
+    };
+    let text = std::fs::read_to_string(a.path("metrics.jsonl")).unwrap_or_default();
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| {
+            let s = v["eval_score"].as_f64().or(v["eval_return"].as_f64())?;
+            Some((v["step"].as_u64()?, s))
+        })
+        .collect())
+}
+
+const PALETTE: [&str; 6] = [
+    "#1b6ca8", "#d1495b", "#2e8540", "#edae49", "#6a4c93", "#555555",
+];
+
+fn esc(s: &str) -> String {
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+}
+
+/// A line chart: one polyline per series, axes with their ranges, a legend.
+pub fn line_chart(
+    title: &str,
+    xlabel: &str,
+    ylabel: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+) -> String {
+    let (w, h, l, r, t, b) = (720.0, 420.0, 70.0, 190.0, 40.0, 50.0);
+    let pts = series.iter().flat_map(|(_, p)| p.iter());
+    let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
+    for (x, y) in pts {
+        (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
+    }
+    if x1 <= x0 {
+        x1 = x0 + 1.0;
+    }
+    if y1 <= y0 {
+        (y0, y1) = (y0 - 1.0, y1 + 1.0);
+    }
+    let sx = |x: f64| l + (x - x0) / (x1 - x0) * (w - l - r);
+    let sy = |y: f64| h - b - (y - y0) / (y1 - y0) * (h - t - b);
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
+         <text x=\"{l}\" y=\"24\" font-size=\"14\">{}</text>\n\
+         <line x1=\"{l}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/>\n\
+         <line x1=\"{l}\" y1=\"{t}\" x2=\"{l}\" y2=\"{}\" stroke=\"black\"/>\n",
+        esc(title),
+        h - b,
+        w - r,
+        h - b,
+        h - b
+    );
+    for (v, anchor) in [(x0, "start"), (x1, "end")] {
+        let _ = writeln!(
+            s,
+            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"{anchor}\">{v:.0}</text>",
+            sx(v),
+            h - b + 16.0
+        );
+    }
+    for v in [y0, y1] {
+        let _ = writeln!(
+            s,
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{v:.1}</text>",
+            l - 6.0,
+            sy(v) + 4.0
+        );
+    }
+    let _ = writeln!(
+        s,
+        "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{}</text>\n\
+         <text x=\"16\" y=\"{:.1}\" transform=\"rotate(-90 16 {:.1})\" text-anchor=\"middle\">{}</text>",
+        (l + w - r) / 2.0,
+        h - 12.0,
+        esc(xlabel),
+        (t + h - b) / 2.0,
+        (t + h - b) / 2.0,
+        esc(ylabel)
+    );
+    for (i, (name, p)) in series.iter().enumerate() {
+        let c = PALETTE[i % PALETTE.len()];
+        let path: Vec<String> = p
+            .iter()
+            .map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y)))
+            .collect();
+        let _ = writeln!(
+            s,
+            "<polyline fill=\"none\" stroke=\"{c}\" stroke-width=\"2\" points=\"{}\"/>",
+            path.join(" ")
+        );
+        let ly = t + 18.0 * i as f64;
+        let _ = writeln!(
+            s,
+            "<line x1=\"{}\" y1=\"{ly}\" x2=\"{}\" y2=\"{ly}\" stroke=\"{c}\" stroke-width=\"3\"/>\
+             <text x=\"{}\" y=\"{:.1}\">{}</text>",
+            w - r + 12.0,
+            w - r + 32.0,
+            w - r + 38.0,
+            ly + 4.0,
+            esc(name)
+        );
+    }
+    s.push_str("</svg>\n");
+    s
+}
+
+/// A heat map of `values[row][col]` with the value written in each cell.
+pub fn heatmap(
+    title: &str,
+    rows: &[String],
+    cols: &[String],
+    values: &[Vec<Option<f64>>],
+) -> String {
+    let (cw, ch, l, t) = (90.0, 40.0, 70.0, 60.0);
+    let (w, h) = (
+        l + cw * cols.len() as f64 + 20.0,
+        t + ch * rows.len() as f64 + 20.0,
+    );
+    let flat: Vec<f64> = values.iter().flatten().flatten().copied().collect();
+    let (lo, hi) = flat
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(*v), b.max(*v)));
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n\
+         <rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n\
+         <text x=\"10\" y=\"22\" font-size=\"14\">{}</text>\n",
+        esc(title)
+    );
+    for (j, c) in cols.iter().enumerate() {
+        let _ = writeln!(
+            s,
+            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{}</text>",
+            l + cw * (j as f64 + 0.5),
+            t - 8.0,
+            esc(c)
+        );
+    }
+    for (i, r) in rows.iter().enumerate() {
+        let y = t + ch * i as f64;
+        let _ = writeln!(
+            s,
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{}</text>",
+            l - 8.0,
+            y + ch / 2.0 + 4.0,
+            esc(r)
+        );
+        for (j, v) in values[i].iter().enumerate() {
+            let x = l + cw * j as f64;
+            let (fill, label) = match v {
+                Some(v) => {
+                    let f = if hi > lo { (v - lo) / (hi - lo) } else { 0.5 };
+                    // White (low) to blue (high).
+                    let c = |a: f64, b: f64| (a + (b - a) * f).round() as u8;
+                    (
+                        format!(
+                            "rgb({},{},{})",
+                            c(247.0, 27.0),
+                            c(251.0, 108.0),
+                            c(255.0, 168.0)
+                        ),
+                        format!("{v:.1}"),
+                    )
+                }
+                None => ("#eeeeee".to_string(), "–".to_string()),
+            };
+            let _ = writeln!(
+                s,
+                "<rect x=\"{x}\" y=\"{y}\" width=\"{cw}\" height=\"{ch}\" fill=\"{fill}\" stroke=\"white\"/>\
+                 <text x=\"{:.1}\" y=\"{:.1}\" text-anchor=\"middle\">{label}</text>",
+                x + cw / 2.0,
+                y + ch / 2.0 + 4.0
+            );
+        }
+    }
+    s.push_str("</svg>\n");
+    s
+}

@@ -1,0 +1,28 @@
+//! `cargo xtask sweep …` and `cargo xtask report …`: build the release `cobimo` binary and
+//! hand it the arguments (`cobimo sweep`, `cobimo report`), so sweeps always run optimised
+//! code and xtask itself links none of the numeric crates.
+
+use std::path::Path;
+use std::process::Command;
+
+use anyhow::{Context, bail};
+
+pub fn release_cobimo(subcommand: &str, args: &[String]) -> anyhow::Result<()> {
+    let status = Command::new(env!("CARGO"))
+        .args(["build", "--release", "--quiet", "-p", "cobimo"])
+        .status()
+        .context("cargo build")?;
+    if !status.success() {
+        bail!("building the release binary failed");
+    }
+    let exe = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/cobimo");
+    let status = Command::new(exe)
+        .arg(subcommand)
+        .args(args)
+        .status()
+        .with_context(|| format!("running cobimo {subcommand}"))?;
+    if !status.success() {
+        bail!("cobimo {subcommand} failed");
+    }
+    Ok(())
+}
