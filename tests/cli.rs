@@ -877,6 +877,68 @@ fn a_sweep_shares_components_records_results_and_reports() {
 }
 
 #[test]
+fn fidelity_replays_every_rollout_kind_in_the_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let out = dir.path().join("fidelity");
+    let o = cobimo(&[
+        "--store",
+        store.to_str().unwrap(),
+        "fidelity",
+        &smoke_config(),
+        "--starts",
+        "40",
+        "--horizon",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let rows: Vec<Value> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fidelity.json")).unwrap()).unwrap();
+    assert_eq!(
+        rows.len(),
+        6,
+        "forward, backward, bidirectional; with and without selection"
+    );
+    for r in &rows {
+        let per_step = r["mean_error_per_step"].as_array().unwrap();
+        assert_eq!(per_step.len(), 3, "{r}");
+        assert!(
+            per_step
+                .iter()
+                .all(|e| e.as_f64().unwrap().is_finite() && e.as_f64().unwrap() >= 0.0)
+        );
+        assert!(r["trajectories"].as_u64().unwrap() > 0, "{r}");
+    }
+    let md = std::fs::read_to_string(out.join("fidelity.md")).unwrap();
+    assert!(
+        md.contains("COBiMO k1=2 + k2=1, C=3") && md.contains("step 3"),
+        "{md}"
+    );
+    assert!(
+        std::fs::read_to_string(out.join("fidelity.svg"))
+            .unwrap()
+            .contains("<polyline")
+    );
+    // The components came from (and stay in) the store: a second call trains nothing.
+    let again = cobimo(&[
+        "--store",
+        store.to_str().unwrap(),
+        "fidelity",
+        &smoke_config(),
+        "--starts",
+        "40",
+        "--horizon",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(again.status.success());
+    assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
+}
+
+#[test]
 fn a_killed_run_resumes_to_the_same_artifacts() {
     let dir = tempfile::tempdir().unwrap();
     let config = smoke_config();

@@ -75,6 +75,13 @@ pub trait Env: Send {
     /// The full simulator state (positions then velocities, in `f64`).
     fn state(&self) -> Vec<f64>;
     fn set_state(&mut self, state: &[f64]) -> Result<()>;
+    /// The simulator state an observation stands for, where the observation determines it
+    /// (a point maze's observation is its state; the pendulum's gives θ through cos and
+    /// sin). None where it does not: such tasks need the dataset's state columns.
+    fn state_of_observation(&self, obs: &[f32]) -> Option<Vec<f64>> {
+        let _ = obs;
+        None
+    }
     fn termination(&self) -> Box<dyn Termination>;
 }
 

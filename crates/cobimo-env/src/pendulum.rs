@@ -115,6 +115,10 @@ impl Env for Pendulum {
         self.state = Some((state[0], state[1]));
         Ok(())
     }
+    fn state_of_observation(&self, obs: &[f32]) -> Option<Vec<f64>> {
+        // Observations are (cos θ, sin θ, θ̇).
+        (obs.len() == 3).then(|| vec![(obs[1] as f64).atan2(obs[0] as f64), obs[2] as f64])
+    }
     fn termination(&self) -> Box<dyn Termination> {
         Box::new(NeverTerminal)
     }

@@ -276,6 +276,9 @@ impl Env for PointMaze {
         self.state = Some([state[0], state[1], state[2], state[3]]);
         Ok(())
     }
+    fn state_of_observation(&self, obs: &[f32]) -> Option<Vec<f64>> {
+        (obs.len() == 4).then(|| obs.iter().map(|&v| v as f64).collect())
+    }
     fn termination(&self) -> Box<dyn Termination> {
         Box::new(NeverTerminal)
     }

@@ -5,11 +5,17 @@
 //! score `100 · (return − random) / (expert − random)` where reference scores are known
 //! (D4RL's table, or the native environments' measured ones).
 //!
+//! [`fidelity`] replays model rollouts in the simulator (the rollout-error measurement).
+//!
 //! ```
 //! let mut policy = |obs: &[f32]| -> Result<Vec<f32>, cobimo_env::EnvError> { Ok(vec![0.0; 2]) };
 //! let r = cobimo_eval::evaluate("pointmaze-umaze", &mut policy, 2, 0).unwrap();
 //! assert_eq!(r.returns.len(), 2);
 //! ```
+
+pub mod fidelity;
+
+pub use fidelity::{Fidelity, FidelityError, replay};
 
 use cobimo_data::RefScores;
 use cobimo_env::{EnvError, make, reference_scores};

@@ -43,3 +43,58 @@ fn a_policy_that_errs_stops_the_evaluation() {
     let mut any = |_: &[f32]| -> Result<Vec<f32>, EnvError> { Ok(vec![0.0]) };
     assert!(evaluate("no-such-env", &mut any, 1, 0).is_err());
 }
+
+/// A "model buffer" written from the true dynamics replays with zero error; one whose
+/// states drift by a known amount reports exactly that drift.
+#[test]
+fn fidelity_is_zero_for_the_true_dynamics_and_measures_a_known_drift() {
+    use cobimo_data::{Column, Dataset, DatasetMeta};
+    let mut env = cobimo_env::make("pointmaze-umaze").unwrap();
+    let mut buf = Dataset::empty(DatasetMeta::new("pointmaze-umaze", 4, 2, "test"));
+    let (mut traj, mut offset) = (Vec::new(), Vec::new());
+    for t in 0..3i64 {
+        let mut s = env.reset(Some(t as u64));
+        for k in 0..4i64 {
+            let a = [0.3 * (k as f32 - 1.5), 0.5 - 0.2 * t as f32];
+            let s2 = env.step(&a).unwrap().observation;
+            buf.push(&s, &a, 0.0, &s2, false, false);
+            traj.push(t);
+            // Offsets as a joined trajectory has them: −2, −1, 0, 1.
+            offset.push(k - 2);
+            s = s2;
+        }
+    }
+    buf.extra.insert("trajectory".into(), Column::I64(traj));
+    buf.extra.insert("offset".into(), Column::I64(offset));
+    let f = cobimo_eval::replay(env.as_mut(), &buf).unwrap();
+    assert_eq!((f.trajectories, f.skipped), (3, 0));
+    assert_eq!(f.per_step.len(), 4);
+    assert!(
+        f.mean_per_step().iter().all(|e| *e < 1e-5),
+        "{:?}",
+        f.mean_per_step()
+    );
+
+    // Shift every model state by (0.03, 0.04): an error of exactly 0.05 at every step once
+    // the shift is in the states (the replay starts from the first row's true state).
+    let mut shifted = buf.clone();
+    for (i, v) in shifted.next_observations.iter_mut().enumerate() {
+        match i % 4 {
+            0 => *v += 0.03,
+            1 => *v += 0.04,
+            _ => {}
+        }
+    }
+    let f = cobimo_eval::replay(env.as_mut(), &shifted).unwrap();
+    for e in f.mean_per_step() {
+        assert!((e - 0.05).abs() < 1e-5, "{e}");
+    }
+    // Not a buffer: a clear error.
+    let plain = Dataset::empty(DatasetMeta::new("pointmaze-umaze", 4, 2, "test"));
+    assert!(
+        cobimo_eval::replay(env.as_mut(), &plain)
+            .unwrap_err()
+            .to_string()
+            .contains("trajectory")
+    );
+}

@@ -30,6 +30,36 @@ pub struct BenchCmd {
     /// Also write the figures as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Internal: run the CQL memory workload and print this process's peak RSS in MB.
+    #[arg(long, hide = true)]
+    rss_probe: bool,
+}
+
+/// Peak resident memory of this process (Linux's VmHWM), in MB.
+fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+/// The peers' memory workload: CQL (3 × 256, batch 256) on 100k transitions, 200 updates.
+fn cql_memory_workload() -> anyhow::Result<()> {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
+    for _ in 0..100_000 {
+        let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
+        ds.push(&s, &a, rng.random(), &s, false, false);
+    }
+    let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, &Device::Cpu)?;
+    let cfg = cobimo_cql::CqlConfig::default();
+    let mut cql = cobimo_cql::Cql::new(OBS, ACT, &cfg, 0, &Device::Cpu)?;
+    for _ in 0..200 {
+        let b = sampler.sample(cfg.batch_size, cql.rng())?;
+        cql.update(&b)?;
+    }
+    Ok(())
 }
 
 #[derive(Debug, Serialize)]
@@ -84,6 +114,11 @@ fn random_tensor(rng: &mut ChaCha8Rng, shape: &[usize]) -> anyhow::Result<Tensor
 
 impl BenchCmd {
     pub fn run(self) -> anyhow::Result<ExitCode> {
+        if self.rss_probe {
+            cql_memory_workload()?;
+            println!("{}", peak_rss_mb().unwrap_or(f64::NAN));
+            return Ok(ExitCode::SUCCESS);
+        }
         let want = |name: &str| self.only.as_deref().is_none_or(|o| name.contains(o));
         let r = self.repeats.max(1);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -228,6 +263,30 @@ impl BenchCmd {
                 }
                 Ok(())
             })?);
+        }
+        if want("cql_peak_rss_mb") {
+            // In a fresh process, so that nothing else this benchmark did counts.
+            let out = std::process::Command::new(std::env::current_exe()?)
+                .args(["--log-level", "warn", "bench", "--rss-probe"])
+                .output()?;
+            let text = String::from_utf8_lossy(&out.stdout);
+            if let Ok(mb) = text.trim().parse::<f64>()
+                && mb.is_finite()
+            {
+                println!(
+                    "{:<36} {mb:>12.1} {:<16} (CQL 3 × 256 on 100k transitions, 200 updates)",
+                    "cql_peak_rss_mb", "MB"
+                );
+                figures.push(Figure {
+                    name: "cql_peak_rss_mb".into(),
+                    value: mb,
+                    unit: "MB",
+                    median: mb,
+                    min: mb,
+                    max: mb,
+                    repeats: 1,
+                });
+            }
         }
         for id in cobimo_env::known_ids() {
             let name = format!("env_steps_per_s/{id}");

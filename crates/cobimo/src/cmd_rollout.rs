@@ -99,6 +99,83 @@ fn termination_for(env: &str) -> Box<dyn Termination> {
     }
 }
 
+/// The four components of a dataset and seed, trained or fetched: forward and backward
+/// ensembles, forward and backward CVAEs.
+pub struct ComponentArtifacts {
+    pub forward_model: Artifact,
+    pub backward_model: Artifact,
+    pub forward_policy: Artifact,
+    pub backward_policy: Artifact,
+}
+
+pub fn component_artifacts(
+    store: &Store,
+    data: &Path,
+    job: &BufferJob,
+    seed: u64,
+    device: &str,
+) -> anyhow::Result<ComponentArtifacts> {
+    Ok(ComponentArtifacts {
+        forward_model: train_dynamics(
+            store,
+            data,
+            Direction::Forward,
+            &job.dynamics,
+            seed,
+            device,
+        )?,
+        backward_model: train_dynamics(
+            store,
+            data,
+            Direction::Backward,
+            &job.dynamics,
+            seed,
+            device,
+        )?,
+        forward_policy: train_cvae(store, data, Direction::Forward, &job.cvae, seed, device)?,
+        backward_policy: train_cvae(store, data, Direction::Backward, &job.cvae, seed, device)?,
+    })
+}
+
+/// The loaded components, with the environment's termination rule.
+pub struct LoadedComponents {
+    pub forward_model: Ensemble,
+    pub backward_model: Ensemble,
+    pub forward_policy: Cvae,
+    pub backward_policy: Cvae,
+    pub termination: Box<dyn Termination>,
+}
+
+impl ComponentArtifacts {
+    pub fn load(
+        &self,
+        ds: &cobimo_data::Dataset,
+        dev: &candle_core::Device,
+    ) -> anyhow::Result<LoadedComponents> {
+        let forward_model = Ensemble::load(&self.forward_model.dir, dev)?;
+        forward_model.check_dataset(ds)?;
+        Ok(LoadedComponents {
+            forward_model,
+            backward_model: Ensemble::load(&self.backward_model.dir, dev)?,
+            forward_policy: Cvae::load(&self.forward_policy.dir, dev)?,
+            backward_policy: Cvae::load(&self.backward_policy.dir, dev)?,
+            termination: termination_for(&ds.meta.env),
+        })
+    }
+}
+
+impl LoadedComponents {
+    pub fn borrow(&self) -> Components<'_> {
+        Components {
+            forward_model: &self.forward_model,
+            backward_model: &self.backward_model,
+            forward_policy: &self.forward_policy,
+            backward_policy: &self.backward_policy,
+            termination: self.termination.as_ref(),
+        }
+    }
+}
+
 /// Trains or fetches the four components and makes (or fetches) the buffer.
 pub fn make_buffer(
     store: &Store,
@@ -108,17 +185,13 @@ pub fn make_buffer(
     device: &str,
 ) -> anyhow::Result<Artifact> {
     let dataset = dataset_artifact(store, data)?;
-    let fdyn = train_dynamics(store, data, Direction::Forward, &job.dynamics, seed, device)?;
-    let bdyn = train_dynamics(
-        store,
-        data,
-        Direction::Backward,
-        &job.dynamics,
-        seed,
-        device,
-    )?;
-    let fpol = train_cvae(store, data, Direction::Forward, &job.cvae, seed, device)?;
-    let bpol = train_cvae(store, data, Direction::Backward, &job.cvae, seed, device)?;
+    let parts = component_artifacts(store, data, job, seed, device)?;
+    let (fdyn, bdyn, fpol, bpol) = (
+        &parts.forward_model,
+        &parts.backward_model,
+        &parts.forward_policy,
+        &parts.backward_policy,
+    );
     let rseed = derive_seed(seed, "rollout");
     let spec = Spec::new(
         "buffer",
@@ -135,19 +208,8 @@ pub fn make_buffer(
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
             let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
-            let forward_model = Ensemble::load(&fdyn.dir, &dev)?;
-            let backward_model = Ensemble::load(&bdyn.dir, &dev)?;
-            forward_model.check_dataset(&ds)?;
-            let forward_policy = Cvae::load(&fpol.dir, &dev)?;
-            let backward_policy = Cvae::load(&bpol.dir, &dev)?;
-            let termination = termination_for(&ds.meta.env);
-            let comps = Components {
-                forward_model: &forward_model,
-                backward_model: &backward_model,
-                forward_policy: &forward_policy,
-                backward_policy: &backward_policy,
-                termination: termination.as_ref(),
-            };
+            let loaded = parts.load(&ds, &dev)?;
+            let comps = loaded.borrow();
             let started = std::time::Instant::now();
             let (buffer, stats) = cobimo_rollout::rollout(&ds, &comps, &job.rollout, rseed)?;
             let secs = started.elapsed().as_secs_f64();

@@ -100,7 +100,7 @@ pub fn load_config(path: &Path, sets: &[String], seed: Option<u64>) -> anyhow::R
 }
 
 /// The dataset file of a run: collected into the store by its recipe, or the given file.
-fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
+pub fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
     if let Some(p) = &cfg.data.path {
         return Ok(p.clone());
     }

@@ -5,6 +5,7 @@
 //! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
 //! - `cobimo rollout` — the four components and a model buffer (cmd_rollout.rs)
 //! - `cobimo learn`, `cobimo eval` — the offline learner and its evaluation (cmd_learn.rs)
+//! - `cobimo fidelity` — model rollouts replayed in the simulator (cmd_fidelity.rs)
 //! - `cobimo sweep`, `cobimo report` — grids of runs on one store, and their tables and
 //!   plots (cmd_sweep.rs, cmd_report.rs; `cargo xtask sweep | report`)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
@@ -17,6 +18,7 @@
 mod artifacts;
 mod cmd_bench;
 mod cmd_data;
+mod cmd_fidelity;
 mod cmd_learn;
 mod cmd_report;
 mod cmd_rollout;
@@ -81,6 +83,8 @@ enum Command {
     Eval(cmd_learn::EvalCmd),
     /// Measure the throughput of each stage on synthetic data.
     Bench(cmd_bench::BenchCmd),
+    /// Replay model rollouts in the simulator: error per step for each rollout kind.
+    Fidelity(cmd_fidelity::FidelityCmd),
     /// Run a grid of experiments (seeds, variants, k1/k2, learners, datasets) on one store.
     Sweep(cmd_sweep::SweepCmd),
     /// Tables (the paper's layout) and plots of a sweep's results.
@@ -117,6 +121,7 @@ fn main() -> ExitCode {
         Command::Run(cmd) => cmd.run(&cli.store),
         Command::Learn(cmd) => cmd.run(&cli.store),
         Command::Eval(cmd) => cmd.run(&cli.store),
+        Command::Fidelity(cmd) => cmd.run(&cli.store),
         Command::Sweep(cmd) => cmd.run(&cli.store),
         Command::Report(cmd) => cmd.run(&cli.store),
     };
