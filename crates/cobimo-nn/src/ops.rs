@@ -240,11 +240,10 @@ impl Mat {
     }
 }
 
-/// dst[m×n] (row-major) = (accumulate ? dst : 0) + lhs[m×k]·rhs[k×n] for each member. One
-/// member: one gemm that parallelises itself (it partitions every shape well, including the
-/// long-k products of weight gradients). Several: tasks of (member, block of rows), each a
-/// single-threaded gemm, which on two cores balances better than letting gemm split each
-/// member (PERF-NOTES).
+/// dst[m×n] (row-major) = (accumulate ? dst : 0) + lhs[m×k]·rhs[k×n] for each member, as
+/// tasks of (member, block of rows), each a single-threaded gemm: on two cores this beats
+/// letting gemm split the work itself, for ensembles (PERF-NOTES) and for one big matrix
+/// alike (CQL 3 × 256: 3.3 → 3.6 updates/s).
 #[allow(clippy::too_many_arguments)]
 fn batched_gemm(
     dst: &mut [f32],
@@ -256,6 +255,7 @@ fn batched_gemm(
     rhs: (Mat, usize),
     accumulate: bool,
 ) {
+    debug_assert_eq!(dst.len(), members * m * n);
     if m == 0 || n == 0 {
         return;
     }
@@ -294,15 +294,6 @@ fn batched_gemm(
             )
         }
     };
-    if members == 1 {
-        let par = if threads > 1 {
-            gemm::Parallelism::Rayon(threads)
-        } else {
-            gemm::Parallelism::None
-        };
-        run(dst, lhs.0, rhs.0, par);
-        return;
-    }
     // As many row blocks per member as threads, so that the tasks divide evenly whatever
     // the member count; none smaller than 32 rows.
     let blocks = threads.clamp(1, m.div_ceil(32).max(1));
