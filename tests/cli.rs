@@ -642,8 +642,34 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
     let s = dir.path().join("store");
     let s = s.to_str().unwrap();
     let config = smoke_config();
-    let first = cobimo(&["--store", s, "run", &config]);
+    let metrics = dir.path().join("stages.jsonl");
+    let m = metrics.to_str().unwrap();
+    let first = cobimo(&["--store", s, "run", &config, "--metrics", m]);
     assert!(first.status.success(), "{}", stderr(&first));
+    let stage_lines = |made: bool| {
+        let text = std::fs::read_to_string(&metrics).unwrap();
+        let lines: Vec<Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(
+            lines.len(),
+            7,
+            "dataset, 4 components, buffer, policy: {text}"
+        );
+        assert!(
+            lines
+                .iter()
+                .all(|l| l["made_now"] == made && l["key"].is_string()),
+            "{text}"
+        );
+        assert!(
+            lines
+                .iter()
+                .any(|l| l["stage"] == "buffer" && l["metrics"]["stats"].is_object())
+        );
+    };
+    stage_lines(true);
     assert!(
         stderr(&first).contains("normalised score"),
         "{}",
@@ -651,8 +677,17 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
     );
     let result: Value = serde_json::from_str(stdout(&first).lines().last().unwrap()).unwrap();
     assert!(result["score"].is_number());
-    let second = cobimo(&["--store", s, "run", &config]);
+    let second = cobimo(&["--store", s, "run", &config, "--metrics", m]);
     assert!(second.status.success());
+    stage_lines(false);
+    // The plan: nothing to make now; a new k1 needs a buffer and a policy only.
+    let plan = |extra: &[&str]| -> Value {
+        let o = cobimo(&[&["--store", s, "run", &config, "--plan"][..], extra].concat());
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_str(stdout(&o).trim()).unwrap()
+    };
+    assert_eq!(plan(&[])["to_make"], 0);
+    assert_eq!(plan(&["--set", "rollout.k1=1"])["to_make"], 2);
     assert!(
         !stderr(&second).contains("made"),
         "second run made something: {}",
@@ -936,6 +971,43 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
     ]);
     assert!(again.status.success());
     assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
+}
+
+#[test]
+fn every_shipped_experiment_and_sweep_is_valid() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let s = store.to_str().unwrap();
+    let mut sweeps = 0;
+    for e in std::fs::read_dir(root.join("sweeps")).unwrap() {
+        let path = e.unwrap().path();
+        let out = dir.path().join(path.file_stem().unwrap());
+        // --dry-run loads every point's config (so the paper's base configs too).
+        let o = cobimo(&[
+            "--store",
+            s,
+            "sweep",
+            path.to_str().unwrap(),
+            "--dry-run",
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}: {}", path.display(), stderr(&o));
+        assert!(stdout(&o).lines().count() > 1, "{}", path.display());
+        sweeps += 1;
+    }
+    assert!(sweeps >= 4);
+    for name in ["quickstart.toml", "smoke.toml"] {
+        let o = cobimo(&[
+            "--store",
+            s,
+            "run",
+            root.join(name).to_str().unwrap(),
+            "--plan",
+        ]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+    }
 }
 
 #[test]

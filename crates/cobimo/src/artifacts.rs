@@ -25,15 +25,20 @@ pub const DATASET_FILE: &str = "data.parquet";
 
 /// Puts a Parquet dataset into the store under the blake3 of its bytes (so two copies of
 /// one file are one artifact), after checking that it reads as a dataset.
-pub fn dataset_artifact(store: &Store, path: &Path) -> anyhow::Result<Artifact> {
-    let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
-    let hash = blake3::hash(&bytes).to_hex().to_string();
-    let spec = Spec::new(
+/// A dataset file's spec: its content hash, nothing else.
+pub fn dataset_spec(bytes: &[u8]) -> anyhow::Result<Spec> {
+    let hash = blake3::hash(bytes).to_hex().to_string();
+    Ok(Spec::new(
         "dataset",
         DATASET_SCHEMA,
         &serde_json::json!({ "blake3": hash }),
         0,
-    )?;
+    )?)
+}
+
+pub fn dataset_artifact(store: &Store, path: &Path) -> anyhow::Result<Artifact> {
+    let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
+    let spec = dataset_spec(&bytes)?;
     let (artifact, _) = store.get_or_make(&spec, |dir| -> anyhow::Result<Value> {
         let ds = cobimo_data::read_parquet(path)?;
         std::fs::write(dir.join(DATASET_FILE), &bytes)?;

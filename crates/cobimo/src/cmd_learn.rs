@@ -188,6 +188,28 @@ fn eval_env(env: &str) -> Option<String> {
     }
 }
 
+/// The policy's spec: the learner config (what changes the result), the evaluation
+/// environment, the derived seed, the dataset and the buffer.
+pub fn policy_spec(
+    cfg: &LearnerConfig,
+    env: Option<&str>,
+    seed: u64,
+    data: cobimo_store::Key,
+    buffer: Option<cobimo_store::Key>,
+) -> anyhow::Result<Spec> {
+    let mut spec = Spec::new(
+        "policy",
+        POLICY_SCHEMA,
+        &json!({ "learner": cfg.keyed(), "eval_env": env }),
+        derive_seed(seed, "learner"),
+    )?
+    .input(data);
+    if let Some(b) = buffer {
+        spec = spec.input(b);
+    }
+    Ok(spec)
+}
+
 /// Trains (or fetches, or resumes) a policy on D ∪ B. Checkpoints go to
 /// `<store>/.checkpoints/<key>/`, so a killed run continues from its last one and ends with
 /// the same weights as an uninterrupted run.
@@ -201,16 +223,7 @@ pub fn learn_policy(
     env: Option<&str>,
 ) -> anyhow::Result<Artifact> {
     let lseed = derive_seed(seed, "learner");
-    let mut spec = Spec::new(
-        "policy",
-        POLICY_SCHEMA,
-        &json!({ "learner": cfg.keyed(), "eval_env": env }),
-        lseed,
-    )?
-    .input(data.key());
-    if let Some(b) = buffer {
-        spec = spec.input(b.key());
-    }
+    let spec = policy_spec(cfg, env, seed, data.key(), buffer.map(|b| b.key()))?;
     let key = spec.key();
     let dev = cobimo_nn::device(device)?;
     let (artifact, outcome) = store

@@ -57,11 +57,17 @@ fn variant_of(r: &RunResult, base_variant: &str) -> String {
 /// The row a run belongs to: dataset, then every other axis but seed, variant, k1 and k2.
 fn row_of(r: &RunResult, base_dataset: &str) -> String {
     let mut parts = Vec::new();
+    // A dataset file is named by its stem (hopper-medium-v2), a recipe field by its value.
     let data: Vec<String> = r
         .axes
         .iter()
         .filter(|(k, _)| k.starts_with("data."))
-        .map(|(_, v)| text(v))
+        .map(|(k, v)| match k.as_str() {
+            "data.path" => Path::new(&text(v))
+                .file_stem()
+                .map_or(text(v), |s| s.to_string_lossy().to_string()),
+            _ => text(v),
+        })
         .collect();
     parts.push(if data.is_empty() {
         base_dataset.to_string()

@@ -176,6 +176,27 @@ impl LoadedComponents {
     }
 }
 
+/// The buffer's spec: the rollout config, its derived seed, the dataset and the four
+/// components (forward model, backward model, forward policy, backward policy).
+pub fn buffer_spec(
+    rollout: &cobimo_rollout::RolloutConfig,
+    seed: u64,
+    dataset: cobimo_store::Key,
+    components: [cobimo_store::Key; 4],
+) -> anyhow::Result<Spec> {
+    let mut spec = Spec::new(
+        "buffer",
+        BUFFER_SCHEMA,
+        &json!({ "rollout": rollout }),
+        derive_seed(seed, "rollout"),
+    )?
+    .input(dataset);
+    for k in components {
+        spec = spec.input(k);
+    }
+    Ok(spec)
+}
+
 /// Trains or fetches the four components and makes (or fetches) the buffer.
 pub fn make_buffer(
     store: &Store,
@@ -193,17 +214,12 @@ pub fn make_buffer(
         &parts.backward_policy,
     );
     let rseed = derive_seed(seed, "rollout");
-    let spec = Spec::new(
-        "buffer",
-        BUFFER_SCHEMA,
-        &json!({ "rollout": job.rollout }),
-        rseed,
-    )?
-    .input(dataset.key())
-    .input(fdyn.key())
-    .input(bdyn.key())
-    .input(fpol.key())
-    .input(bpol.key());
+    let spec = buffer_spec(
+        &job.rollout,
+        seed,
+        dataset.key(),
+        [fdyn.key(), bdyn.key(), fpol.key(), bpol.key()],
+    )?;
     let dev = cobimo_nn::device(device)?;
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {

@@ -8,7 +8,7 @@ use std::process::ExitCode;
 use anyhow::{Context, bail};
 use cobimo_cvae::CvaeConfig;
 use cobimo_env::CollectConfig;
-use cobimo_models::EnsembleConfig;
+use cobimo_models::{Direction, EnsembleConfig};
 use cobimo_rollout::RolloutConfig;
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
@@ -67,6 +67,14 @@ pub struct RunCmd {
     sets: Vec<String>,
     #[arg(long)]
     seed: Option<u64>,
+    /// Print which artifacts are cached and which would be made, and stop.
+    #[arg(long)]
+    plan: bool,
+    /// Also write one JSON line per stage here: stage, key, whether it was made now, its
+    /// making time and its manifest's metrics (the learner's per-step metrics are in the
+    /// policy's metrics.jsonl).
+    #[arg(long)]
+    metrics: Option<PathBuf>,
 }
 
 pub fn load_config(path: &Path, sets: &[String], seed: Option<u64>) -> anyhow::Result<RunConfig> {
@@ -99,14 +107,126 @@ pub fn load_config(path: &Path, sets: &[String], seed: Option<u64>) -> anyhow::R
     Ok(cfg)
 }
 
+fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
+    let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
+    Ok(Spec::new(
+        "collect",
+        COLLECT_SCHEMA,
+        recipe,
+        derive_seed(cfg.seed, "data"),
+    )?)
+}
+
+/// The artifact graph of a run, stage by stage: (stage, spec) where the spec is known
+/// without making anything upstream. A collected dataset not yet in the store leaves
+/// every later key unknown.
+fn run_graph(store: &Store, cfg: &RunConfig) -> anyhow::Result<Vec<(String, Option<Spec>)>> {
+    let mut stages = Vec::new();
+    let file = match (&cfg.data.collect, &cfg.data.path) {
+        (Some(_), _) => {
+            let spec = collect_spec(cfg)?;
+            let made = store.lookup(&spec)?.map(|a| a.path(DATASET_FILE));
+            stages.push(("collect".to_string(), Some(spec)));
+            made
+        }
+        (None, Some(p)) => Some(p.clone()),
+        (None, None) => None,
+    };
+    let dataset = match &file {
+        Some(f) => Some(crate::artifacts::dataset_spec(
+            &std::fs::read(f).with_context(|| format!("{}", f.display()))?,
+        )?),
+        None => None,
+    };
+    let data_key = dataset.as_ref().map(Spec::key);
+    stages.push(("dataset".to_string(), dataset));
+    let mut parts = Vec::new();
+    for (name, spec) in [
+        ("dynamics (forward)", Direction::Forward, true),
+        ("dynamics (backward)", Direction::Backward, true),
+        ("cvae (forward)", Direction::Forward, false),
+        ("cvae (backward)", Direction::Backward, false),
+    ]
+    .map(|(name, d, dynamics)| {
+        let spec = data_key.map(|k| {
+            if dynamics {
+                crate::cmd_train::dynamics_spec(k, d, &cfg.dynamics, cfg.seed)
+            } else {
+                crate::cmd_train::cvae_spec(k, d, &cfg.cvae, cfg.seed)
+            }
+        });
+        (name, spec)
+    }) {
+        let spec = spec.transpose()?;
+        parts.push(spec.as_ref().map(Spec::key));
+        if cfg.use_buffer {
+            stages.push((name.to_string(), spec));
+        }
+    }
+    let buffer = match (
+        cfg.use_buffer,
+        data_key,
+        parts.iter().copied().collect::<Option<Vec<_>>>(),
+    ) {
+        (true, Some(d), Some(p)) => Some(crate::cmd_rollout::buffer_spec(
+            &cfg.rollout,
+            cfg.seed,
+            d,
+            [p[0], p[1], p[2], p[3]],
+        )?),
+        _ => None,
+    };
+    let buffer_key = buffer.as_ref().map(Spec::key);
+    if cfg.use_buffer {
+        stages.push(("buffer".to_string(), buffer));
+    }
+    let policy = match (data_key, cfg.use_buffer, buffer_key) {
+        (Some(d), false, _) => Some(crate::cmd_learn::policy_spec(
+            &cfg.learner,
+            None,
+            cfg.seed,
+            d,
+            None,
+        )?),
+        (Some(d), true, Some(b)) => Some(crate::cmd_learn::policy_spec(
+            &cfg.learner,
+            None,
+            cfg.seed,
+            d,
+            Some(b),
+        )?),
+        _ => None,
+    };
+    stages.push(("policy".to_string(), policy));
+    Ok(stages)
+}
+
+/// Prints, for every stage, whether its artifact is in the store or will be made.
+fn print_plan(store: &Store, cfg: &RunConfig) -> anyhow::Result<usize> {
+    let mut to_make = 0;
+    eprintln!("plan:");
+    for (stage, spec) in run_graph(store, cfg)? {
+        let (state, key) = match &spec {
+            Some(s) => match store.lookup(s)? {
+                Some(a) => ("cached", a.key().short()),
+                None => ("to make", s.key().short()),
+            },
+            None => ("to make", "(key known once upstream is made)".to_string()),
+        };
+        to_make += (state == "to make") as usize;
+        eprintln!("  {stage:<22} {state:<8} {key}");
+    }
+    Ok(to_make)
+}
+
 /// The dataset file of a run: collected into the store by its recipe, or the given file.
 pub fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
     if let Some(p) = &cfg.data.path {
         return Ok(p.clone());
     }
     let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
-    let seed = derive_seed(cfg.seed, "data");
-    let spec = Spec::new("collect", COLLECT_SCHEMA, recipe, seed)?;
+    let spec = collect_spec(cfg)?;
+    let seed = spec.seed;
     let (a, outcome): (Artifact, _) =
         store.get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
             let ds = cobimo_env::collect(recipe, seed)?;
@@ -121,7 +241,14 @@ impl RunCmd {
     pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
         let cfg = load_config(&self.config, &self.sets, self.seed)?;
         let store = Store::open(root)?;
+        let to_make = print_plan(&store, &cfg)?;
+        if self.plan {
+            println!("{}", json!({ "to_make": to_make }));
+            return Ok(ExitCode::SUCCESS);
+        }
         let started = std::time::Instant::now();
+        let existed: std::collections::BTreeSet<cobimo_store::Key> =
+            store.list()?.into_iter().map(|m| m.key).collect();
         let file = dataset_file(&store, &cfg)?;
         let data = dataset_artifact(&store, &file)?;
         let buffer = if cfg.use_buffer {
@@ -172,6 +299,22 @@ impl RunCmd {
             );
         }
         eprintln!("run finished in {:.1}s", started.elapsed().as_secs_f64());
+        if let Some(path) = &self.metrics {
+            let mut text = String::new();
+            for (name, a) in &stages {
+                let line = json!({
+                    "stage": name,
+                    "kind": a.manifest.kind,
+                    "key": a.key().to_string(),
+                    "made_now": !existed.contains(&a.key()),
+                    "wall_time_s": a.manifest.wall_time_s,
+                    "metrics": a.manifest.metrics,
+                });
+                text.push_str(&line.to_string());
+                text.push('\n');
+            }
+            cobimo_store::write_atomic(path, |f| std::io::Write::write_all(f, text.as_bytes()))?;
+        }
         let keys: serde_json::Map<String, serde_json::Value> = stages
             .iter()
             .map(|(name, a)| (name.clone(), json!(a.key().to_string())))

@@ -69,17 +69,14 @@ impl TrainCmd {
     }
 }
 
-/// A component of the dataset at `data` in the store: kind, schema and keyed config, with
-/// its seed derived as `<kind>/<direction>`; `make` trains it on the dataset into a folder.
-#[allow(clippy::too_many_arguments)]
+/// A component of the dataset at `data` in the store, of the spec `spec` makes from the
+/// dataset's key; `make` trains it on the dataset (with the spec's seed) into a folder.
 fn component(
     store: &Store,
     data: &Path,
-    (kind, schema): (&str, u32),
-    config: serde_json::Value,
     direction: Direction,
-    seed: u64,
     device: &str,
+    spec: impl FnOnce(cobimo_store::Key) -> anyhow::Result<Spec>,
     make: impl FnOnce(
         &cobimo_data::Dataset,
         u64,
@@ -88,8 +85,8 @@ fn component(
     ) -> anyhow::Result<serde_json::Value>,
 ) -> anyhow::Result<cobimo_store::Artifact> {
     let dataset = dataset_artifact(store, data)?;
-    let seed = derive_seed(seed, &format!("{kind}/{}", direction.as_str()));
-    let spec = Spec::new(kind, schema, &config, seed)?.input(dataset.key());
+    let spec = spec(dataset.key())?;
+    let (kind, seed) = (spec.kind.clone(), spec.seed);
     let dev = cobimo_nn::device(device)?;
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
@@ -97,8 +94,47 @@ fn component(
             make(&ds, seed, &dev, dir)
         })
         .with_context(|| format!("training the {} {kind}", direction.as_str()))?;
-    report(kind, &artifact, outcome);
+    report(&kind, &artifact, outcome);
     Ok(artifact)
+}
+
+/// A component's spec: kind, schema, keyed config, the seed derived as
+/// `<kind>/<direction>`, and the dataset.
+fn component_spec(
+    (kind, schema): (&str, u32),
+    config: &serde_json::Value,
+    direction: Direction,
+    seed: u64,
+    dataset: cobimo_store::Key,
+) -> anyhow::Result<Spec> {
+    let seed = derive_seed(seed, &format!("{kind}/{}", direction.as_str()));
+    Ok(Spec::new(kind, schema, config, seed)?.input(dataset))
+}
+
+pub fn dynamics_spec(
+    dataset: cobimo_store::Key,
+    direction: Direction,
+    config: &EnsembleConfig,
+    seed: u64,
+) -> anyhow::Result<Spec> {
+    let keyed = json!({"direction": direction, "ensemble": config});
+    component_spec(
+        ("dynamics", DYNAMICS_SCHEMA),
+        &keyed,
+        direction,
+        seed,
+        dataset,
+    )
+}
+
+pub fn cvae_spec(
+    dataset: cobimo_store::Key,
+    direction: Direction,
+    config: &CvaeConfig,
+    seed: u64,
+) -> anyhow::Result<Spec> {
+    let keyed = json!({"direction": direction, "cvae": config});
+    component_spec(("cvae", CVAE_SCHEMA), &keyed, direction, seed, dataset)
 }
 
 pub fn train_dynamics(
@@ -109,15 +145,12 @@ pub fn train_dynamics(
     seed: u64,
     device: &str,
 ) -> anyhow::Result<cobimo_store::Artifact> {
-    let keyed = json!({"direction": direction, "ensemble": config});
     component(
         store,
         data,
-        ("dynamics", DYNAMICS_SCHEMA),
-        keyed,
         direction,
-        seed,
         device,
+        |k| dynamics_spec(k, direction, config, seed),
         |ds, seed, dev, dir| {
             let model = Ensemble::train(ds, direction, config, seed, dev)?;
             model.save(dir)?;
@@ -143,15 +176,12 @@ pub fn train_cvae(
     seed: u64,
     device: &str,
 ) -> anyhow::Result<cobimo_store::Artifact> {
-    let keyed = json!({"direction": direction, "cvae": config});
     component(
         store,
         data,
-        ("cvae", CVAE_SCHEMA),
-        keyed,
         direction,
-        seed,
         device,
+        |k| cvae_spec(k, direction, config, seed),
         |ds, seed, dev, dir| {
             let model = Cvae::train(ds, direction, config, seed, dev)?;
             model.save(dir)?;
