@@ -916,18 +916,20 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
     let dir = tempfile::tempdir().unwrap();
     let store = dir.path().join("store");
     let out = dir.path().join("fidelity");
-    let o = cobimo(&[
+    let config = smoke_config();
+    let args = [
         "--store",
         store.to_str().unwrap(),
         "fidelity",
-        &smoke_config(),
+        &config,
         "--starts",
         "40",
         "--horizon",
         "3",
         "--out",
         out.to_str().unwrap(),
-    ]);
+    ];
+    let o = cobimo(&args);
     assert!(o.status.success(), "{}", stderr(&o));
     let rows: Vec<Value> =
         serde_json::from_str(&std::fs::read_to_string(out.join("fidelity.json")).unwrap()).unwrap();
@@ -957,18 +959,7 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
             .contains("<polyline")
     );
     // The components came from (and stay in) the store: a second call trains nothing.
-    let again = cobimo(&[
-        "--store",
-        store.to_str().unwrap(),
-        "fidelity",
-        &smoke_config(),
-        "--starts",
-        "40",
-        "--horizon",
-        "3",
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let again = cobimo(&args);
     assert!(again.status.success());
     assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
 }

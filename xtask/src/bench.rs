@@ -31,17 +31,11 @@ fn read_figures(path: &Path) -> anyhow::Result<Vec<Value>> {
 
 impl Bench {
     pub fn run(self) -> anyhow::Result<()> {
-        let status = Command::new(env!("CARGO"))
-            .args(["build", "--release", "--quiet", "-p", "cobimo"])
-            .status()
-            .context("cargo build")?;
-        if !status.success() {
-            bail!("building the release binary failed");
-        }
+        let exe = crate::delegate::build_release()?;
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         let tmp = tempfile_dir()?;
         let ours_json = tmp.join("cobimo.json");
-        let mut cmd = Command::new(root.join("target/release/cobimo"));
+        let mut cmd = Command::new(exe);
         cmd.args(["--log-level", "warn", "bench", "--repeats"])
             .arg(self.repeats.to_string())
             .arg("--json")

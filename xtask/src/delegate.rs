@@ -2,12 +2,13 @@
 //! hand it the arguments (`cobimo sweep`, `cobimo report`), so sweeps always run optimised
 //! code and xtask itself links none of the numeric crates.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use anyhow::{Context, bail};
 
-pub fn release_cobimo(subcommand: &str, args: &[String]) -> anyhow::Result<()> {
+/// Builds the release `cobimo` binary; returns its path.
+pub fn build_release() -> anyhow::Result<PathBuf> {
     let status = Command::new(env!("CARGO"))
         .args(["build", "--release", "--quiet", "-p", "cobimo"])
         .status()
@@ -15,7 +16,11 @@ pub fn release_cobimo(subcommand: &str, args: &[String]) -> anyhow::Result<()> {
     if !status.success() {
         bail!("building the release binary failed");
     }
-    let exe = Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/cobimo");
+    Ok(Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/cobimo"))
+}
+
+pub fn release_cobimo(subcommand: &str, args: &[String]) -> anyhow::Result<()> {
+    let exe = build_release()?;
     let status = Command::new(exe)
         .arg(subcommand)
         .args(args)

@@ -10,7 +10,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::learner::{Algo, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of};
+use crate::learner::{
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+};
 use crate::nets::{noise, scalar, sizes};
 use crate::sampler::Batch;
 
@@ -51,14 +53,10 @@ impl Default for BcConfig {
 
 pub struct Bc {
     pub config: BcConfig,
-    obs_dim: usize,
-    act_dim: usize,
+    core: LearnerCore,
     max_action: Vec<f32>,
     net: Mlp,
     opt: Adam,
-    rng: ChaCha8Rng,
-    steps: u64,
-    device: Device,
 }
 
 impl Bc {
@@ -84,20 +82,16 @@ impl Bc {
         Ok(Bc {
             opt: Adam::new(net.vars(), config.lr)?,
             config: config.clone(),
-            obs_dim,
-            act_dim,
+            core: LearnerCore::new(obs_dim, act_dim, rng, device),
             max_action,
             net,
-            rng,
-            steps: 0,
-            device: device.clone(),
         })
     }
 
     /// (mean action, log σ if Gaussian) for states `[B, od]`.
     fn forward(&self, s: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
-        let ad = self.act_dim;
-        let m = Tensor::from_slice(&self.max_action, ad, &self.device)?;
+        let ad = self.core.act_dim;
+        let m = Tensor::from_slice(&self.max_action, ad, &self.core.device)?;
         let h = self.net.forward(s)?;
         let mean = h.narrow(D::Minus1, 0, ad)?.tanh()?.broadcast_mul(&m)?;
         let log_std = match self.config.policy {
@@ -109,8 +103,8 @@ impl Bc {
 
     /// The policy's σ per action dimension at `obs` (Gaussian only; for tests).
     pub fn std(&self, obs: &[f32]) -> Result<Option<Vec<f32>>> {
-        let rows = rows_of(obs, self.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
         Ok(match self.forward(&s)?.1 {
             Some(l) => Some(l.exp()?.flatten_all()?.to_vec1()?),
             None => None,
@@ -119,12 +113,16 @@ impl Bc {
 }
 
 impl OfflineLearner for Bc {
-    fn algo(&self) -> Algo {
-        Algo::Bc
+    fn core(&self) -> &LearnerCore {
+        &self.core
     }
 
-    fn dims(&self) -> (usize, usize) {
-        (self.obs_dim, self.act_dim)
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn algo(&self) -> Algo {
+        Algo::Bc
     }
 
     fn config_value(&self) -> serde_json::Value {
@@ -150,7 +148,7 @@ impl OfflineLearner for Bc {
             }
         };
         self.opt.backward_step(&loss)?;
-        self.steps += 1;
+        self.core.steps += 1;
         let mut metrics = Metrics::new();
         metrics.insert("bc_loss".into(), scalar(&loss)?);
         metrics.insert("model_fraction".into(), batch.model_fraction);
@@ -159,13 +157,18 @@ impl OfflineLearner for Bc {
 
     /// The mean action, or (Gaussian) a sample clipped to the action bounds.
     fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
         let (mean, log_std) = self.forward(&s)?;
         let a = match (deterministic, log_std) {
             (false, Some(l)) => {
-                let m = Tensor::from_slice(&self.max_action, self.act_dim, &self.device)?;
-                let eps = noise(&mut self.rng, rows, self.act_dim, &self.device)?;
+                let m = Tensor::from_slice(&self.max_action, self.core.act_dim, &self.core.device)?;
+                let eps = noise(
+                    &mut self.core.rng,
+                    rows,
+                    self.core.act_dim,
+                    &self.core.device,
+                )?;
                 (mean + (l.exp()? * eps)?)?
                     .broadcast_maximum(&m.neg()?)?
                     .broadcast_minimum(&m)?
@@ -175,20 +178,12 @@ impl OfflineLearner for Bc {
         Ok(a.flatten_all()?.to_vec1()?)
     }
 
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn rng(&mut self) -> &mut ChaCha8Rng {
-        &mut self.rng
-    }
-
     fn state(&mut self) -> LearnerState<'_> {
         LearnerState {
             params: self.net.named_vars("policy"),
             optimisers: vec![("policy", &mut self.opt)],
-            rng: &mut self.rng,
-            steps: &mut self.steps,
+            rng: &mut self.core.rng,
+            steps: &mut self.core.steps,
         }
     }
 }

@@ -12,7 +12,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::learner::{Algo, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of};
+use crate::learner::{
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+};
 use crate::nets::{TwinCritic, noise, repeat_rows, scalar, sizes};
 use crate::sampler::Batch;
 
@@ -83,8 +85,7 @@ struct Perturbation {
 
 pub struct Bcq {
     pub config: BcqConfig,
-    obs_dim: usize,
-    act_dim: usize,
+    core: LearnerCore,
     max_action: Vec<f32>,
     actor: Perturbation,
     critic: TwinCritic,
@@ -92,9 +93,6 @@ pub struct Bcq {
     actor_opt: Adam,
     critic_opt: Adam,
     vae_opt: Adam,
-    rng: ChaCha8Rng,
-    steps: u64,
-    device: Device,
 }
 
 impl Bcq {
@@ -132,20 +130,16 @@ impl Bcq {
             critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
             vae_opt: Adam::new(vae.vars(), config.vae_lr)?,
             config: config.clone(),
-            obs_dim,
-            act_dim,
+            core: LearnerCore::new(obs_dim, act_dim, rng, device),
             max_action,
             actor,
             critic,
             vae,
-            rng,
-            steps: 0,
-            device: device.clone(),
         })
     }
 
     fn perturb(&self, net: &Mlp, s: &Tensor, a: &Tensor) -> Result<Tensor> {
-        let m = Tensor::from_slice(&self.max_action, self.act_dim, &self.device)?;
+        let m = Tensor::from_slice(&self.max_action, self.core.act_dim, &self.core.device)?;
         let delta = net
             .forward(&Tensor::cat(&[s, a], 1)?)?
             .tanh()?
@@ -174,12 +168,16 @@ impl Bcq {
 }
 
 impl OfflineLearner for Bcq {
-    fn algo(&self) -> Algo {
-        Algo::Bcq
+    fn core(&self) -> &LearnerCore {
+        &self.core
     }
 
-    fn dims(&self) -> (usize, usize) {
-        (self.obs_dim, self.act_dim)
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn algo(&self) -> Algo {
+        Algo::Bcq
     }
 
     fn config_value(&self) -> serde_json::Value {
@@ -199,7 +197,12 @@ impl OfflineLearner for Bcq {
         let (s, a) = (&batch.obs, &batch.actions);
         let mut metrics = Metrics::new();
 
-        let eps = noise(&mut self.rng, b, self.vae.latent_dim, &self.device)?;
+        let eps = noise(
+            &mut self.core.rng,
+            b,
+            self.vae.latent_dim,
+            &self.core.device,
+        )?;
         let (rec, kl) = self.vae.losses(s, a, &eps)?;
         self.vae_opt
             .backward_step(&(&rec + (&kl * cfg.kl_weight)?)?)?;
@@ -208,14 +211,14 @@ impl OfflineLearner for Bcq {
 
         // y = r + γ(1 − done)·max over n proposals of λ·min Q̄ + (1 − λ)·max Q̄.
         let n = cfg.target_samples;
-        let mut rng = self.rng.clone();
+        let mut rng = self.core.rng.clone();
         let s2_rep = repeat_rows(&batch.next_obs, n)?;
         let a2 = self.perturb(
             &self.actor.target,
             &s2_rep,
             &self.propose(&s2_rep, &mut rng)?,
         )?;
-        self.rng = rng;
+        self.core.rng = rng;
         let q2 = TwinCritic::mix(&self.critic.targets(&s2_rep, &a2)?, cfg.lambda)?
             .reshape((b, n))?
             .max(D::Minus1)?;
@@ -229,9 +232,9 @@ impl OfflineLearner for Bcq {
         metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
 
         // Actor: maximise Q1 of the perturbed proposal; the VAE is not trained by it.
-        let mut rng = self.rng.clone();
+        let mut rng = self.core.rng.clone();
         let proposal = self.propose(s, &mut rng)?.detach();
-        self.rng = rng;
+        self.core.rng = rng;
         let perturbed = self.perturb(&self.actor.net, s, &proposal)?;
         let actor_loss = TwinCritic::value(&self.critic.q[0], s, &perturbed)?
             .mean_all()?
@@ -243,7 +246,7 @@ impl OfflineLearner for Bcq {
         self.critic.soft_update(cfg.tau)?;
         self.actor.target.soft_update(&self.actor.net, cfg.tau)?;
         metrics.insert("model_fraction".into(), batch.model_fraction);
-        self.steps += 1;
+        self.core.steps += 1;
         Ok(metrics)
     }
 
@@ -251,27 +254,19 @@ impl OfflineLearner for Bcq {
     /// highest Q1. Deterministic mode draws the proposals from a generator seeded by the
     /// step count, so it is repeatable and leaves the training stream alone.
     fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
         let n = self.config.act_samples.max(1);
         let mut rng = if deterministic {
-            ChaCha8Rng::seed_from_u64(self.steps)
+            ChaCha8Rng::seed_from_u64(self.core.steps)
         } else {
-            self.rng.clone()
+            self.core.rng.clone()
         };
         let (a, q) = self.candidates(&s, n, &mut rng)?;
         if !deterministic {
-            self.rng = rng;
+            self.core.rng = rng;
         }
-        pick_best(&a, &q, self.act_dim)
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn rng(&mut self) -> &mut ChaCha8Rng {
-        &mut self.rng
+        pick_best(&a, &q, self.core.act_dim)
     }
 
     fn state(&mut self) -> LearnerState<'_> {
@@ -286,8 +281,8 @@ impl OfflineLearner for Bcq {
                 ("critic", &mut self.critic_opt),
                 ("vae", &mut self.vae_opt),
             ],
-            rng: &mut self.rng,
-            steps: &mut self.steps,
+            rng: &mut self.core.rng,
+            steps: &mut self.core.steps,
         }
     }
 }

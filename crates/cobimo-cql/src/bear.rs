@@ -15,7 +15,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::bcq::pick_best;
 use crate::error::{LearnError, Result};
-use crate::learner::{Algo, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of};
+use crate::learner::{
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+};
 use crate::nets::{TanhGaussian, TwinCritic, noise, repeat_rows, scalar};
 use crate::sampler::Batch;
 
@@ -119,8 +121,7 @@ pub fn mmd(x: &Tensor, y: &Tensor, kernel: MmdKernel, sigma: f64) -> Result<Tens
 
 pub struct Bear {
     pub config: BearConfig,
-    obs_dim: usize,
-    act_dim: usize,
+    core: LearnerCore,
     actor: TanhGaussian,
     critic: TwinCritic,
     vae: CvaeNet,
@@ -131,9 +132,6 @@ pub struct Bear {
     vae_opt: Adam,
     temperature_opt: Adam,
     multiplier_opt: Adam,
-    rng: ChaCha8Rng,
-    steps: u64,
-    device: Device,
 }
 
 impl Bear {
@@ -188,34 +186,39 @@ impl Bear {
             temperature_opt: Adam::new(vec![log_temperature.clone()], config.temperature_lr)?,
             multiplier_opt: Adam::new(vec![log_multiplier.clone()], config.multiplier_lr)?,
             config: config.clone(),
-            obs_dim,
-            act_dim,
+            core: LearnerCore::new(obs_dim, act_dim, rng, device),
             actor,
             critic,
             vae,
             log_temperature,
             log_multiplier,
-            rng,
-            steps: 0,
-            device: device.clone(),
         })
     }
 
     /// n actor samples per state of `s` (`[B·n, …]`, rows grouped by state).
     fn sample_n(&mut self, s: &Tensor, n: usize) -> Result<crate::nets::Sample> {
         let s_rep = repeat_rows(s, n)?;
-        let eps = noise(&mut self.rng, s_rep.dims2()?.0, self.act_dim, &self.device)?;
+        let eps = noise(
+            &mut self.core.rng,
+            s_rep.dims2()?.0,
+            self.core.act_dim,
+            &self.core.device,
+        )?;
         self.actor.sample(&s_rep, &eps)
     }
 }
 
 impl OfflineLearner for Bear {
-    fn algo(&self) -> Algo {
-        Algo::Bear
+    fn core(&self) -> &LearnerCore {
+        &self.core
     }
 
-    fn dims(&self) -> (usize, usize) {
-        (self.obs_dim, self.act_dim)
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn algo(&self) -> Algo {
+        Algo::Bear
     }
 
     fn config_value(&self) -> serde_json::Value {
@@ -233,10 +236,15 @@ impl OfflineLearner for Bear {
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let b = batch.rewards.dims1()?;
-        let (s, a, ad) = (&batch.obs, &batch.actions, self.act_dim);
+        let (s, a, ad) = (&batch.obs, &batch.actions, self.core.act_dim);
         let mut metrics = Metrics::new();
 
-        let eps = noise(&mut self.rng, b, self.vae.latent_dim, &self.device)?;
+        let eps = noise(
+            &mut self.core.rng,
+            b,
+            self.vae.latent_dim,
+            &self.core.device,
+        )?;
         let (rec, kl) = self.vae.losses(s, a, &eps)?;
         self.vae_opt
             .backward_step(&(&rec + (&kl * cfg.kl_weight)?)?)?;
@@ -272,7 +280,7 @@ impl OfflineLearner for Bear {
         // MMD between the actor and the imitator, both before their squash (BEAR's code).
         let k = cfg.mmd_samples;
         let s_rep = repeat_rows(s, k)?;
-        let z = self.vae.clipped_latent(&mut self.rng, b * k, 0.5)?;
+        let z = self.vae.clipped_latent(&mut self.core.rng, b * k, 0.5)?;
         let behaviour = self
             .vae
             .decode_raw(&s_rep, &z)?
@@ -289,9 +297,9 @@ impl OfflineLearner for Bear {
         let constraint = (&dist - cfg.mmd_threshold)?.broadcast_mul(&multiplier.detach())?;
 
         // Actor: α log π − min Q + multiplier·(MMD − ε); the constraint alone in warm-up.
-        let eps = noise(&mut self.rng, b, ad, &self.device)?;
+        let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
         let pi = self.actor.sample(s, &eps)?;
-        let actor_loss = if self.steps < cfg.warmup_steps {
+        let actor_loss = if self.core.steps < cfg.warmup_steps {
             constraint.mean_all()?
         } else {
             let q_pi = TwinCritic::mix(&self.critic.both(s, &pi.action)?, 1.0)?;
@@ -331,7 +339,7 @@ impl OfflineLearner for Bear {
 
         self.critic.soft_update(cfg.tau)?;
         metrics.insert("model_fraction".into(), batch.model_fraction);
-        self.steps += 1;
+        self.core.steps += 1;
         Ok(metrics)
     }
 
@@ -339,27 +347,23 @@ impl OfflineLearner for Bear {
     /// mode draws them from a generator seeded by the step count (repeatable, training
     /// stream untouched).
     fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
         let n = self.config.act_samples.max(1);
-        let saved = deterministic
-            .then(|| std::mem::replace(&mut self.rng, ChaCha8Rng::seed_from_u64(self.steps)));
+        let saved = deterministic.then(|| {
+            std::mem::replace(
+                &mut self.core.rng,
+                ChaCha8Rng::seed_from_u64(self.core.steps),
+            )
+        });
         let sample = self.sample_n(&s, n);
         if let Some(r) = saved {
-            self.rng = r;
+            self.core.rng = r;
         }
         let a = sample?.action;
         let q =
             TwinCritic::value(&self.critic.q[0], &repeat_rows(&s, n)?, &a)?.reshape((rows, n))?;
-        pick_best(&a, &q, self.act_dim)
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn rng(&mut self) -> &mut ChaCha8Rng {
-        &mut self.rng
+        pick_best(&a, &q, self.core.act_dim)
     }
 
     fn state(&mut self) -> LearnerState<'_> {
@@ -377,8 +381,8 @@ impl OfflineLearner for Bear {
                 ("temperature", &mut self.temperature_opt),
                 ("multiplier", &mut self.multiplier_opt),
             ],
-            rng: &mut self.rng,
-            steps: &mut self.steps,
+            rng: &mut self.core.rng,
+            steps: &mut self.core.steps,
         }
     }
 }

@@ -12,7 +12,9 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
-use crate::learner::{Algo, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of};
+use crate::learner::{
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+};
 use crate::nets::{TanhGaussian, TwinCritic, noise, repeat_rows, scalar};
 use crate::sampler::Batch;
 
@@ -113,8 +115,7 @@ pub fn cql_penalty(p: &PenaltyInputs, temperature: f64) -> Result<Tensor> {
 
 pub struct Cql {
     pub config: CqlConfig,
-    obs_dim: usize,
-    act_dim: usize,
+    core: LearnerCore,
     actor: TanhGaussian,
     critic: TwinCritic,
     log_alpha: Var,
@@ -123,9 +124,6 @@ pub struct Cql {
     critic_opt: Adam,
     alpha_opt: Adam,
     cql_alpha_opt: Adam,
-    rng: ChaCha8Rng,
-    steps: u64,
-    device: Device,
 }
 
 impl Cql {
@@ -158,15 +156,11 @@ impl Cql {
             alpha_opt: Adam::new(vec![log_alpha.clone()], config.alpha_lr)?,
             cql_alpha_opt: Adam::new(vec![log_cql_alpha.clone()], config.critic_lr)?,
             config: config.clone(),
-            obs_dim,
-            act_dim,
+            core: LearnerCore::new(obs_dim, act_dim, rng, device),
             actor,
             critic,
             log_alpha,
             log_cql_alpha,
-            rng,
-            steps: 0,
-            device: device.clone(),
         })
     }
 
@@ -176,20 +170,24 @@ impl Cql {
 
     /// Mean of min(Q1, Q2) at the given states and actions (for tests and diagnostics).
     pub fn q_values(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
-        let a = Tensor::from_slice(actions, (rows, self.act_dim), &self.device)?;
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
+        let a = Tensor::from_slice(actions, (rows, self.core.act_dim), &self.core.device)?;
         Ok(TwinCritic::mix(&self.critic.both(&s, &a)?, 1.0)?.to_vec1()?)
     }
 }
 
 impl OfflineLearner for Cql {
-    fn algo(&self) -> Algo {
-        Algo::Cql
+    fn core(&self) -> &LearnerCore {
+        &self.core
     }
 
-    fn dims(&self) -> (usize, usize) {
-        (self.obs_dim, self.act_dim)
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn algo(&self) -> Algo {
+        Algo::Cql
     }
 
     fn config_value(&self) -> serde_json::Value {
@@ -206,12 +204,12 @@ impl OfflineLearner for Cql {
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let b = batch.rewards.dims1()?;
-        let (ad, n) = (self.act_dim, cfg.num_actions);
+        let (ad, n) = (self.core.act_dim, cfg.num_actions);
         let s = &batch.obs;
         let mut metrics = Metrics::new();
 
         // Actor and temperature (SAC), against the critics before their update.
-        let eps = noise(&mut self.rng, b, ad, &self.device)?;
+        let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
         let pi = self.actor.sample(s, &eps)?;
         let alpha = self.alpha()?.detach();
         let q_pi = TwinCritic::mix(&self.critic.both(s, &pi.action)?, 1.0)?;
@@ -238,7 +236,7 @@ impl OfflineLearner for Cql {
         let s_rep = repeat_rows(s, n)?;
         let s2_rep = repeat_rows(&batch.next_obs, n)?;
         let inputs = Tensor::cat(&[&batch.next_obs, &s_rep, &s2_rep], 0)?;
-        let eps = noise(&mut self.rng, b + 2 * b * n, ad, &self.device)?;
+        let eps = noise(&mut self.core.rng, b + 2 * b * n, ad, &self.core.device)?;
         let all = self.actor.sample(&inputs, &eps)?;
         let (acts, logps) = (all.action.detach(), all.log_prob.detach());
         let a2 = acts.narrow(0, 0, b)?;
@@ -260,15 +258,15 @@ impl OfflineLearner for Cql {
         let max_action = self.actor.max_action.clone();
         let rand: Vec<f32> = (0..b * n)
             .flat_map(|_| max_action.clone())
-            .map(|m| self.rng.random_range(-m..=m))
+            .map(|m| self.core.rng.random_range(-m..=m))
             .collect();
-        let a_rand = Tensor::from_vec(rand, (b * n, ad), &self.device)?;
+        let a_rand = Tensor::from_vec(rand, (b * n, ad), &self.core.device)?;
         let log_uniform: f64 = max_action.iter().map(|m| -(2.0 * *m as f64).ln()).sum();
 
         // One critic pass per critic over [data; uniform; current; next] actions.
         let s_all = Tensor::cat(&[s, &s_rep, &s_rep, &s_rep], 0)?;
         let a_all = Tensor::cat(&[&batch.actions, &a_rand, &a_curr, &a_next], 0)?;
-        let mut critic_loss = Tensor::zeros((), candle_core::DType::F32, &self.device)?;
+        let mut critic_loss = Tensor::zeros((), candle_core::DType::F32, &self.core.device)?;
         let cql_alpha = self
             .log_cql_alpha
             .as_tensor()
@@ -313,29 +311,26 @@ impl OfflineLearner for Cql {
         }
         self.critic.soft_update(cfg.tau)?;
         metrics.insert("model_fraction".into(), batch.model_fraction);
-        self.steps += 1;
+        self.core.steps += 1;
         Ok(metrics)
     }
 
     /// The tanh of the mean, or a sample.
     fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.obs_dim), &self.device)?;
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
         let a = if deterministic {
             self.actor.mode(&s)?
         } else {
-            let eps = noise(&mut self.rng, rows, self.act_dim, &self.device)?;
+            let eps = noise(
+                &mut self.core.rng,
+                rows,
+                self.core.act_dim,
+                &self.core.device,
+            )?;
             self.actor.sample(&s, &eps)?.action
         };
         Ok(a.flatten_all()?.to_vec1()?)
-    }
-
-    fn steps(&self) -> u64 {
-        self.steps
-    }
-
-    fn rng(&mut self) -> &mut ChaCha8Rng {
-        &mut self.rng
     }
 
     fn state(&mut self) -> LearnerState<'_> {
@@ -351,8 +346,8 @@ impl OfflineLearner for Cql {
                 ("alpha", &mut self.alpha_opt),
                 ("cql_alpha", &mut self.cql_alpha_opt),
             ],
-            rng: &mut self.rng,
-            steps: &mut self.steps,
+            rng: &mut self.core.rng,
+            steps: &mut self.core.steps,
         }
     }
 }

@@ -69,13 +69,40 @@ pub struct LearnerState<'a> {
     pub steps: &'a mut u64,
 }
 
+/// What every learner holds besides its networks: dimensions, the generator every random
+/// draw comes from, the step count and the device.
+#[derive(Debug, Clone)]
+pub struct LearnerCore {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub rng: ChaCha8Rng,
+    pub steps: u64,
+    pub device: Device,
+}
+
+impl LearnerCore {
+    pub fn new(obs_dim: usize, act_dim: usize, rng: ChaCha8Rng, device: &Device) -> Self {
+        LearnerCore {
+            obs_dim,
+            act_dim,
+            rng,
+            steps: 0,
+            device: device.clone(),
+        }
+    }
+}
+
 /// An offline learner: gradient steps on minibatches of D ∪ B, and a policy to act with.
 /// The training loop, sampling, checkpoints and evaluation are written once, outside it
 /// ([`crate::train`]).
 pub trait OfflineLearner {
     fn algo(&self) -> Algo;
+    fn core(&self) -> &LearnerCore;
+    fn core_mut(&mut self) -> &mut LearnerCore;
     /// (observation, action) dimensions.
-    fn dims(&self) -> (usize, usize);
+    fn dims(&self) -> (usize, usize) {
+        (self.core().obs_dim, self.core().act_dim)
+    }
     /// The algorithm's config, as JSON (what [`build`] takes back).
     fn config_value(&self) -> Value;
     /// Rows per minibatch.
@@ -86,10 +113,14 @@ pub trait OfflineLearner {
     /// `deterministic` (without touching the training generator), else a sample.
     fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>>;
     /// Gradient steps taken.
-    fn steps(&self) -> u64;
+    fn steps(&self) -> u64 {
+        self.core().steps
+    }
     /// The learner's generator: minibatch sampling draws from it too, so a checkpoint
     /// resumes the exact stream.
-    fn rng(&mut self) -> &mut ChaCha8Rng;
+    fn rng(&mut self) -> &mut ChaCha8Rng {
+        &mut self.core_mut().rng
+    }
     fn state(&mut self) -> LearnerState<'_>;
 }
 

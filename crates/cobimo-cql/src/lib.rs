@@ -42,8 +42,8 @@ pub use bear::{Bear, BearConfig, MmdKernel, mmd};
 pub use cql::{Cql, CqlConfig, PenaltyInputs, cql_penalty};
 pub use error::{LearnError, Result};
 pub use learner::{
-    Algo, LearnerState, META_FILE, Metrics, OfflineLearner, WEIGHTS_FILE, build, load, save,
-    saved_algo,
+    Algo, LearnerCore, LearnerState, META_FILE, Metrics, OfflineLearner, WEIGHTS_FILE, build, load,
+    save, saved_algo,
 };
 pub use sampler::{Batch, UnionSampler};
 pub use train::{EvalHook, EvalPoint, LoopConfig, Trained, train};
