@@ -1,6 +1,7 @@
 //! End-to-end tests of the `cobimo` binary: every command a user types, with its exit code
 //! and what it prints, including the failures.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -999,6 +1000,188 @@ fn every_shipped_experiment_and_sweep_is_valid() {
         ]);
         assert!(o.status.success(), "{name}: {}", stderr(&o));
     }
+}
+
+/// The daemons of a single-node Slurm under a folder, stopped by pid when dropped (also
+/// when the test fails).
+struct Slurm {
+    dir: PathBuf,
+    conf: PathBuf,
+}
+
+impl Slurm {
+    fn scripts() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts")
+    }
+
+    fn up(dir: &Path) -> Slurm {
+        let port = 20000 + (std::process::id() % 20000) as u16 * 2;
+        let o = Command::new("bash")
+            .arg(Self::scripts().join("slurm-up.sh"))
+            .arg(dir)
+            .arg(port.to_string())
+            .output()
+            .unwrap();
+        let slurm = Slurm {
+            dir: dir.to_path_buf(),
+            conf: dir.join("slurm.conf"),
+        };
+        assert!(
+            o.status.success(),
+            "slurm-up: {}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        slurm
+    }
+}
+
+impl Drop for Slurm {
+    fn drop(&mut self) {
+        let _ = Command::new("bash")
+            .arg(Self::scripts().join("slurm-down.sh"))
+            .arg(&self.dir)
+            .status();
+    }
+}
+
+#[test]
+fn a_slurm_sweep_matches_a_local_one() {
+    if Command::new("slurmctld").arg("-V").output().is_err() {
+        eprintln!("skipping: Slurm is not installed (cargo xtask setup installs it)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let slurm = Slurm::up(&dir.path().join("slurm"));
+    let sweep = dir.path().join("two-by-two.toml");
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[set]\n\"learner.eval_every\" = 20\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"bimo\"]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    let sweep_cmd = |backend: &str, extra: &[&str]| {
+        let store = dir.path().join(format!("store-{backend}"));
+        let out = dir.path().join(format!("results-{backend}"));
+        let mut c = Command::new(env!("CARGO_BIN_EXE_cobimo"));
+        c.env("SLURM_CONF", &slurm.conf).args([
+            "--store",
+            store.to_str().unwrap(),
+            "sweep",
+            sweep.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        c.args(extra);
+        (c.output().unwrap(), out)
+    };
+    let (local, local_out) = sweep_cmd("local", &[]);
+    assert!(local.status.success(), "{}", stderr(&local));
+    let (submitted, slurm_out) = sweep_cmd("slurm", &["--backend", "slurm", "--max-parallel", "2"]);
+    assert!(submitted.status.success(), "{}", stderr(&submitted));
+    // Watch it with --status until all four are done (or fail the test after 5 minutes).
+    let started = std::time::Instant::now();
+    loop {
+        let (st, _) = sweep_cmd("slurm", &["--status"]);
+        assert!(st.status.success(), "{}", stderr(&st));
+        let counts: Value = serde_json::from_str(stdout(&st).trim()).unwrap();
+        if counts["done"] == 4 {
+            break;
+        }
+        assert_eq!(counts["failed"], 0, "{counts}");
+        assert!(
+            started.elapsed().as_secs() < 300,
+            "Slurm sweep not done: {counts}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    }
+    // Each seed's components were made once, by one of the array's tasks.
+    let logs: String = std::fs::read_dir(slurm_out.join("logs"))
+        .unwrap()
+        .map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap())
+        .collect();
+    for (stage, want) in [("dynamics", 4), ("cvae", 4), ("buffer", 4), ("policy", 4)] {
+        assert_eq!(
+            logs.matches(&format!("{stage}: made")).count(),
+            want,
+            "{stage}:\n{logs}"
+        );
+    }
+    // Same runs, same artifact keys, same scores as the local backend.
+    let results = |out: &Path| -> BTreeMap<String, (Value, Value)> {
+        std::fs::read_dir(out.join("results.d"))
+            .unwrap()
+            .map(|e| {
+                let r: Value =
+                    serde_json::from_str(&std::fs::read_to_string(e.unwrap().path()).unwrap())
+                        .unwrap();
+                (
+                    r["run_id"].as_str().unwrap().to_string(),
+                    (r["keys"].clone(), r["score"].clone()),
+                )
+            })
+            .collect()
+    };
+    let (a, b) = (results(&local_out), results(&slurm_out));
+    assert_eq!(a.len(), 4);
+    assert_eq!(a, b, "the Slurm sweep differs from the local one");
+    // Nothing left to submit; the report renders from the Slurm results.
+    let (again, _) = sweep_cmd("slurm", &["--backend", "slurm"]);
+    assert!(
+        stderr(&again).contains("nothing to submit"),
+        "{}",
+        stderr(&again)
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_cobimo"))
+        .args([
+            "--store",
+            dir.path().join("store-slurm").to_str().unwrap(),
+            "report",
+        ])
+        .arg(&sweep)
+        .args(["--out", slurm_out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    // A run that fails (an environment nobody knows) is recorded as failed, reported by
+    // --status, and --resubmit-failed submits it alone again.
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[axes]\n\"data.collect.env\" = [\"pointmaze-umaze\", \"no-such-env\"]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    let wait_settled = || loop {
+        let (st, _) = sweep_cmd("slurm", &["--status"]);
+        let counts: Value = serde_json::from_str(stdout(&st).trim()).unwrap();
+        if counts["queued"] == 0 && counts["running"] == 0 && counts["not_started"] == 0 {
+            return counts;
+        }
+        assert!(started.elapsed().as_secs() < 600, "{counts}");
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    };
+    let (o, _) = sweep_cmd("slurm", &["--backend", "slurm"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let counts = wait_settled();
+    assert_eq!(
+        (counts["done"].clone(), counts["failed"].clone()),
+        (json!(1), json!(1)),
+        "{counts}"
+    );
+    let (o, _) = sweep_cmd("slurm", &["--backend", "slurm", "--resubmit-failed"]);
+    assert!(
+        stderr(&o).contains("submitted job array") && stderr(&o).contains(": 1 runs"),
+        "{}",
+        stderr(&o)
+    );
+    let counts = wait_settled();
+    assert_eq!(counts["failed"], 1, "{counts}");
+    drop(slurm);
 }
 
 #[test]

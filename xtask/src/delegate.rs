@@ -31,3 +31,19 @@ pub fn release_cobimo(subcommand: &str, args: &[String]) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// Runs one of the repository's scripts/ with arguments.
+pub fn script(name: &str, args: &[String]) -> anyhow::Result<()> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scripts")
+        .join(name);
+    let status = Command::new("bash")
+        .arg(&path)
+        .args(args)
+        .status()
+        .with_context(|| format!("running {}", path.display()))?;
+    if !status.success() {
+        bail!("{name} failed");
+    }
+    Ok(())
+}

@@ -8,6 +8,7 @@
 //!   `--torch` adds the PyTorch reference and the ratios.
 //! - `sweep`, `report`: the release `cobimo sweep` / `cobimo report` (grids of runs, and
 //!   their tables and plots).
+//! - `slurm-up`, `slurm-down`: a single-node Slurm for trying the Slurm backend.
 
 mod bench;
 mod delegate;
@@ -35,6 +36,11 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
+    /// Start a single-node Slurm under DIR (scripts/slurm-up.sh DIR [PORT]); prints the
+    /// SLURM_CONF to export.
+    SlurmUp { dir: String, port: Option<u16> },
+    /// Stop the Slurm that slurm-up started under DIR (scripts/slurm-down.sh DIR).
+    SlurmDown { dir: String },
     /// `cobimo report SWEEP.toml [--out DIR]` on the release build.
     Report {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -48,5 +54,11 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(cmd) => cmd.run(),
         Command::Sweep { args } => delegate::release_cobimo("sweep", &args),
         Command::Report { args } => delegate::release_cobimo("report", &args),
+        Command::SlurmUp { dir, port } => {
+            let mut args = vec![dir];
+            args.extend(port.map(|p| p.to_string()));
+            delegate::script("slurm-up.sh", &args)
+        }
+        Command::SlurmDown { dir } => delegate::script("slurm-down.sh", &[dir]),
     }
 }

@@ -1,13 +1,21 @@
-//! `cargo xtask setup`: Debian and PyPI packages for the `hdf5` feature and the Python-side
-//! tests. Skips whatever is already present, so it is cheap to run before every test run.
+//! `cargo xtask setup`: Debian and PyPI packages for the `hdf5` feature, the Slurm test and
+//! the Python-side tests. Skips whatever is already present, so it is cheap to run before every test run.
 
 use std::process::Command;
 
 use anyhow::{Context, bail};
 
 /// Debian packages: the HDF5 C library (read by the `hdf5-metno` crate) and pkg-config,
-/// which its build script uses to find it.
-const APT: &[&str] = &["libhdf5-dev", "pkg-config"];
+/// which its build script uses to find it; a single-node Slurm for the Slurm backend's
+/// integration test (scripts/slurm-up.sh).
+const APT: &[&str] = &[
+    "libhdf5-dev",
+    "pkg-config",
+    "slurmctld",
+    "slurmd",
+    "munge",
+    "slurm-client",
+];
 
 /// Python packages the tests use to write reference inputs with the real tools: h5py for
 /// D4RL-layout files, minari for Minari datasets, pyarrow to read our Parquet back.

@@ -1,7 +1,9 @@
 //! `cobimo sweep SWEEP.toml`: a grid of `cobimo run`s over seeds, variants, k1/k2,
 //! learners or datasets, sharing one store so every upstream artifact is made once for the
-//! whole grid (concurrent makers of one key wait on its lock). Results go to
-//! `results.jsonl` (appended as runs finish) and `results.parquet` (rewritten from it).
+//! whole grid (concurrent makers of one key wait on its lock). Runs go locally, `--jobs` at
+//! a time, or to Slurm as one job array (`--backend slurm`); `--status` counts what is
+//! done, failed, queued and running. Each result is a file `results.d/<run>.json`, also
+//! appended to the `results.jsonl` log, and `results.parquet` is rewritten from them.
 //! `cargo xtask sweep` builds the release binary and runs this.
 //!
 //! A sweep file:
@@ -69,6 +71,9 @@ pub struct RunResult {
     pub wall_s: f64,
     pub stage_seconds: BTreeMap<String, f64>,
     pub keys: BTreeMap<String, String>,
+    /// When the run ended (orders the table).
+    #[serde(default)]
+    pub finished_unix_s: u64,
 }
 
 fn to_json(v: &toml::Value) -> Value {
@@ -183,28 +188,28 @@ pub fn sweep_dir(sweep_path: &Path, store: &Path, out: Option<&Path>) -> PathBuf
     }
 }
 
-/// The results recorded so far (the last line per run wins).
+/// The results recorded so far: one file per run under `results.d/` (written atomically
+/// by whichever process ran it, on this host or a Slurm node), in the order they finished.
 pub fn read_results(dir: &Path) -> anyhow::Result<Vec<RunResult>> {
-    let path = dir.join("results.jsonl");
-    let text = match std::fs::read_to_string(&path) {
-        Ok(t) => t,
+    let d = dir.join("results.d");
+    let entries = match std::fs::read_dir(&d) {
+        Ok(e) => e,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(e).with_context(|| format!("{}", path.display())),
+        Err(e) => return Err(e).with_context(|| format!("{}", d.display())),
     };
-    let mut by_id: BTreeMap<String, (usize, RunResult)> = BTreeMap::new();
-    for (i, line) in text
-        .lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-    {
-        // A line cut short by a kill is the only kind that can fail; it is skipped.
-        if let Ok(r) = serde_json::from_str::<RunResult>(line) {
-            by_id.insert(r.run_id.clone(), (i, r));
+    let mut rows = Vec::new();
+    for e in entries {
+        let path = e?.path();
+        if path.extension().is_some_and(|x| x == "json") {
+            let text =
+                std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
+            let r: RunResult = serde_json::from_str(&text)
+                .with_context(|| format!("{}: not a run result", path.display()))?;
+            rows.push(r);
         }
     }
-    let mut rows: Vec<(usize, RunResult)> = by_id.into_values().collect();
-    rows.sort_by_key(|(i, _)| *i);
-    Ok(rows.into_iter().map(|(_, r)| r).collect())
+    rows.sort_by(|a, b| (a.finished_unix_s, &a.run_id).cmp(&(b.finished_unix_s, &b.run_id)));
+    Ok(rows)
 }
 
 #[derive(clap::Args)]
@@ -220,6 +225,37 @@ pub struct SweepCmd {
     /// Print the grid and what is already done, run nothing.
     #[arg(long)]
     dry_run: bool,
+    /// local (run here, `--jobs` at a time) or slurm (submit a job array, one task per
+    /// run, and return).
+    #[arg(long, value_enum, default_value = "local")]
+    backend: Backend,
+    /// Slurm: the partition, generic resources (e.g. gpu:1) and time limit per task.
+    #[arg(long)]
+    partition: Option<String>,
+    #[arg(long)]
+    gres: Option<String>,
+    #[arg(long)]
+    time: Option<String>,
+    /// Slurm: at most this many tasks of the array at once (`--array=…%N`).
+    #[arg(long)]
+    max_parallel: Option<usize>,
+    /// How many runs are done, failed, queued, running and not started; runs nothing.
+    #[arg(long)]
+    status: bool,
+    /// Slurm: submit only the runs that failed or never finished (none may be queued).
+    #[arg(long)]
+    resubmit_failed: bool,
+    /// Internal: run task I of a submitted array (its run list in --points).
+    #[arg(long, hide = true, requires = "points")]
+    slurm_task: Option<usize>,
+    #[arg(long, hide = true)]
+    points: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Backend {
+    Local,
+    Slurm,
 }
 
 impl SweepCmd {
@@ -235,6 +271,13 @@ impl SweepCmd {
         }
         let dir = sweep_dir(&self.sweep, store, self.out.as_deref());
         std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("{}", dir.display()))?;
+        if let Some(i) = self.slurm_task {
+            let points_file = self.points.as_deref().expect("clap requires --points");
+            return slurm::task(store, &base, &sweep, &points, &dir, points_file, i);
+        }
+        if self.status {
+            return slurm::status(&points, &dir);
+        }
         let done: BTreeSet<String> = read_results(&dir)?
             .into_iter()
             .filter(|r| r.status == "ok")
@@ -245,13 +288,16 @@ impl SweepCmd {
             .filter(|p| !done.contains(&p.run_id))
             .cloned()
             .collect();
+        let how = match self.backend {
+            Backend::Local => format!("{} at a time", self.jobs.max(1)),
+            Backend::Slurm => "as a Slurm job array".to_string(),
+        };
         eprintln!(
-            "sweep {}: {} runs, {} already complete, {} to run, {} at a time; results in {}",
+            "sweep {}: {} runs, {} already complete, {} to run {how}; results in {}",
             self.sweep.display(),
             points.len(),
             points.len() - todo.len(),
             todo.len(),
-            self.jobs.max(1),
             dir.display()
         );
         if self.dry_run {
@@ -264,6 +310,16 @@ impl SweepCmd {
                 println!("{}  {state:<7} {}", p.run_id, label(&p.axes));
             }
             return Ok(ExitCode::SUCCESS);
+        }
+        if self.backend == Backend::Slurm {
+            let opts = slurm::Options {
+                partition: self.partition.clone(),
+                gres: self.gres.clone(),
+                time: self.time.clone(),
+                max_parallel: self.max_parallel,
+                resubmit_failed: self.resubmit_failed,
+            };
+            return slurm::submit(store, &self.sweep, &dir, &points, &opts);
         }
         let total = todo.len();
         let queue = Arc::new(Mutex::new(todo));
@@ -317,6 +373,279 @@ impl SweepCmd {
     }
 }
 
+/// The Slurm backend: one job array per submission, each task a `cobimo sweep --slurm-task`
+/// that runs one point exactly as the local backend does and records its result file. The
+/// store must be on storage every node shares; concurrent makers of one artifact wait on
+/// its lock in the store, so shared components are made once.
+mod slurm {
+    use super::*;
+
+    pub struct Options {
+        pub partition: Option<String>,
+        pub gres: Option<String>,
+        pub time: Option<String>,
+        pub max_parallel: Option<usize>,
+        pub resubmit_failed: bool,
+    }
+
+    fn absolute(p: &Path) -> anyhow::Result<PathBuf> {
+        std::path::absolute(p).with_context(|| format!("{}", p.display()))
+    }
+
+    fn jobs_file(dir: &Path) -> PathBuf {
+        dir.join("slurm").join("jobs.json")
+    }
+
+    /// Job ids of this sweep's submissions.
+    fn jobs(dir: &Path) -> anyhow::Result<Vec<String>> {
+        match std::fs::read_to_string(jobs_file(dir)) {
+            Ok(t) => Ok(serde_json::from_str(&t)?),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Vec::new()),
+            Err(e) => Err(e.into()),
+        }
+    }
+
+    /// (run id → Slurm state) of this sweep's tasks still in the queue.
+    fn queued(dir: &Path) -> anyhow::Result<BTreeMap<String, String>> {
+        let ids = jobs(dir)?;
+        let mut out = BTreeMap::new();
+        if ids.is_empty() {
+            return Ok(out);
+        }
+        let q = Command::new("squeue")
+            .args(["-h", "-r", "-o", "%i %t", "-j", &ids.join(",")])
+            .output()
+            .context("running squeue (is Slurm installed and SLURM_CONF set?)")?;
+        // squeue fails once none of the jobs is known any more: nothing is queued then.
+        let text = String::from_utf8_lossy(&q.stdout);
+        for line in text.lines() {
+            let mut parts = line.split_whitespace();
+            let (Some(id), Some(state)) = (parts.next(), parts.next()) else {
+                continue;
+            };
+            // "<job>_<task>" → the run at that index of the job's points file.
+            let Some((job, task)) = id.split_once('_') else {
+                continue;
+            };
+            let list: Vec<String> =
+                std::fs::read_to_string(dir.join("slurm").join(format!("points-{job}.json")))
+                    .ok()
+                    .and_then(|t| serde_json::from_str(&t).ok())
+                    .unwrap_or_default();
+            if let Some(run) = task.parse::<usize>().ok().and_then(|t| list.get(t)) {
+                out.insert(run.clone(), state.to_string());
+            } else if task.starts_with('[') {
+                // A pending range such as "[2-3%2]": every run it covers is queued.
+                let inner = task.trim_matches(|c| c == '[' || c == ']');
+                let range = inner.split('%').next().unwrap_or("");
+                for part in range.split(',') {
+                    let (a, b) = part.split_once('-').unwrap_or((part, part));
+                    if let (Ok(a), Ok(b)) = (a.parse::<usize>(), b.parse::<usize>()) {
+                        for t in a..=b {
+                            if let Some(run) = list.get(t) {
+                                out.insert(run.clone(), state.to_string());
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    pub fn submit(
+        store: &Path,
+        sweep_path: &Path,
+        dir: &Path,
+        points: &[RunPoint],
+        opts: &Options,
+    ) -> anyhow::Result<ExitCode> {
+        let results = read_results(dir)?;
+        let done: BTreeSet<&String> = results
+            .iter()
+            .filter(|r| r.status == "ok")
+            .map(|r| &r.run_id)
+            .collect();
+        let queue = queued(dir)?;
+        if !queue.is_empty() && !opts.resubmit_failed {
+            bail!(
+                "{} runs of this sweep are still queued or running; see --status",
+                queue.len()
+            );
+        }
+        let todo: Vec<&RunPoint> = points
+            .iter()
+            .filter(|p| !done.contains(&p.run_id) && !queue.contains_key(&p.run_id))
+            .collect();
+        if todo.is_empty() {
+            eprintln!("nothing to submit: {} runs complete", done.len());
+            return Ok(ExitCode::SUCCESS);
+        }
+        let exe = std::env::current_exe().context("locating the cobimo binary")?;
+        let (store, sweep_abs, dir_abs) = (absolute(store)?, absolute(sweep_path)?, absolute(dir)?);
+        let sdir = dir_abs.join("slurm");
+        std::fs::create_dir_all(&sdir).with_context(|| format!("{}", sdir.display()))?;
+        let ids: Vec<&String> = todo.iter().map(|p| &p.run_id).collect();
+        // The points file is named by the job id once sbatch has given one; until then it
+        // waits under a provisional name the script is told about.
+        let stamp = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let pending = sdir.join(format!("points-pending-{stamp}.json"));
+        cobimo_store::write_atomic(&pending, |f| {
+            f.write_all(serde_json::to_string(&ids).expect("strings").as_bytes())
+        })?;
+        let quote = |p: &Path| format!("'{}'", p.display().to_string().replace('\'', "'\\''"));
+        let mut script = String::from("#!/bin/bash\n");
+        let array = match opts.max_parallel {
+            Some(n) => format!("0-{}%{n}", todo.len() - 1),
+            None => format!("0-{}", todo.len() - 1),
+        };
+        script.push_str(&format!(
+            "#SBATCH --job-name=cobimo-sweep\n#SBATCH --array={array}\n"
+        ));
+        script.push_str(&format!("#SBATCH --output={}/%A_%a.out\n", sdir.display()));
+        for (flag, v) in [
+            ("partition", &opts.partition),
+            ("gres", &opts.gres),
+            ("time", &opts.time),
+        ] {
+            if let Some(v) = v {
+                script.push_str(&format!("#SBATCH --{flag}={v}\n"));
+            }
+        }
+        script.push_str(&format!(
+            "points={}/points-\"$SLURM_ARRAY_JOB_ID\".json\n\
+             exec {} --store {} sweep {} --out {} --slurm-task \"$SLURM_ARRAY_TASK_ID\" --points \"$points\"\n",
+            quote(&sdir),
+            quote(&exe),
+            quote(&store),
+            quote(&sweep_abs),
+            quote(&dir_abs),
+        ));
+        let script_path = sdir.join(format!("submit-{stamp}.sh"));
+        std::fs::write(&script_path, &script)
+            .with_context(|| format!("{}", script_path.display()))?;
+        // Held until the points file carries the job id, then released.
+        let out = Command::new("sbatch")
+            .args(["--parsable", "--hold"])
+            .arg(&script_path)
+            .output()
+            .context("running sbatch (is Slurm installed and SLURM_CONF set?)")?;
+        if !out.status.success() {
+            bail!("sbatch: {}", String::from_utf8_lossy(&out.stderr).trim());
+        }
+        let job = String::from_utf8_lossy(&out.stdout)
+            .trim()
+            .split(';')
+            .next()
+            .unwrap_or("")
+            .to_string();
+        std::fs::rename(&pending, sdir.join(format!("points-{job}.json")))?;
+        let mut all = jobs(dir)?;
+        all.push(job.clone());
+        cobimo_store::write_atomic(&jobs_file(dir), |f| {
+            f.write_all(serde_json::to_string(&all).expect("strings").as_bytes())
+        })?;
+        let release = Command::new("scontrol").args(["release", &job]).output()?;
+        if !release.status.success() {
+            bail!(
+                "scontrol release {job}: {}",
+                String::from_utf8_lossy(&release.stderr).trim()
+            );
+        }
+        eprintln!(
+            "submitted job array {job}: {} runs ({} already complete); watch with --status",
+            todo.len(),
+            done.len()
+        );
+        println!("{job}");
+        Ok(ExitCode::SUCCESS)
+    }
+
+    /// One array task: the run at index `i` of the submission's points file.
+    pub fn task(
+        store: &Path,
+        base: &Path,
+        sweep: &SweepFile,
+        points: &[RunPoint],
+        dir: &Path,
+        points_file: &Path,
+        i: usize,
+    ) -> anyhow::Result<ExitCode> {
+        let text = std::fs::read_to_string(points_file)
+            .with_context(|| format!("{}", points_file.display()))?;
+        let ids: Vec<String> = serde_json::from_str(&text)?;
+        let id = ids
+            .get(i)
+            .with_context(|| format!("{}: no task {i}", points_file.display()))?;
+        let point = points
+            .iter()
+            .find(|p| &p.run_id == id)
+            .with_context(|| format!("run {id} is not in the sweep any more"))?;
+        let exe = std::env::current_exe().context("locating the cobimo binary")?;
+        let result = run_one(&exe, store, base, sweep, point, dir);
+        record(dir, &result)?;
+        eprintln!("{} {}: {}", point.run_id, label(&point.axes), result.status);
+        Ok(if result.status == "ok" {
+            ExitCode::SUCCESS
+        } else {
+            ExitCode::FAILURE
+        })
+    }
+
+    /// Done, failed, queued, running and not started, from the result files and squeue.
+    pub fn status(points: &[RunPoint], dir: &Path) -> anyhow::Result<ExitCode> {
+        let results: BTreeMap<String, RunResult> = read_results(dir)?
+            .into_iter()
+            .map(|r| (r.run_id.clone(), r))
+            .collect();
+        let queue = queued(dir).unwrap_or_default();
+        let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
+        for p in points {
+            let state = match (
+                queue.get(&p.run_id).map(String::as_str),
+                results.get(&p.run_id),
+            ) {
+                (Some("R" | "CG"), _) => "running",
+                (Some(_), _) => "queued",
+                (None, Some(r)) if r.status == "ok" => "done",
+                (None, Some(_)) => "failed",
+                (None, None) => "not started",
+            };
+            *counts.entry(state).or_default() += 1;
+        }
+        if !results.is_empty() {
+            write_table(
+                &dir.join("results.parquet"),
+                &results.into_values().collect::<Vec<_>>(),
+            )?;
+        }
+        let get = |k: &str| counts.get(k).copied().unwrap_or(0);
+        println!(
+            "{}",
+            json!({
+                "runs": points.len(),
+                "done": get("done"),
+                "failed": get("failed"),
+                "running": get("running"),
+                "queued": get("queued"),
+                "not_started": get("not started"),
+            })
+        );
+        eprintln!(
+            "{} runs: {} done, {} failed, {} running, {} queued, {} not started",
+            points.len(),
+            get("done"),
+            get("failed"),
+            get("running"),
+            get("queued"),
+            get("not started")
+        );
+        Ok(ExitCode::SUCCESS)
+    }
+}
+
 /// `--set` values and the seed back out of a point's arguments (to validate in-process).
 fn split_args(args: &[String]) -> (Vec<String>, Option<u64>) {
     let (mut sets, mut seed) = (Vec::new(), None);
@@ -361,6 +690,7 @@ fn run_one(
         wall_s: 0.0,
         stage_seconds: BTreeMap::new(),
         keys: BTreeMap::new(),
+        finished_unix_s: 0,
     };
     let outcome = (|| -> anyhow::Result<Value> {
         let log =
@@ -393,6 +723,9 @@ fn run_one(
         Ok(serde_json::from_str(line)?)
     })();
     result.wall_s = started.elapsed().as_secs_f64();
+    result.finished_unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
     match outcome {
         Ok(summary) => {
             result.status = "ok".into();
@@ -421,16 +754,22 @@ fn run_one(
     result
 }
 
-/// Appends one result (a whole line, flushed and synced) and rewrites the Parquet table.
+/// Records one result: `results.d/<run_id>.json` (atomically), a line appended to the
+/// `results.jsonl` log, and the Parquet table rewritten from every result.
 fn record(dir: &Path, result: &RunResult) -> anyhow::Result<()> {
+    let d = dir.join("results.d");
+    std::fs::create_dir_all(&d).with_context(|| format!("{}", d.display()))?;
+    let text = serde_json::to_string(result)?;
+    cobimo_store::write_atomic(&d.join(format!("{}.json", result.run_id)), |f| {
+        f.write_all(text.as_bytes())
+    })?;
     let path = dir.join("results.jsonl");
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
         .open(&path)
         .with_context(|| format!("{}", path.display()))?;
-    writeln!(f, "{}", serde_json::to_string(result)?)?;
-    f.sync_all()?;
+    writeln!(f, "{text}")?;
     write_table(&dir.join("results.parquet"), &read_results(dir)?)
 }
 
