@@ -112,7 +112,7 @@ pub fn train(
         writeln!(log, "{v}").map_err(io(&metrics_path))?;
     }
     let (mut t0, mut last) = (Instant::now(), learner.steps());
-    let mut bar = Progress::new(cfg.steps, learner.steps());
+    let mut bar = cobimo_nn::Progress::new(cfg.steps, learner.steps());
     while learner.steps() < cfg.steps {
         let batch = sampler.sample(learner.batch_size(), learner.rng())?;
         let m = learner.update(&batch)?;
@@ -133,6 +133,7 @@ pub fn train(
                 best = Some(best.map_or(e.figure(), |b| b.max(e.figure())));
             }
             writeln!(log, "{line}").map_err(io(&metrics_path))?;
+            bar.clear();
             tracing::info!(
                 "{} step {step}/{}: {}, {rate:.1} steps/s",
                 learner.algo(),
@@ -162,54 +163,6 @@ pub fn train(
         resumed_from,
         metrics: metrics_path,
     })
-}
-
-/// A progress bar on a terminal (redrawn at most every half second); nothing otherwise,
-/// where the periodic log lines say the same.
-struct Progress {
-    total: u64,
-    first: u64,
-    started: Instant,
-    drawn: Option<Instant>,
-    on: bool,
-}
-
-impl Progress {
-    fn new(total: u64, first: u64) -> Progress {
-        let on = std::io::IsTerminal::is_terminal(&std::io::stderr())
-            && std::env::var_os("COBIMO_NO_PROGRESS").is_none();
-        Progress {
-            total,
-            first,
-            started: Instant::now(),
-            drawn: None,
-            on,
-        }
-    }
-
-    fn draw(&mut self, step: u64) {
-        if !self.on || self.drawn.is_some_and(|t| t.elapsed().as_millis() < 500) {
-            return;
-        }
-        self.drawn = Some(Instant::now());
-        let frac = step as f64 / self.total.max(1) as f64;
-        let rate = (step - self.first) as f64 / self.started.elapsed().as_secs_f64().max(1e-9);
-        let eta = (self.total - step) as f64 / rate.max(1e-9);
-        let filled = (frac * 30.0) as usize;
-        eprint!(
-            "\r\x1b[K  [{}{}] {step}/{} {rate:.1} steps/s, {:.0} s left",
-            "=".repeat(filled),
-            " ".repeat(30 - filled.min(30)),
-            self.total,
-            eta
-        );
-    }
-
-    fn finish(&self) {
-        if self.on && self.drawn.is_some() {
-            eprint!("\r\x1b[K");
-        }
-    }
 }
 
 fn metrics_line(step: u64, m: &Metrics, rate: f64) -> Value {

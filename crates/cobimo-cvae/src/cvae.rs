@@ -207,7 +207,9 @@ impl Cvae {
         let mut opt = Adam::new(model.net.vars(), config.learning_rate)?;
         let window = (config.iterations / 20).max(1);
         let (mut rec_sum, mut kl_sum, mut count) = (0.0, 0.0, 0usize);
+        let mut bar = cobimo_nn::Progress::new(config.iterations as u64, 0);
         for it in 0..config.iterations {
+            bar.draw(it as u64);
             let idx: Vec<u32> = (0..config.batch_size)
                 .map(|_| rng.random_range(0..n as u32))
                 .collect();
@@ -222,6 +224,15 @@ impl Cvae {
             kl_sum += kl.to_scalar::<f32>()? as f64;
             count += 1;
             if (it + 1) % window == 0 || it + 1 == config.iterations {
+                bar.clear();
+                tracing::info!(
+                    "{} CVAE step {}/{}: reconstruction {:.4}, KL {:.4}",
+                    direction.as_str(),
+                    it + 1,
+                    config.iterations,
+                    rec_sum / count as f64,
+                    kl_sum / count as f64
+                );
                 model
                     .report
                     .curve
@@ -229,6 +240,7 @@ impl Cvae {
                 (rec_sum, kl_sum, count) = (0.0, 0.0, 0);
             }
         }
+        bar.finish();
         tracing::info!(
             "{} CVAE: {} iterations, final reconstruction {:?}",
             direction.as_str(),

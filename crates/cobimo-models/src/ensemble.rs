@@ -288,6 +288,10 @@ impl Ensemble {
         let bs = config.batch_size.min(n_train);
         let batches = n_train.div_ceil(bs);
         let mut epoch = 0usize;
+        // A bar where the epochs are capped; early stopping alone has no known end.
+        let mut bar = config
+            .max_epochs
+            .map(|m| cobimo_nn::Progress::new(m as u64, 0));
         loop {
             if config.max_epochs.is_some_and(|m| epoch >= m) {
                 break;
@@ -334,12 +338,21 @@ impl Ensemble {
                 holdout_nll: nll,
                 holdout_mse: mse.clone(),
             });
-            tracing::debug!(
-                "{} ensemble epoch {epoch}: holdout mse {:?}",
+            // The periodic line of a long stage (the paper trains to early stopping).
+            if let Some(b) = bar.as_mut() {
+                b.clear();
+            }
+            tracing::info!(
+                "{} ensemble epoch {}: train loss {:.4}, holdout nll {nll:.4}, best member mse {:.5}, {since_update} epochs without improvement",
                 direction.as_str(),
-                mse
+                epoch + 1,
+                loss_sum / batches as f64,
+                mse.iter().copied().fold(f64::INFINITY, f64::min)
             );
             epoch += 1;
+            if let Some(b) = bar.as_mut() {
+                b.draw(epoch as u64);
+            }
             if since_update > config.early_stop_epochs {
                 break;
             }
@@ -347,6 +360,9 @@ impl Ensemble {
         model.set_host_weights(&snapshot)?;
         model.report.train_rows = n_train;
         model.report.holdout_rows = n_hold;
+        if let Some(b) = &bar {
+            b.finish();
+        }
         model.report.epochs = epoch;
         model.report.best_holdout_mse = best;
         // Elites: least model error of sampled predictions (eq. 38/39) on the holdout split.

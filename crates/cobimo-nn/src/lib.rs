@@ -9,7 +9,7 @@
 //! - [`Normalizer`]: input standardisation fitted on training rows.
 //! - [`ops`]: the fused affine op every layer runs on the CPU (one op for act(x)·W + b and a
 //!   gemm-shaped backward), with the stock-candle composition elsewhere.
-//! - [`Adam`]: the optimiser, with inspectable moments.
+//! - [`Adam`]: the optimiser, with inspectable moments; [`Progress`]: a terminal progress bar.
 //! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
 //!
 //! ```
@@ -30,9 +30,11 @@ pub mod layers;
 pub mod normalizer;
 pub mod ops;
 pub mod optim;
+pub mod progress;
 
 pub use device::device;
 pub use error::{NnError, Result};
 pub use layers::{Activation, EnsembleLinear, EnsembleMlp, Linear, Mlp, softplus};
 pub use normalizer::Normalizer;
 pub use optim::Adam;
+pub use progress::Progress;

@@ -256,6 +256,53 @@ impl ReportCmd {
             }
         }
 
+        // Rollout error against horizon: the mean reconstruction error of the kept
+        // candidates (the model-side error Algorithm 4 minimises, from each buffer's
+        // manifest) against k1 (forward) and k2 (backward), per variant. The error against
+        // the true simulator is `cobimo fidelity`'s.
+        let mut recon: BTreeMap<(String, usize), Vec<f64>> = BTreeMap::new();
+        for r in ok.iter() {
+            let v = variant_of(r, &base_variant);
+            let Some(stats) = buffer_stats(&store, r)? else {
+                continue;
+            };
+            for (dir, axis, fallback) in [
+                ("forward", "rollout.k1", cfg.rollout.k1),
+                ("backward", "rollout.k2", cfg.rollout.k2),
+            ] {
+                let e = stats[dir]["recon_error_chosen"].as_f64();
+                let k = k(r, axis, fallback).and_then(|k| k.parse::<usize>().ok());
+                if let (Some(e), Some(k)) = (e, k)
+                    && stats[dir]["transitions"].as_u64().unwrap_or(0) > 0
+                {
+                    recon
+                        .entry((format!("{v} ({dir})"), k))
+                        .or_default()
+                        .push(e);
+                }
+            }
+        }
+        let mut series: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+        for ((name, k), xs) in &recon {
+            series
+                .entry(name.clone())
+                .or_default()
+                .push((*k as f64, mean_std(xs).0));
+        }
+        if series.values().any(|p| p.len() > 1) {
+            let series: Vec<(String, Vec<(f64, f64)>)> = series.into_iter().collect();
+            plots.push((
+                "rollout-error.svg".to_string(),
+                line_chart(
+                    "Reconstruction error of the kept candidates against rollout length",
+                    "rollout length (k1 forward, k2 backward)",
+                    "mean reconstruction error",
+                    &series,
+                ),
+                "rollout error against horizon".to_string(),
+            ));
+        }
+
         // Learning curves: the evaluation score logged during training, mean over seeds.
         for row in &rows {
             let mut series = Vec::new();
@@ -325,6 +372,16 @@ impl ReportCmd {
         println!("{}", path.display());
         Ok(ExitCode::SUCCESS)
     }
+}
+
+/// The rollout statistics of a run's buffer (its manifest's `stats`), if it has one.
+fn buffer_stats(store: &Store, r: &RunResult) -> anyhow::Result<Option<Value>> {
+    let Some(key) = r.keys.get("buffer").and_then(|k| k.parse::<Key>().ok()) else {
+        return Ok(None);
+    };
+    Ok(store
+        .get(&key)?
+        .map(|a| a.manifest.metrics["stats"].clone()))
 }
 
 /// (step, evaluation score) of a run's policy, from its metrics in the store.
@@ -427,6 +484,15 @@ pub fn line_chart(
             "<polyline fill=\"none\" stroke=\"{c}\" stroke-width=\"2\" points=\"{}\"/>",
             path.join(" ")
         );
+        // Markers, so that a series of one point shows too.
+        for (x, y) in p {
+            let _ = writeln!(
+                s,
+                "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"{c}\"/>",
+                sx(*x),
+                sy(*y)
+            );
+        }
         let ly = t + 18.0 * i as f64;
         let _ = writeln!(
             s,
