@@ -118,14 +118,14 @@ pub fn train(
         let m = learner.update(&batch)?;
         let step = learner.steps();
         bar.draw(step);
-        if step % cfg.log_every.max(1) == 0 || step == cfg.steps {
+        // A metrics line at every log step and at every evaluation step: evaluations do
+        // not wait for a log step (an eval_every below log_every used to be skipped).
+        let evaluate = cfg.eval_every > 0 && step % cfg.eval_every == 0;
+        if evaluate || step % cfg.log_every.max(1) == 0 || step == cfg.steps {
             let rate = (step - last) as f64 / t0.elapsed().as_secs_f64();
             (t0, last) = (Instant::now(), step);
             let mut line = metrics_line(step, &m, rate);
-            if cfg.eval_every > 0
-                && step % cfg.eval_every == 0
-                && let Some(hook) = eval.as_deref_mut()
-            {
+            if evaluate && let Some(hook) = eval.as_deref_mut() {
                 let e = hook(learner.as_mut()).map_err(LearnError::Eval)?;
                 line["eval_return"] = json!(e.mean_return);
                 line["eval_score"] = json!(e.mean_score);

@@ -330,3 +330,32 @@ fn bad_configs_and_inputs_are_clear_errors() {
         .to_string();
     assert!(err.contains("dimensions"), "{err}");
 }
+
+#[test]
+fn evaluations_run_on_their_own_schedule_and_best_is_their_maximum() {
+    // eval_every below log_every: every evaluation still happens and is logged.
+    let ds = bandit(100);
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let cfg = LoopConfig {
+        steps: 12,
+        log_every: 100,
+        eval_every: 3,
+        checkpoint_every: 0,
+    };
+    let figures = [0.5, 2.0, 1.0, 0.25];
+    let mut calls = 0;
+    let mut hook = |_: &mut dyn OfflineLearner| -> Result<EvalPoint, String> {
+        calls += 1;
+        Ok(EvalPoint {
+            mean_return: figures[calls - 1],
+            mean_score: None,
+        })
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let fresh = || build(Algo::Bc, 1, 1, &small_config(Algo::Bc), 0, &Device::Cpu);
+    let t = train(fresh, &sampler, &cfg, dir.path(), Some(&mut hook)).unwrap();
+    assert_eq!(t.best, Some(2.0));
+    let text = std::fs::read_to_string(&t.metrics).unwrap();
+    let evals = text.lines().filter(|l| l.contains("eval_figure")).count();
+    assert_eq!(evals, 4, "{text}");
+}

@@ -14,7 +14,7 @@ pub const DATASET_SCHEMA: u32 = 1;
 pub const DYNAMICS_SCHEMA: u32 = 1;
 pub const CVAE_SCHEMA: u32 = 1;
 pub const BUFFER_SCHEMA: u32 = 1;
-pub const POLICY_SCHEMA: u32 = 2;
+pub const POLICY_SCHEMA: u32 = 3;
 pub const COLLECT_SCHEMA: u32 = 1;
 
 /// The file name of a model buffer inside its artifact.

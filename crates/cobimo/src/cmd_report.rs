@@ -420,7 +420,7 @@ pub fn line_chart(
     ylabel: &str,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> String {
-    let (w, h, l, r, t, b) = (720.0, 420.0, 70.0, 190.0, 40.0, 50.0);
+    let (w, h, l, r, t, b) = (780.0, 420.0, 70.0, 250.0, 40.0, 50.0);
     let pts = series.iter().flat_map(|(_, p)| p.iter());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
     for (x, y) in pts {
@@ -454,10 +454,12 @@ pub fn line_chart(
             h - b + 16.0
         );
     }
+    // Enough digits to tell the two ends apart.
+    let digits = (2.0 - (y1 - y0).log10().floor()).clamp(0.0, 6.0) as usize;
     for v in [y0, y1] {
         let _ = writeln!(
             s,
-            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{v:.1}</text>",
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{v:.digits$}</text>",
             l - 6.0,
             sy(v) + 4.0
         );

@@ -194,7 +194,7 @@ pub fn read_results(dir: &Path) -> anyhow::Result<Vec<RunResult>> {
     let d = dir.join("results.d");
     let entries = match std::fs::read_dir(&d) {
         Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return results_from_log(dir),
         Err(e) => return Err(e).with_context(|| format!("{}", d.display())),
     };
     let mut rows = Vec::new();
@@ -210,6 +210,26 @@ pub fn read_results(dir: &Path) -> anyhow::Result<Vec<RunResult>> {
     }
     rows.sort_by(|a, b| (a.finished_unix_s, &a.run_id).cmp(&(b.finished_unix_s, &b.run_id)));
     Ok(rows)
+}
+
+/// The results of a sweep that has only the `results.jsonl` log (made before result files
+/// existed): the last line per run wins; a line cut short by a kill is skipped.
+fn results_from_log(dir: &Path) -> anyhow::Result<Vec<RunResult>> {
+    let path = dir.join("results.jsonl");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("{}", path.display())),
+    };
+    let mut by_id: BTreeMap<String, (usize, RunResult)> = BTreeMap::new();
+    for (i, line) in text.lines().enumerate() {
+        if let Ok(r) = serde_json::from_str::<RunResult>(line) {
+            by_id.insert(r.run_id.clone(), (i, r));
+        }
+    }
+    let mut rows: Vec<(usize, RunResult)> = by_id.into_values().collect();
+    rows.sort_by_key(|(i, _)| *i);
+    Ok(rows.into_iter().map(|(_, r)| r).collect())
 }
 
 #[derive(clap::Args)]
