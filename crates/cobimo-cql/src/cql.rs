@@ -56,6 +56,11 @@ pub struct CqlConfig {
     pub backup_entropy: bool,
     /// Actions are `max_action · tanh(u)`; none means 1 in every dimension (D4RL's bounds).
     pub max_action: Option<Vec<f32>>,
+    /// Tests only: compute the update the straightforward way (a separate actor pass per
+    /// state group, a separate critic pass per action group), to check that the batched
+    /// passes compute the same losses and gradients. Never serialised, so never in a key.
+    #[serde(skip)]
+    pub unbatched: bool,
 }
 
 impl Default for CqlConfig {
@@ -78,6 +83,7 @@ impl Default for CqlConfig {
             alpha: 0.2,
             backup_entropy: true,
             max_action: None,
+            unbatched: false,
         }
     }
 }
@@ -237,8 +243,23 @@ impl OfflineLearner for Cql {
         let s2_rep = repeat_rows(&batch.next_obs, n)?;
         let inputs = Tensor::cat(&[&batch.next_obs, &s_rep, &s2_rep], 0)?;
         let eps = noise(&mut self.core.rng, b + 2 * b * n, ad, &self.core.device)?;
-        let all = self.actor.sample(&inputs, &eps)?;
-        let (acts, logps) = (all.action.detach(), all.log_prob.detach());
+        let (acts, logps) = if cfg.unbatched {
+            let mut a = Vec::new();
+            let mut l = Vec::new();
+            for (x, start, rows) in [
+                (&batch.next_obs, 0, b),
+                (&s_rep, b, b * n),
+                (&s2_rep, b + b * n, b * n),
+            ] {
+                let p = self.actor.sample(x, &eps.narrow(0, start, rows)?)?;
+                a.push(p.action);
+                l.push(p.log_prob);
+            }
+            (Tensor::cat(&a, 0)?.detach(), Tensor::cat(&l, 0)?.detach())
+        } else {
+            let all = self.actor.sample(&inputs, &eps)?;
+            (all.action.detach(), all.log_prob.detach())
+        };
         let a2 = acts.narrow(0, 0, b)?;
         let a_curr = acts.narrow(0, b, b * n)?;
         let a_next = acts.narrow(0, b + b * n, b * n)?;
@@ -274,7 +295,27 @@ impl OfflineLearner for Cql {
             .clamp(0f32, 1e6f32)?
             .squeeze(0)?;
         let mut penalties = Vec::new();
-        for (i, q) in self.critic.both(&s_all, &a_all)?.iter().enumerate() {
+        let qs = if cfg.unbatched {
+            let groups = [
+                (s, &batch.actions),
+                (&s_rep, &a_rand),
+                (&s_rep, &a_curr),
+                (&s_rep, &a_next),
+            ];
+            let mut per_critic = [Vec::new(), Vec::new()];
+            for (x, a) in groups {
+                for (c, q) in self.critic.both(x, a)?.into_iter().enumerate() {
+                    per_critic[c].push(q);
+                }
+            }
+            [
+                Tensor::cat(&per_critic[0], 0)?,
+                Tensor::cat(&per_critic[1], 0)?,
+            ]
+        } else {
+            self.critic.both(&s_all, &a_all)?
+        };
+        for (i, q) in qs.iter().enumerate() {
             let q_data = q.narrow(0, 0, b)?;
             let q_rand = q.narrow(0, b, b * n)?.reshape((b, n))?;
             let q_curr = q.narrow(0, b + b * n, b * n)?.reshape((b, n))?;

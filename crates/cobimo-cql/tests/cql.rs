@@ -172,3 +172,50 @@ fn saved(l: &mut dyn OfflineLearner) -> std::path::PathBuf {
     cobimo_cql::save(l, &dir).unwrap();
     dir
 }
+
+/// The batched update (one actor pass for the three state groups, one critic pass over the
+/// four action groups) against the straightforward one (a pass per group): the same losses
+/// step by step and, after several updates, the same weights — so the same gradients.
+#[test]
+fn batched_update_equals_the_straightforward_one() {
+    let ds = bandit(500);
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let cfg = CqlConfig {
+        hidden: vec![32, 32],
+        batch_size: 32,
+        with_lagrange: true,
+        ..Default::default()
+    };
+    let mut batched = Cql::new(1, 1, &cfg, 3, &Device::Cpu).unwrap();
+    let plain_cfg = CqlConfig {
+        unbatched: true,
+        ..cfg.clone()
+    };
+    let mut plain = Cql::new(1, 1, &plain_cfg, 3, &Device::Cpu).unwrap();
+    for _ in 0..5 {
+        let b1 = sampler.sample(cfg.batch_size, batched.rng()).unwrap();
+        let b2 = sampler.sample(cfg.batch_size, plain.rng()).unwrap();
+        let (m1, m2) = (batched.update(&b1).unwrap(), plain.update(&b2).unwrap());
+        for key in [
+            "critic_loss",
+            "actor_loss",
+            "cql_penalty1",
+            "cql_penalty2",
+            "q1",
+        ] {
+            let (a, b) = (m1[key], m2[key]);
+            assert!((a - b).abs() <= 1e-4 * (1.0 + a.abs()), "{key}: {a} vs {b}");
+        }
+    }
+    let probe: Vec<f32> = (0..21).map(|i| -1.0 + 0.1 * i as f32).collect();
+    let (q1, q2) = (
+        batched.q_values(&[0.0; 21], &probe).unwrap(),
+        plain.q_values(&[0.0; 21], &probe).unwrap(),
+    );
+    for (a, b) in q1.iter().zip(&q2) {
+        assert!(
+            (a - b).abs() <= 1e-4 * (1.0 + a.abs()),
+            "Q after 5 updates: {a} vs {b}"
+        );
+    }
+}
