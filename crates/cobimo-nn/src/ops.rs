@@ -20,9 +20,11 @@ use crate::layers::Activation;
 /// batched over members `x` `[E, N, in]`, `w` `[E, in, out]`, `b` `[E, 1, out]` →
 /// `[E, N, out]`.
 pub fn affine(x: &Tensor, w: &Tensor, b: &Tensor, act: Option<Activation>) -> Result<Tensor> {
-    let fused = x.device().is_cpu()
-        && [x, w, b].iter().all(|t| t.dtype() == DType::F32)
-        && std::env::var_os("COBIMO_UNFUSED").is_none();
+    // Read once: this runs for every layer of every step.
+    static UNFUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let unfused = *UNFUSED.get_or_init(|| std::env::var_os("COBIMO_UNFUSED").is_some());
+    let fused =
+        !unfused && x.device().is_cpu() && [x, w, b].iter().all(|t| t.dtype() == DType::F32);
     if !fused {
         return affine_reference(x, w, b, act);
     }

@@ -753,21 +753,10 @@ fn run_one(
             result.score_std = summary["score_std"].as_f64();
             result.best_score = summary["best_score"].as_f64();
             result.mean_return = summary["return"].as_f64();
-            for (name, map) in [("stage_seconds", 0), ("keys", 1)] {
-                if let Some(obj) = summary[name].as_object() {
-                    for (k, v) in obj {
-                        if map == 0 {
-                            result
-                                .stage_seconds
-                                .insert(k.clone(), v.as_f64().unwrap_or(0.0));
-                        } else {
-                            result
-                                .keys
-                                .insert(k.clone(), v.as_str().unwrap_or("").to_string());
-                        }
-                    }
-                }
-            }
+            // Both maps are JSON objects of plain values in the summary line.
+            result.stage_seconds =
+                serde_json::from_value(summary["stage_seconds"].clone()).unwrap_or_default();
+            result.keys = serde_json::from_value(summary["keys"].clone()).unwrap_or_default();
         }
         Err(e) => result.error = Some(format!("{e:#}")),
     }
