@@ -16,6 +16,8 @@ code computes, on the same shapes, threads and repeat scheme.
   (actor and temperature first, one no-grad actor pass for the target and both penalty
   groups, one critic pass per critic over data + uniform + current + next actions).
 
+--device cuda runs the same workloads on a GPU (`scripts/device-bench.sh`).
+
 Prints one line per figure and, with --json FILE, writes the figures as objects with
 name, value, unit, median, min, max, repeats (names prefixed "torch/").
 """
@@ -33,12 +35,16 @@ OBS, ACT = 11, 3
 
 
 def measure(name, unit, units, repeats, work):
-    work()
-    work()
+    def run():
+        work()
+        if torch.cuda.is_available() and torch.get_default_device().type == "cuda":
+            torch.cuda.synchronize()  # a GPU runs asynchronously: time finished work
+    run()
+    run()
     rates = []
     for _ in range(repeats):
         t = time.perf_counter()
-        work()
+        run()
         rates.append(units / (time.perf_counter() - t))
     rates.sort()
     fig = {
@@ -233,12 +239,26 @@ def main():
     ap.add_argument("--only")
     ap.add_argument("--json")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    # Every tensor and parameter below is made on this device.
+    torch.set_default_device(args.device)
     torch.manual_seed(0)
     want = lambda n: args.only is None or args.only in n
     r = max(1, args.repeats)
-    figs = []
+
+    class Figures(list):
+        """Rewrites --json after every figure, so a run stopped by a time limit keeps the
+        figures it finished."""
+
+        def append(self, fig):
+            super().append(fig)
+            if args.json:
+                with open(args.json, "w") as f:
+                    json.dump(self, f, indent=2)
+
+    figs = Figures()
     e, bs = 7, 256
 
     if want("ensemble_train_steps_per_s"):
@@ -292,9 +312,6 @@ def main():
                 cql.update(s, a, rew, s, d)
         figs.append(measure(name, "updates/s", 5, r, work))
 
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(figs, f, indent=2)
     return 0
 
 

@@ -1276,3 +1276,52 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
         "resumed policy differs from the uninterrupted one"
     );
 }
+
+/// Every file hash of every artifact in a store, by kind and key, but for the learner's
+/// logs (`metrics.jsonl`, `summary.json`), which record its speed.
+fn artifact_hashes(root: &Path) -> BTreeMap<String, BTreeMap<String, String>> {
+    let st = Store::open(root).unwrap();
+    st.list()
+        .unwrap()
+        .into_iter()
+        .map(|m| {
+            let files = m
+                .files
+                .iter()
+                .filter(|(name, _)| !["metrics.jsonl", "summary.json"].contains(&name.as_str()))
+                .map(|(name, f)| (name.clone(), f.blake3.clone()))
+                .collect();
+            (format!("{} {}", m.kind, m.key), files)
+        })
+        .collect()
+}
+
+/// Off the CPU (CUDA) every layer runs the stock candle composition instead of the fused
+/// CPU op, and every random draw still comes from the run seed's generators on the host
+/// (nothing draws from a device RNG). `COBIMO_UNFUSED` puts the CPU on that same path: two
+/// runs on it give identical bytes in every artifact.
+#[test]
+fn the_path_other_devices_take_is_seeded_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let run = |name: &str| {
+        let store = dir.path().join(name);
+        let o = Command::new(env!("CARGO_BIN_EXE_cobimo"))
+            .args(["--store", store.to_str().unwrap(), "run", &config])
+            .env_remove("COBIMO_STORE")
+            .env("COBIMO_UNFUSED", "1")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        artifact_hashes(&store)
+    };
+    let (a, b) = (run("a"), run("b"));
+    for kind in ["dataset", "dynamics", "cvae", "buffer", "policy"] {
+        assert!(
+            a.keys().any(|k| k.starts_with(kind)),
+            "no {kind}: {:?}",
+            a.keys()
+        );
+    }
+    assert_eq!(a, b, "two unfused runs of one seed differ");
+}

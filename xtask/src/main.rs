@@ -9,10 +9,16 @@
 //! - `sweep`, `report`: the release `cobimo sweep` / `cobimo report` (grids of runs, and
 //!   their tables and plots).
 //! - `slurm-up`, `slurm-down`: a single-node Slurm for trying the Slurm backend.
+//! - `setup-mujoco`: MuJoCo's C library and Gymnasium's model files for the `mujoco` feature.
+//! - `setup-cuda`, `check-cuda`, `device-bench`: the CUDA build from PyPI's toolkit, its
+//!   check, and the GPU machine's benchmark script (`cuda.rs`).
 
 mod bench;
+mod cuda;
 mod delegate;
+mod mujoco;
 mod setup;
+mod wheels;
 
 use clap::{Parser, Subcommand};
 
@@ -41,6 +47,15 @@ enum Command {
     SlurmUp { dir: String, port: Option<u16> },
     /// Stop the Slurm that slurm-up started under DIR (scripts/slurm-down.sh DIR).
     SlurmDown { dir: String },
+    /// Fetch MuJoCo 3.17.0 and Gymnasium's model files from PyPI into .mujoco/ for
+    /// `cargo build --features mujoco`.
+    SetupMujoco(mujoco::SetupMujoco),
+    /// Fetch CUDA 13.0 from PyPI into .cuda/ for `cargo build --release --features cuda`.
+    SetupCuda(cuda::SetupCuda),
+    /// Build the CUDA binary (target/cuda/release/cobimo) and check that it starts.
+    CheckCuda(cuda::CheckCuda),
+    /// Run scripts/device-bench.sh (GPU benchmarks, PyTorch on the GPU, a paper-scale run).
+    DeviceBench(cuda::DeviceBench),
     /// `cobimo report SWEEP.toml [--out DIR]` on the release build.
     Report {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -53,6 +68,10 @@ fn main() -> anyhow::Result<()> {
         Command::Setup(cmd) => cmd.run(),
         Command::Bench(cmd) => cmd.run(),
         Command::Sweep { args } => delegate::release_cobimo("sweep", &args),
+        Command::SetupMujoco(cmd) => cmd.run(),
+        Command::SetupCuda(cmd) => cmd.run(),
+        Command::CheckCuda(cmd) => cmd.run(),
+        Command::DeviceBench(cmd) => cmd.run(),
         Command::Report { args } => delegate::release_cobimo("report", &args),
         Command::SlurmUp { dir, port } => {
             let mut args = vec![dir];

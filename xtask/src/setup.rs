@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use anyhow::{Context, bail};
+use crate::wheels::run;
 
 /// Debian packages: the HDF5 C library (read by the `hdf5-metno` crate) and pkg-config,
 /// which its build script uses to find it; a single-node Slurm for the Slurm backend's
@@ -80,14 +80,4 @@ fn python_has(module: &str) -> bool {
         .output()
         .map(|o| o.status.success())
         .unwrap_or(false)
-}
-
-fn run(cmd: &mut Command) -> anyhow::Result<()> {
-    let status = cmd
-        .status()
-        .with_context(|| format!("could not start {cmd:?}"))?;
-    if !status.success() {
-        bail!("{cmd:?} failed with {status}");
-    }
-    Ok(())
 }

@@ -28,6 +28,8 @@ pub enum EnvError {
     UnknownPolicy(String),
     #[error("{env}: no controller is defined for this environment")]
     NoController { env: String },
+    #[error("{0}")]
+    BadConfig(String),
     #[error(transparent)]
     Data(#[from] cobimo_data::DataError),
 }

@@ -10,7 +10,8 @@
 //!   [`PointMaze`] (D4RL's Maze2D layouts: `pointmaze-umaze | -medium | -large`, `-dense`).
 //! - [`WaypointController`]: D4RL's maze controller (Q-iteration waypoints + PD).
 //! - [`collect`]: D4RL-style datasets from a behaviour policy; [`scores`]: the native
-//!   tasks' reference returns.
+//!   tasks' reference returns; [`synthetic_dataset`]: seeded data of any dimensions from a
+//!   smooth random system (benchmarks, paper-scale timing runs).
 //!
 //! ```
 //! use cobimo_env::{make, Env};
@@ -30,6 +31,7 @@ pub mod pendulum;
 pub mod pointmaze;
 pub mod registry;
 pub mod scores;
+pub mod synthetic;
 
 pub use collect::{CollectConfig, PolicyKind, collect};
 pub use controller::WaypointController;
@@ -39,3 +41,4 @@ pub use pendulum::Pendulum;
 pub use pointmaze::{MazeMap, PointMaze, Reward};
 pub use registry::{known_ids, make, make_pointmaze, termination_rule};
 pub use scores::{measure_reference_scores, native_reference_scores, reference_scores};
+pub use synthetic::{SYNTHETIC_ENV, SyntheticConfig, synthetic_dataset};

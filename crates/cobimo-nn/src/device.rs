@@ -19,8 +19,20 @@ pub fn device(spec: &str) -> Result<Device> {
             if !candle_core::utils::cuda_is_available() {
                 return Err(NnError::NoCuda(s.to_string()));
             }
-            Ok(Device::new_cuda(ordinal)?)
+            Device::new_cuda(ordinal).map_err(|e| NnError::DeviceOpen {
+                spec: s.to_string(),
+                cause: without_backtrace(e).to_string(),
+            })
         }
         other => Err(NnError::BadDevice(other.to_string())),
+    }
+}
+
+/// The error itself, without the backtrace candle attaches when `RUST_BACKTRACE` is set
+/// (a device that cannot be opened is the user's one-line error, not a crash report).
+fn without_backtrace(e: candle_core::Error) -> candle_core::Error {
+    match e {
+        candle_core::Error::WithBacktrace { inner, .. } => without_backtrace(*inner),
+        e => e,
     }
 }

@@ -18,6 +18,8 @@ pub enum NnError {
     BadDevice(String),
     #[error("device '{0}' needs a build with the cuda feature")]
     NoCuda(String),
+    #[error("device '{spec}' could not be opened: {cause}")]
+    DeviceOpen { spec: String, cause: String },
 }
 
 pub type Result<T> = std::result::Result<T, NnError>;

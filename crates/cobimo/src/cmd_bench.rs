@@ -30,6 +30,9 @@ pub struct BenchCmd {
     /// Also write the figures as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Where the networks run: `cpu` or `cuda:N` (a build with the `cuda` feature).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Internal: run the CQL memory workload and print this process's peak RSS in MB.
     #[arg(long, hide = true)]
     rss_probe: bool,
@@ -62,6 +65,23 @@ fn cql_memory_workload() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The figures so far, rewritten to `--json` after each one, so that a run stopped by a time
+/// limit (the GPU script's) keeps what it finished.
+struct Figures {
+    list: Vec<Figure>,
+    json: Option<PathBuf>,
+}
+
+impl Figures {
+    fn push(&mut self, fig: Figure) -> anyhow::Result<()> {
+        self.list.push(fig);
+        if let Some(path) = &self.json {
+            std::fs::write(path, serde_json::to_string_pretty(&self.list)?)?;
+        }
+        Ok(())
+    }
+}
+
 #[derive(Debug, Serialize)]
 struct Figure {
     name: String,
@@ -73,8 +93,10 @@ struct Figure {
     repeats: usize,
 }
 
-/// Runs `work` (which does `units` units of work) once to warm up, then `repeats` times.
+/// Runs `work` (which does `units` units of work) twice to warm up, then `repeats` times;
+/// each run ends when `dev` has finished its queued work (a GPU runs asynchronously).
 fn measure(
+    dev: &Device,
     name: &str,
     unit: &'static str,
     units: f64,
@@ -82,12 +104,17 @@ fn measure(
     mut work: impl FnMut() -> anyhow::Result<()>,
 ) -> anyhow::Result<Figure> {
     // Two warm-ups: the first run after start-up also pays the allocator's first growth.
-    work()?;
-    work()?;
+    let mut run = || -> anyhow::Result<()> {
+        work()?;
+        dev.synchronize()?;
+        Ok(())
+    };
+    run()?;
+    run()?;
     let mut rates = Vec::with_capacity(repeats);
     for _ in 0..repeats {
         let t = Instant::now();
-        work()?;
+        run()?;
         rates.push(units / t.elapsed().as_secs_f64());
     }
     rates.sort_by(f64::total_cmp);
@@ -108,8 +135,8 @@ fn measure(
     Ok(fig)
 }
 
-fn random_tensor(rng: &mut ChaCha8Rng, shape: &[usize]) -> anyhow::Result<Tensor> {
-    Ok(cobimo_nn::init::standard_normal(rng, shape, &Device::Cpu)?)
+fn random_tensor(rng: &mut ChaCha8Rng, shape: &[usize], dev: &Device) -> anyhow::Result<Tensor> {
+    Ok(cobimo_nn::init::standard_normal(rng, shape, dev)?)
 }
 
 impl BenchCmd {
@@ -119,21 +146,27 @@ impl BenchCmd {
             println!("{}", peak_rss_mb().unwrap_or(f64::NAN));
             return Ok(ExitCode::SUCCESS);
         }
+        let dev = cobimo_nn::device(&self.device)?;
+        let dev = &dev;
         let want = |name: &str| self.only.as_deref().is_none_or(|o| name.contains(o));
         let r = self.repeats.max(1);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let mut figures = Vec::new();
+        let mut figures = Figures {
+            list: Vec::new(),
+            json: self.json.clone(),
+        };
         let paper = EnsembleConfig::default();
         let (e, bs) = (paper.members, paper.batch_size);
 
         if want("ensemble_train_steps_per_s") {
             // One Adam step of the 7 × (14 → 200×4 → 2·12) ensemble, batch 256 per member.
-            let model = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 0, &Device::Cpu)?;
+            let model = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 0, dev)?;
             let mut opt = Adam::new(model.vars(), paper.learning_rate)?;
-            let x = random_tensor(&mut rng, &[e, bs, OBS + ACT])?;
-            let y = random_tensor(&mut rng, &[e, bs, OBS + 1])?;
+            let x = random_tensor(&mut rng, &[e, bs, OBS + ACT], dev)?;
+            let y = random_tensor(&mut rng, &[e, bs, OBS + 1], dev)?;
             let steps = 20;
             figures.push(measure(
+                dev,
                 "ensemble_train_steps_per_s",
                 "steps/s",
                 steps as f64,
@@ -144,11 +177,11 @@ impl BenchCmd {
                     }
                     Ok(())
                 },
-            )?);
+            )?)?;
         }
         if want("ensemble_forward_rows_per_s") {
             // Means and variances of all 7 members for 50k rows each.
-            let model = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 0, &Device::Cpu)?;
+            let model = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 0, dev)?;
             let rows = 50_000;
             let s: Vec<f32> = (0..rows * OBS)
                 .map(|_| rng.random_range(-1.0..1.0))
@@ -157,6 +190,7 @@ impl BenchCmd {
                 .map(|_| rng.random_range(-1.0..1.0))
                 .collect();
             figures.push(measure(
+                dev,
                 "ensemble_forward_rows_per_s",
                 "rows·members/s",
                 (rows * e) as f64,
@@ -165,7 +199,7 @@ impl BenchCmd {
                     model.predict_tensors(&s, &a)?;
                     Ok(())
                 },
-            )?);
+            )?)?;
         }
         if want("cvae_train_steps_per_s") {
             // BCQ's VAE (750-750) on hopper dimensions, batch 100.
@@ -181,15 +215,16 @@ impl BenchCmd {
                 ..Default::default()
             };
             figures.push(measure(
+                dev,
                 "cvae_train_steps_per_s",
                 "steps/s",
                 iterations as f64,
                 r,
                 || {
-                    Cvae::train(&ds, Direction::Forward, &cfg, 0, &Device::Cpu)?;
+                    Cvae::train(&ds, Direction::Forward, &cfg, 0, dev)?;
                     Ok(())
                 },
-            )?);
+            )?)?;
         }
         if want("rollout_transitions_per_s") {
             // Algorithm 4 at B = 10 000 starts, C = 5, k1 = k2 = 5, hopper dimensions, with
@@ -200,14 +235,14 @@ impl BenchCmd {
                 let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
                 ds.push(&s, &a, 0.0, &s, false, false);
             }
-            let fm = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 1, &Device::Cpu)?;
-            let bm = Ensemble::new(OBS, ACT, Direction::Backward, &paper, 2, &Device::Cpu)?;
+            let fm = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 1, dev)?;
+            let bm = Ensemble::new(OBS, ACT, Direction::Backward, &paper, 2, dev)?;
             let cfg = CvaeConfig {
                 iterations: 0,
                 ..Default::default()
             };
-            let fp = Cvae::train(&ds, Direction::Forward, &cfg, 3, &Device::Cpu)?;
-            let bp = Cvae::train(&ds, Direction::Backward, &cfg, 4, &Device::Cpu)?;
+            let fp = Cvae::train(&ds, Direction::Forward, &cfg, 3, dev)?;
+            let bp = Cvae::train(&ds, Direction::Backward, &cfg, 4, dev)?;
             let comps = cobimo_rollout::Components {
                 forward_model: &fm,
                 backward_model: &bm,
@@ -224,6 +259,7 @@ impl BenchCmd {
             let (_, stats) = cobimo_rollout::rollout(&ds, &comps, &rcfg, 0)?;
             let queries = stats.model_queries as f64;
             figures.push(measure(
+                dev,
                 "rollout_transitions_per_s",
                 "transitions/s",
                 queries,
@@ -232,7 +268,7 @@ impl BenchCmd {
                     cobimo_rollout::rollout(&ds, &comps, &rcfg, 0)?;
                     Ok(())
                 },
-            )?);
+            )?)?;
         }
         for (name, hidden) in [
             ("cql_updates_per_s", vec![256usize; 3]),
@@ -249,20 +285,20 @@ impl BenchCmd {
                 let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
                 ds.push(&s, &a, rng.random(), &s, false, false);
             }
-            let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, &Device::Cpu)?;
+            let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, dev)?;
             let cfg = cobimo_cql::CqlConfig {
                 hidden,
                 ..Default::default()
             };
-            let mut cql = cobimo_cql::Cql::new(OBS, ACT, &cfg, 0, &Device::Cpu)?;
+            let mut cql = cobimo_cql::Cql::new(OBS, ACT, &cfg, 0, dev)?;
             let updates = 5;
-            figures.push(measure(name, "updates/s", updates as f64, r, || {
+            figures.push(measure(dev, name, "updates/s", updates as f64, r, || {
                 for _ in 0..updates {
                     let b = sampler.sample(cfg.batch_size, cql.rng())?;
                     cql.update(&b)?;
                 }
                 Ok(())
-            })?);
+            })?)?;
         }
         if want("cql_peak_rss_mb") {
             // In a fresh process, so that nothing else this benchmark did counts.
@@ -285,7 +321,7 @@ impl BenchCmd {
                     min: mb,
                     max: mb,
                     repeats: 1,
-                });
+                })?;
             }
         }
         for id in cobimo_env::known_ids() {
@@ -297,7 +333,7 @@ impl BenchCmd {
             let steps = 100_000;
             let dim = env.action_space().dim();
             env.reset(Some(0));
-            figures.push(measure(&name, "steps/s", steps as f64, r, || {
+            figures.push(measure(dev, &name, "steps/s", steps as f64, r, || {
                 for i in 0..steps {
                     let a = vec![((i % 7) as f32 - 3.0) / 3.0; dim];
                     if env.step(&a)?.truncated {
@@ -305,10 +341,7 @@ impl BenchCmd {
                     }
                 }
                 Ok(())
-            })?);
-        }
-        if let Some(path) = &self.json {
-            std::fs::write(path, serde_json::to_string_pretty(&figures)?)?;
+            })?)?;
         }
         Ok(ExitCode::SUCCESS)
     }

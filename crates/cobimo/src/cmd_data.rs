@@ -1,4 +1,4 @@
-//! `cobimo data import | info`.
+//! `cobimo data import | collect | synth | info`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -44,6 +44,24 @@ pub enum DataCmd {
         /// Transitions to collect.
         #[arg(long)]
         steps: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output Parquet file (written atomically).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// A synthetic dataset of any dimensions from a seeded smooth system (benchmarks and
+    /// paper-scale timing runs; its environment `synthetic` is never evaluated).
+    Synth {
+        #[arg(long, default_value_t = 11)]
+        obs_dim: usize,
+        #[arg(long, default_value_t = 3)]
+        act_dim: usize,
+        #[arg(long, default_value_t = 1_000_000)]
+        rows: usize,
+        /// Steps per episode.
+        #[arg(long, default_value_t = 1000)]
+        horizon: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Output Parquet file (written atomically).
@@ -123,6 +141,27 @@ impl DataCmd {
                     "collected {} transitions in {} episodes (mean return {mean:.2}) into {}",
                     ds.len(),
                     eps.len(),
+                    out.display()
+                );
+            }
+            DataCmd::Synth {
+                obs_dim,
+                act_dim,
+                rows,
+                horizon,
+                seed,
+                out,
+            } => {
+                let cfg = cobimo_env::SyntheticConfig {
+                    obs_dim,
+                    act_dim,
+                    rows,
+                    horizon,
+                };
+                let ds = cobimo_env::synthetic_dataset(&cfg, seed)?;
+                write_parquet(&ds, &out).with_context(|| format!("writing {}", out.display()))?;
+                tracing::info!(
+                    "made {rows} synthetic transitions ({obs_dim}-dim observations, {act_dim}-dim actions) into {}",
                     out.display()
                 );
             }

@@ -300,7 +300,11 @@ fn train(
     let hook = env
         .is_some()
         .then_some(&mut hook as &mut cobimo_cql::EvalHook);
+    let started = std::time::Instant::now();
     let mut trained = cobimo_cql::train(fresh, &sampler, &loop_cfg, &work, hook)?;
+    // This process's updates (a resumed run counts only its own), evaluations included.
+    let made = (cfg.steps as u64).saturating_sub(trained.resumed_from.unwrap_or(0));
+    let updates_per_s = made as f64 / started.elapsed().as_secs_f64();
     let learner = trained.learner.as_mut();
     cobimo_cql::save(learner, out)?;
     std::fs::copy(&trained.metrics, out.join("metrics.jsonl"))?;
@@ -311,6 +315,7 @@ fn train(
     let summary = json!({
         "algo": cfg.algo,
         "steps": cfg.steps,
+        "updates_per_s": updates_per_s,
         "final": final_eval,
         "best_score": trained.best,
     });

@@ -152,11 +152,19 @@ pub fn train_dynamics(
         device,
         |k| dynamics_spec(k, direction, config, seed),
         |ds, seed, dev, dir| {
+            let started = std::time::Instant::now();
             let model = Ensemble::train(ds, direction, config, seed, dev)?;
+            let secs = started.elapsed().as_secs_f64();
             model.save(dir)?;
             let r = &model.report;
+            // One Adam step per batch of every member's epoch (holdout passes included in the time).
+            let steps = r.epochs
+                * r.train_rows
+                    .div_ceil(config.batch_size.min(r.train_rows).max(1));
             Ok(json!({
                 "epochs": r.epochs,
+                "gradient_steps": steps,
+                "gradient_steps_per_s": steps as f64 / secs,
                 "train_rows": r.train_rows,
                 "holdout_rows": r.holdout_rows,
                 "elites": model.elites,
@@ -183,7 +191,9 @@ pub fn train_cvae(
         device,
         |k| cvae_spec(k, direction, config, seed),
         |ds, seed, dev, dir| {
+            let started = std::time::Instant::now();
             let model = Cvae::train(ds, direction, config, seed, dev)?;
+            let secs = started.elapsed().as_secs_f64();
             model.save(dir)?;
             let cond = match direction {
                 Direction::Forward => &ds.observations,
@@ -191,6 +201,7 @@ pub fn train_cvae(
             };
             Ok(json!({
                 "iterations": model.report.iterations,
+                "steps_per_s": model.report.iterations as f64 / secs,
                 "curve": model.report.curve,
                 "reconstruction_mse": model.reconstruction_mse(cond, &ds.actions)?,
             }))
