@@ -1325,3 +1325,196 @@ fn the_path_other_devices_take_is_seeded_too() {
     }
     assert_eq!(a, b, "two unfused runs of one seed differ");
 }
+
+#[test]
+fn a_behaviour_policy_is_trained_online_then_collects_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("behaviour");
+    let o = cobimo(&[
+        "data",
+        "train-behaviour",
+        "--env",
+        "pendulum",
+        "--steps",
+        "600",
+        "--checkpoint-every",
+        "200",
+        "--start-steps",
+        "200",
+        "--update-after",
+        "100",
+        "--eval-episodes",
+        "2",
+        "--set",
+        "hidden=[16,16]",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let summary: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("behaviour.json")).unwrap())
+            .unwrap();
+    let steps: Vec<u64> = summary["checkpoints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|c| c["step"].as_u64().unwrap())
+        .collect();
+    assert_eq!(steps, [200, 400, 600]);
+    // 600 steps do not train a medium policy (a third of the way from the random return to
+    // the best): that pick is null until one does; the best checkpoint is the "expert".
+    assert_eq!(
+        summary["expert"],
+        summary["checkpoints"][summary["checkpoints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1["mean_return"]
+                .as_f64()
+                .partial_cmp(&b.1["mean_return"].as_f64())
+                .unwrap())
+            .unwrap()
+            .0]["step"],
+        "{summary}"
+    );
+    assert!(
+        summary["medium"].is_u64() || summary["medium"].is_null(),
+        "{summary}"
+    );
+    // The replay holds every step: the medium-replay data.
+    let info = cobimo(&[
+        "data",
+        "info",
+        out.join("replay.parquet").to_str().unwrap(),
+        "--json",
+    ]);
+    let info: Value = serde_json::from_str(&stdout(&info)).unwrap();
+    assert_eq!(info["rows"], 600, "{info}");
+
+    // A checkpoint as the behaviour policy; the same seed gives the same bytes.
+    let ckpt = format!("checkpoint:{}", out.join("step-600").display());
+    let collect = |name: &str| {
+        let file = dir.path().join(name);
+        let o = cobimo(&[
+            "data",
+            "collect",
+            "--env",
+            "pendulum",
+            "--policy",
+            &ckpt,
+            "--steps",
+            "300",
+            "--seed",
+            "4",
+            "--out",
+            file.to_str().unwrap(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        std::fs::read(file).unwrap()
+    };
+    assert_eq!(collect("a.parquet"), collect("b.parquet"));
+    // A checkpoint of another environment's dimensions is refused, and nothing is written.
+    let bad = dir.path().join("bad.parquet");
+    let o = cobimo(&[
+        "data",
+        "collect",
+        "--env",
+        "pointmaze-umaze",
+        "--policy",
+        &ckpt,
+        "--steps",
+        "10",
+        "--out",
+        bad.to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["3-dim observations", "pointmaze-umaze"]);
+    assert!(!bad.exists());
+    // SAC only: a conservative weight is refused.
+    let o = cobimo(&[
+        "data",
+        "train-behaviour",
+        "--env",
+        "pendulum",
+        "--steps",
+        "10",
+        "--set",
+        "cql_weight=5",
+        "--out",
+        dir.path().join("x").to_str().unwrap(),
+    ]);
+    assert_clean_failure(&o, &["cql_weight"]);
+}
+
+#[test]
+fn d4rl_recipes_share_one_behaviour_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../experiments/recipes/pendulum-expert.toml")
+        .display()
+        .to_string();
+    let run = |kind: &str| {
+        let o = cobimo(&[
+            "--store",
+            s,
+            "run",
+            &config,
+            "--set",
+            &format!("data.recipe.kind={kind}"),
+        ]);
+        assert!(o.status.success(), "{kind}: {}", stderr(&o));
+        let result: Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
+        (
+            stderr(&o),
+            result["keys"]["dataset"].as_str().unwrap().to_string(),
+        )
+    };
+    let (first, expert) = run("expert");
+    assert!(
+        first.contains("behaviour: made") && first.contains("recipe: made"),
+        "{first}"
+    );
+    let (second, both) = run("medium-expert");
+    assert!(
+        second.contains("behaviour: cached"),
+        "the behaviour run is shared: {second}"
+    );
+    assert!(second.contains("recipe: made"));
+    assert_ne!(expert, both);
+    let (third, _) = run("medium-replay");
+    assert!(third.contains("behaviour: cached"));
+    let (fourth, _) = run("random");
+    assert!(
+        !fourth.contains("behaviour"),
+        "random data needs no behaviour policy: {fourth}"
+    );
+    // Every kind's dataset by rows: expert 400, medium-expert 800, medium-replay the replay
+    // up to the medium checkpoint, random 400.
+    let st = Store::open(Path::new(s)).unwrap();
+    let mut rows: BTreeMap<String, usize> = BTreeMap::new();
+    for m in st
+        .list()
+        .unwrap()
+        .into_iter()
+        .filter(|m| m.kind == "recipe")
+    {
+        let a = st.get(&m.key).unwrap().unwrap();
+        let ds = cobimo_data::read_parquet(&a.path("data.parquet")).unwrap();
+        rows.insert(ds.meta.source.clone(), ds.len());
+    }
+    assert_eq!(rows["recipe:expert"], 400, "{rows:?}");
+    assert_eq!(rows["recipe:medium-expert"], 800, "{rows:?}");
+    assert_eq!(rows["recipe:random"], 400, "{rows:?}");
+    let replay = rows["recipe:medium-replay"];
+    assert!(
+        replay > 0 && replay <= 4000 && replay.is_multiple_of(500),
+        "{rows:?}"
+    );
+    // A recipe and a path at once is refused, naming the section.
+    assert_clean_failure(
+        &cobimo(&["--store", s, "run", &config, "--set", "data.path=x.parquet"]),
+        &["[data]", "recipe"],
+    );
+}

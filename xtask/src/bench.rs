@@ -1,7 +1,8 @@
 //! `cargo xtask bench [--json FILE] [--only NAME] [--repeats N] [--torch]`: builds the release
 //! `cobimo` binary and runs `cobimo bench`, so benchmarks always measure optimised code;
 //! with `--torch`, then runs the PyTorch reference (`bench/torch_reference.py`) on the same
-//! workloads and prints the ratio of each figure.
+//! workloads — and, for a build with the MuJoCo tasks, Gymnasium's step rate of them
+//! (`bench/gym_reference.py`) — and prints the ratio of each figure.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -73,32 +74,26 @@ impl Bench {
             );
             return Ok(Vec::new());
         }
-        let torch_json = tmp.join("torch.json");
-        let mut cmd = Command::new(&python);
-        cmd.arg(root.join("bench/torch_reference.py"))
-            .args(["--repeats", &self.repeats.to_string(), "--json"])
-            .arg(&torch_json);
-        if let Some(o) = &self.only {
-            cmd.args(["--only", o]);
+        let mut theirs = self.reference(&python, &root.join("bench/torch_reference.py"), tmp)?;
+        // Gymnasium's step rate of the MuJoCo tasks, where our build has them.
+        let has_gym = Command::new(&python)
+            .args(["-c", "import gymnasium, mujoco"])
+            .output()
+            .is_ok_and(|o| o.status.success());
+        if has_gym && ours.iter().any(|o| o["name"] == "env_steps_per_s/hopper") {
+            theirs.extend(self.reference(&python, &root.join("bench/gym_reference.py"), tmp)?);
         }
-        if !cmd
-            .status()
-            .context("running the PyTorch reference")?
-            .success()
-        {
-            bail!("bench/torch_reference.py failed");
-        }
-        let theirs = read_figures(&torch_json)?;
         let mut out = theirs.clone();
         println!(
             "\n{:<36} {:>12} {:>12} {:>8}",
-            "figure", "cobimo", "PyTorch", "ratio"
+            "figure", "cobimo", "reference", "ratio"
         );
         for t in &theirs {
-            let name = t["name"]
-                .as_str()
-                .unwrap_or("")
-                .trim_start_matches("torch/");
+            let full = t["name"].as_str().unwrap_or("");
+            let name = full
+                .strip_prefix("torch/")
+                .or_else(|| full.strip_prefix("gym/"))
+                .unwrap_or(full);
             let Some(o) = ours.iter().find(|o| o["name"] == name) else {
                 continue;
             };
@@ -118,6 +113,31 @@ impl Bench {
             }));
         }
         Ok(out)
+    }
+
+    /// Runs one reference script with this run's repeats and filter; its figures.
+    fn reference(&self, python: &str, script: &Path, tmp: &Path) -> anyhow::Result<Vec<Value>> {
+        let json = tmp.join("reference.json");
+        let mut cmd = Command::new(python);
+        cmd.arg(script)
+            .args(["--repeats", &self.repeats.to_string(), "--json"])
+            .arg(&json);
+        if let Some(o) = &self.only {
+            cmd.args(["--only", o]);
+        }
+        let status = cmd
+            .status()
+            .with_context(|| format!("running {}", script.display()))?;
+        if !status.success() {
+            bail!("{} failed", script.display());
+        }
+        // A filter that matches nothing of a script leaves no file.
+        if !json.exists() {
+            return Ok(Vec::new());
+        }
+        let figures = read_figures(&json)?;
+        std::fs::remove_file(&json)?;
+        Ok(figures)
     }
 }
 

@@ -7,12 +7,16 @@ use std::process::Command;
 
 use anyhow::{Context, bail};
 
-/// Builds the release `cobimo` binary; returns its path.
+/// Builds the release `cobimo` binary (with the MuJoCo tasks once `cargo xtask
+/// setup-mujoco` has run); returns its path.
 pub fn build_release() -> anyhow::Result<PathBuf> {
-    let status = Command::new(env!("CARGO"))
-        .args(["build", "--release", "--quiet", "-p", "cobimo"])
-        .status()
-        .context("cargo build")?;
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let mut cmd = Command::new(env!("CARGO"));
+    cmd.args(["build", "--release", "--quiet", "-p", "cobimo"]);
+    if root.join(".mujoco/.complete").exists() {
+        cmd.args(["--features", "mujoco"]);
+    }
+    let status = cmd.status().context("cargo build")?;
     if !status.success() {
         bail!("building the release binary failed");
     }

@@ -30,7 +30,7 @@ fn root() -> PathBuf {
 pub struct SetupMujoco {
     /// Remake `.mujoco/` even if it is complete.
     #[arg(long)]
-    force: bool,
+    pub force: bool,
 }
 
 impl SetupMujoco {

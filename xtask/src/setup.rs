@@ -1,5 +1,5 @@
 //! `cargo xtask setup`: Debian and PyPI packages for the `hdf5` feature, the Slurm test and
-//! the Python-side tests. Skips whatever is already present, so it is cheap to run before every test run.
+//! the Python-side tests, and `.mujoco/` for the `mujoco` feature (`setup-mujoco`). Skips whatever is already present, so it is cheap to run before every test run.
 
 use std::process::Command;
 
@@ -17,14 +17,26 @@ const APT: &[&str] = &[
     "slurm-client",
 ];
 
-/// Python packages the tests use to write reference inputs with the real tools: h5py for
-/// D4RL-layout files, minari for Minari datasets, pyarrow to read our Parquet back.
-/// minari's HDF5 storage imports PIL, so pillow comes along.
+/// Python packages the tests use to write reference inputs with the real tools, each with
+/// the Python statement that proves it is there: h5py for D4RL-layout files, minari for
+/// Minari datasets, pyarrow to read our Parquet back (minari's HDF5 storage imports PIL, so
+/// pillow comes along); gymnasium and mujoco 3.17.0 (the C library our `mujoco` feature
+/// links) for the MuJoCo conformance test, and imageio, which Gymnasium's MuJoCo classes
+/// import.
 const PIP: &[(&str, &str)] = &[
-    ("h5py", "h5py"),
-    ("pyarrow", "pyarrow"),
-    ("minari", "minari"),
-    ("pillow", "PIL"),
+    ("h5py", "import h5py"),
+    ("pyarrow", "import pyarrow"),
+    ("minari", "import minari"),
+    ("pillow", "import PIL"),
+    (
+        crate::mujoco::GYMNASIUM,
+        "import gymnasium; assert gymnasium.__version__ == '1.4.0'",
+    ),
+    (
+        crate::mujoco::MUJOCO,
+        "import mujoco; assert mujoco.__version__ == '3.17.0'",
+    ),
+    ("imageio", "import imageio"),
 ];
 
 #[derive(clap::Args)]
@@ -39,7 +51,7 @@ impl Setup {
         let missing_apt: Vec<&str> = APT.iter().copied().filter(|p| !dpkg_has(p)).collect();
         let missing_pip: Vec<&str> = PIP
             .iter()
-            .filter(|(_, module)| !python_has(module))
+            .filter(|(_, check)| !python_has(check))
             .map(|(pkg, _)| *pkg)
             .collect();
         if self.check {
@@ -61,6 +73,8 @@ impl Setup {
                 .args(["-m", "pip", "install", "-q", "--disable-pip-version-check"])
                 .args(&missing_pip))?;
         }
+        // MuJoCo's C library and model files for the `mujoco` feature.
+        crate::mujoco::SetupMujoco { force: false }.run()?;
         println!("setup: everything is installed");
         Ok(())
     }
@@ -74,9 +88,9 @@ fn dpkg_has(package: &str) -> bool {
         .unwrap_or(false)
 }
 
-fn python_has(module: &str) -> bool {
+fn python_has(check: &str) -> bool {
     Command::new("python3")
-        .args(["-c", &format!("import {module}")])
+        .args(["-c", check])
         .output()
         .map(|o| o.status.success())
         .unwrap_or(false)

@@ -39,7 +39,8 @@ pub struct CqlConfig {
     pub num_actions: usize,
     /// 1.0 — log-sum-exp temperature (CQL).
     pub temperature: f64,
-    /// 5.0 — conservative weight α (the default; CQL used 5 or 10 on Gym tasks).
+    /// 5.0 — conservative weight α (the default; CQL used 5 or 10 on Gym tasks);
+    /// 0 (without the Lagrange version) is plain SAC, and skips the penalty's work.
     pub cql_weight: f64,
     /// false — tune the conservative weight by a Lagrange multiplier (CQL's variant).
     pub with_lagrange: bool,
@@ -174,12 +175,65 @@ impl Cql {
         Ok(self.log_alpha.as_tensor().exp()?)
     }
 
+    /// Q1 and Q2 at the given states and actions (for tests and diagnostics).
+    pub fn critic_values(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<Vec<f32>>> {
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
+        let a = Tensor::from_slice(actions, (rows, self.core.act_dim), &self.core.device)?;
+        let mut out = Vec::new();
+        for q in self.critic.both(&s, &a)? {
+            out.push(q.to_vec1()?);
+        }
+        Ok(out)
+    }
+
     /// Mean of min(Q1, Q2) at the given states and actions (for tests and diagnostics).
     pub fn q_values(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
         let rows = rows_of(obs, self.core.obs_dim)?;
         let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
         let a = Tensor::from_slice(actions, (rows, self.core.act_dim), &self.core.device)?;
         Ok(TwinCritic::mix(&self.critic.both(&s, &a)?, 1.0)?.to_vec1()?)
+    }
+}
+
+impl Cql {
+    /// The critic step without the conservative term: SAC's (Haarnoja et al. 2018), what
+    /// `cql_weight = 0` asks for — online behaviour training uses it. Nothing of the
+    /// penalty is sampled or evaluated.
+    fn sac_critic_step(
+        &mut self,
+        batch: &Batch,
+        alpha: &Tensor,
+        mut metrics: Metrics,
+    ) -> Result<Metrics> {
+        let cfg = &self.config;
+        let b = batch.rewards.dims1()?;
+        let eps = noise(&mut self.core.rng, b, self.core.act_dim, &self.core.device)?;
+        let next = self.actor.sample(&batch.next_obs, &eps)?;
+        let (a2, logp2) = (next.action.detach(), next.log_prob.detach());
+        let mut q_next_t = TwinCritic::mix(&self.critic.targets(&batch.next_obs, &a2)?, 1.0)?;
+        if cfg.backup_entropy {
+            q_next_t = (q_next_t - logp2.broadcast_mul(alpha)?)?;
+        }
+        let not_done = (batch.dones.neg()? + 1.0)?;
+        let y = (&batch.rewards + ((not_done * q_next_t)? * cfg.gamma)?)?.detach();
+        let mut critic_loss = Tensor::zeros((), candle_core::DType::F32, &self.core.device)?;
+        for (i, q) in self
+            .critic
+            .both(&batch.obs, &batch.actions)?
+            .iter()
+            .enumerate()
+        {
+            metrics.insert(format!("q{}", i + 1), scalar(&q.mean_all()?)?);
+            critic_loss = (critic_loss + (q - &y)?.sqr()?.mean_all()?)?;
+        }
+        metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
+        let grads = critic_loss.backward()?;
+        self.critic_opt.apply(&grads)?;
+        self.critic.soft_update(cfg.tau)?;
+        metrics.insert("model_fraction".into(), batch.model_fraction);
+        self.core.steps += 1;
+        Ok(metrics)
     }
 }
 
@@ -236,6 +290,9 @@ impl OfflineLearner for Cql {
         metrics.insert("entropy".into(), -scalar(&pi.log_prob.mean_all()?)?);
         let alpha = self.alpha()?.detach();
         metrics.insert("alpha".into(), scalar(&alpha)?);
+        if cfg.cql_weight == 0.0 && !cfg.with_lagrange {
+            return self.sac_critic_step(batch, &alpha, metrics);
+        }
 
         // One actor pass, without gradients, for the target's next actions and the
         // penalty's current- and next-policy actions: [s' (B); s ×N (BN); s' ×N (BN)].

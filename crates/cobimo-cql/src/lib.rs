@@ -13,6 +13,9 @@
 //! - [`Cql`]: CQL(H) on a SAC backbone, one batched critic pass over every sampled action.
 //! - [`Bcq`], [`Bear`], [`Bc`]: the paper's Table 3 learners and its baseline.
 //! - [`nets`]: the tanh-Gaussian actor and twin critics they share.
+//! - [`train_online`] ([`online`]): online SAC (CQL with `cql_weight = 0`) in an
+//!   environment the caller supplies, with a replay buffer and evaluated checkpoints — the
+//!   behaviour policies of D4RL-style datasets.
 //!
 //! ```no_run
 //! use cobimo_cql::{Cql, CqlConfig, OfflineLearner, UnionSampler};
@@ -33,6 +36,7 @@ pub mod cql;
 pub mod error;
 pub mod learner;
 pub mod nets;
+pub mod online;
 pub mod sampler;
 pub mod train;
 
@@ -44,6 +48,9 @@ pub use error::{LearnError, Result};
 pub use learner::{
     Algo, LearnerCore, LearnerState, META_FILE, Metrics, OfflineLearner, WEIGHTS_FILE, build, load,
     save, saved_algo,
+};
+pub use online::{
+    CheckpointRecord, EnvStep, Interaction, OnlineConfig, OnlineRun, pick_medium, train_online,
 };
 pub use sampler::{Batch, UnionSampler};
 pub use train::{EvalHook, EvalPoint, LoopConfig, Trained, train};

@@ -11,7 +11,7 @@ use crate::env::Env;
 use crate::error::{EnvError, Result};
 use crate::pendulum::swing_up_action;
 use crate::registry::{make, make_pointmaze};
-use crate::scores::native_reference_scores;
+use crate::scores::reference_scores;
 
 /// Which behaviour policy collects the data.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -115,23 +115,63 @@ impl Actor {
 /// Collects `cfg.steps` transitions with the behaviour policy, deterministically from
 /// `seed`. Columns: the transition, `episode`, `step`, and the simulator `state` (f32) of s.
 pub fn collect(cfg: &CollectConfig, seed: u64) -> Result<Dataset> {
-    let mut env = make(&cfg.env)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut actor = Actor::new(cfg, &mut rng)?;
-    let noise = (cfg.noise > 0.0).then(|| Normal::new(0.0, cfg.noise).expect("positive std"));
-    let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
-    let mut meta = DatasetMeta::new(
-        &cfg.env,
-        od,
-        ad,
-        &format!(
-            "collect:policy={},noise={},steps={},seed={seed}",
-            serde_plain(&cfg.policy),
-            cfg.noise,
-            cfg.steps
-        ),
+    let resets = actor.resets();
+    let source = format!(
+        "collect:policy={},noise={},steps={},seed={seed}",
+        serde_plain(&cfg.policy),
+        cfg.noise,
+        cfg.steps
     );
-    if let Some(r) = native_reference_scores(&cfg.env) {
+    let mut act = |env: &dyn Env, obs: &[f32], rng: &mut ChaCha8Rng| Ok(actor.act(env, obs, rng));
+    run_collection(
+        &cfg.env, &source, cfg.noise, cfg.steps, rng, resets, &mut act,
+    )
+}
+
+/// A behaviour policy the caller supplies (a trained learner's, say): observation → action.
+pub type BehaviourFn<'a> = dyn FnMut(&[f32]) -> std::result::Result<Vec<f32>, String> + 'a;
+
+/// As [`collect`], with the caller's policy (`policy_name` goes into the dataset's source):
+/// the same columns, noise, episodes and determinism given a deterministic policy.
+pub fn collect_with(
+    env_id: &str,
+    policy_name: &str,
+    noise: f32,
+    steps: usize,
+    seed: u64,
+    policy: &mut BehaviourFn<'_>,
+) -> Result<Dataset> {
+    let source = format!("collect:policy={policy_name},noise={noise},steps={steps},seed={seed}");
+    let mut act = |env: &dyn Env, obs: &[f32], _: &mut ChaCha8Rng| {
+        let a = policy(obs).map_err(|cause| EnvError::Simulator {
+            env: env.id().to_string(),
+            cause: format!("behaviour policy: {cause}"),
+        })?;
+        Ok(a)
+    };
+    let rng = ChaCha8Rng::seed_from_u64(seed);
+    run_collection(env_id, &source, noise, steps, rng, true, &mut act)
+}
+
+type ActFn<'a> = dyn FnMut(&dyn Env, &[f32], &mut ChaCha8Rng) -> Result<Vec<f32>> + 'a;
+
+/// The collection loop of [`collect`] and [`collect_with`].
+fn run_collection(
+    env_id: &str,
+    source: &str,
+    noise: f32,
+    steps: usize,
+    mut rng: ChaCha8Rng,
+    resets: bool,
+    act: &mut ActFn<'_>,
+) -> Result<Dataset> {
+    let mut env = make(env_id)?;
+    let noise = (noise > 0.0).then(|| Normal::new(0.0, noise).expect("positive std"));
+    let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
+    let mut meta = DatasetMeta::new(env_id, od, ad, source);
+    if let Some(r) = reference_scores(env_id) {
         meta.ref_min_score = Some(r.min);
         meta.ref_max_score = Some(r.max);
     }
@@ -140,13 +180,13 @@ pub fn collect(cfg: &CollectConfig, seed: u64) -> Result<Dataset> {
         env.max_episode_steps().to_string(),
     );
     let mut ds = Dataset::empty(meta);
-    let (mut episode, mut step) = (Vec::with_capacity(cfg.steps), Vec::with_capacity(cfg.steps));
+    let (mut episode, mut step) = (Vec::with_capacity(steps), Vec::with_capacity(steps));
     let mut states = Vec::new();
     let mut obs = env.reset(Some(rng.random()));
     let (mut ep, mut t) = (0i64, 0i64);
     let horizon = env.max_episode_steps() as i64;
-    while ds.len() < cfg.steps {
-        let mut a = actor.act(env.as_ref(), &obs, &mut rng);
+    while ds.len() < steps {
+        let mut a = act(env.as_ref(), &obs, &mut rng)?;
         if let Some(n) = &noise {
             for v in a.iter_mut() {
                 *v += n.sample(&mut rng);
@@ -171,7 +211,7 @@ pub fn collect(cfg: &CollectConfig, seed: u64) -> Result<Dataset> {
         if out.terminated || timeout {
             ep += 1;
             t = 0;
-            obs = if actor.resets() || out.terminated {
+            obs = if resets || out.terminated {
                 env.reset(None)
             } else {
                 // The maze log runs on; only the time limit's counter restarts.

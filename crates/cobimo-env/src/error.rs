@@ -30,6 +30,12 @@ pub enum EnvError {
     NoController { env: String },
     #[error("{0}")]
     BadConfig(String),
+    #[error("{env}: {cause}")]
+    Simulator { env: String, cause: String },
+    #[error(
+        "environment '{0}' needs a build with the mujoco feature (cargo xtask setup-mujoco, then cargo build --release --features mujoco)"
+    )]
+    NeedsMujoco(String),
     #[error(transparent)]
     Data(#[from] cobimo_data::DataError),
 }

@@ -8,6 +8,9 @@
 //!   rollouts apply the simulator's rule to model predictions.
 //! - Native environments, always built: [`Pendulum`] (Gymnasium's Pendulum-v1) and
 //!   [`PointMaze`] (D4RL's Maze2D layouts: `pointmaze-umaze | -medium | -large`, `-dense`).
+//! - [`Locomotion`]: hopper, walker2d, halfcheetah with the semantics of D4RL's data (gym's
+//!   v2/v3 classes, kept by Gymnasium's v4): their termination rule always, and with the
+//!   `mujoco` feature the simulator, [`MujocoEnv`] (MuJoCo 3.17 through mujoco-rs).
 //! - [`WaypointController`]: D4RL's maze controller (Q-iteration waypoints + PD).
 //! - [`collect`]: D4RL-style datasets from a behaviour policy; [`scores`]: the native
 //!   tasks' reference returns; [`synthetic_dataset`]: seeded data of any dimensions from a
@@ -27,18 +30,24 @@ pub mod collect;
 pub mod controller;
 pub mod env;
 pub mod error;
+pub mod locomotion;
+#[cfg(feature = "mujoco")]
+pub mod mujoco_env;
 pub mod pendulum;
 pub mod pointmaze;
 pub mod registry;
 pub mod scores;
 pub mod synthetic;
 
-pub use collect::{CollectConfig, PolicyKind, collect};
+pub use collect::{BehaviourFn, CollectConfig, PolicyKind, collect, collect_with};
 pub use controller::WaypointController;
 pub use env::{BoxSpace, Env, NeverTerminal, Step, Termination};
 pub use error::{EnvError, Result};
+pub use locomotion::{Locomotion, LocomotionTermination};
+#[cfg(feature = "mujoco")]
+pub use mujoco_env::MujocoEnv;
 pub use pendulum::Pendulum;
 pub use pointmaze::{MazeMap, PointMaze, Reward};
-pub use registry::{known_ids, make, make_pointmaze, termination_rule};
+pub use registry::{known_ids, make, make_pointmaze, native_ids, termination_rule};
 pub use scores::{measure_reference_scores, native_reference_scores, reference_scores};
 pub use synthetic::{SYNTHETIC_ENV, SyntheticConfig, synthetic_dataset};

@@ -2,11 +2,22 @@
 
 use crate::env::{Env, Termination};
 use crate::error::{EnvError, Result};
+use crate::locomotion::{Locomotion, LocomotionTermination};
 use crate::pendulum::Pendulum;
 use crate::pointmaze::{PointMaze, Reward};
 
-/// Every environment id this build knows.
+/// Every environment id this build knows: the native ones, and the MuJoCo tasks with the
+/// `mujoco` feature (a D4RL dataset id of a task, e.g. `hopper-medium-v2`, names it too).
 pub fn known_ids() -> Vec<&'static str> {
+    let mut ids = native_ids();
+    if cfg!(feature = "mujoco") {
+        ids.extend(Locomotion::ALL.iter().map(|t| t.name()));
+    }
+    ids
+}
+
+/// The native environments, always built, with their own reference scores.
+pub fn native_ids() -> Vec<&'static str> {
     vec![
         "pendulum",
         "pointmaze-umaze",
@@ -36,13 +47,26 @@ pub fn make(id: &str) -> Result<Box<dyn Env>> {
     if let Some(m) = make_pointmaze(id) {
         return Ok(Box::new(m));
     }
+    if let Some(task) = Locomotion::parse(id) {
+        #[cfg(feature = "mujoco")]
+        return Ok(Box::new(crate::mujoco_env::MujocoEnv::new(task, id)?));
+        #[cfg(not(feature = "mujoco"))]
+        {
+            let _ = task;
+            return Err(EnvError::NeedsMujoco(id.to_string()));
+        }
+    }
     Err(EnvError::UnknownEnv {
         id: id.to_string(),
         known: known_ids().join(", "),
     })
 }
 
-/// The termination rule of an environment, for applying to model predictions.
+/// The termination rule of an environment, for applying to model predictions (the MuJoCo
+/// tasks' in every build: it needs no simulator).
 pub fn termination_rule(id: &str) -> Result<Box<dyn Termination>> {
+    if let Some(task) = Locomotion::parse(id) {
+        return Ok(Box::new(LocomotionTermination(task)));
+    }
     Ok(make(id)?.termination())
 }

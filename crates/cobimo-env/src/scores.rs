@@ -49,7 +49,13 @@ pub fn native_reference_scores(env_id: &str) -> Option<RefScores> {
 
 /// Reference scores of `env_id` by any table: D4RL's, then the native one.
 pub fn reference_scores(env_id: &str) -> Option<RefScores> {
-    cobimo_data::reference_scores(env_id).or_else(|| native_reference_scores(env_id))
+    cobimo_data::reference_scores(env_id)
+        .or_else(|| native_reference_scores(env_id))
+        // A bare MuJoCo task: D4RL's scores are per task, the same for all its datasets.
+        .or_else(|| {
+            let task = crate::Locomotion::parse(env_id)?;
+            cobimo_data::reference_scores(&format!("{}-medium-v2", task.name()))
+        })
 }
 
 /// A policy as a closure of the environment and the observation.

@@ -257,7 +257,8 @@ fn random_pendulum_collection_resets_every_episode() {
 
 #[test]
 fn reference_table_is_what_measurement_gives() {
-    for id in cobimo_env::known_ids() {
+    // The native tasks (the MuJoCo ones use D4RL's table).
+    for id in cobimo_env::native_ids() {
         let measured =
             cobimo_env::measure_reference_scores(id, cobimo_env::scores::REFERENCE_EPISODES)
                 .unwrap();

@@ -75,6 +75,10 @@ struct Figures {
 impl Figures {
     fn push(&mut self, fig: Figure) -> anyhow::Result<()> {
         self.list.push(fig);
+        self.write()
+    }
+
+    fn write(&self) -> anyhow::Result<()> {
         if let Some(path) = &self.json {
             std::fs::write(path, serde_json::to_string_pretty(&self.list)?)?;
         }
@@ -155,6 +159,7 @@ impl BenchCmd {
             list: Vec::new(),
             json: self.json.clone(),
         };
+        figures.write()?;
         let paper = EnsembleConfig::default();
         let (e, bs) = (paper.members, paper.batch_size);
 
@@ -336,7 +341,8 @@ impl BenchCmd {
             figures.push(measure(dev, &name, "steps/s", steps as f64, r, || {
                 for i in 0..steps {
                     let a = vec![((i % 7) as f32 - 3.0) / 3.0; dim];
-                    if env.step(&a)?.truncated {
+                    let s = env.step(&a)?;
+                    if s.terminated || s.truncated {
                         env.reset(None);
                     }
                 }

@@ -1,4 +1,4 @@
-//! `cobimo data import | collect | synth | info`.
+//! `cobimo data import | collect | train-behaviour | synth | info`.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -35,7 +35,9 @@ pub enum DataCmd {
         /// Environment id (pendulum, pointmaze-umaze, pointmaze-medium, pointmaze-large, …-dense).
         #[arg(long)]
         env: String,
-        /// Behaviour policy: random, or controller (D4RL's maze controller; a swing-up for pendulum).
+        /// Behaviour policy: random, controller (D4RL's maze controller; a swing-up for
+        /// pendulum), or checkpoint:DIR (a saved learner's stochastic policy, e.g. a
+        /// `train-behaviour` checkpoint).
         #[arg(long, default_value = "controller")]
         policy: String,
         /// Standard deviation of Gaussian action noise (D4RL's maze2d data used 0.5).
@@ -50,6 +52,9 @@ pub enum DataCmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Train a behaviour policy online with SAC: evaluated checkpoints (medium and expert
+    /// picked as D4RL defines them) and the replay buffer (medium-replay).
+    TrainBehaviour(crate::cmd_behaviour::TrainBehaviourCmd),
     /// A synthetic dataset of any dimensions from a seeded smooth system (benchmarks and
     /// paper-scale timing runs; its environment `synthetic` is never evaluated).
     Synth {
@@ -127,13 +132,25 @@ impl DataCmd {
                 if steps == 0 {
                     anyhow::bail!("--steps must be at least 1");
                 }
-                let cfg = cobimo_env::CollectConfig {
-                    env,
-                    policy: policy.parse()?,
-                    noise,
-                    steps,
+                let ds = if let Some(dir) = policy.strip_prefix("checkpoint:") {
+                    let mut learner =
+                        crate::cmd_behaviour::checkpoint_policy(Path::new(dir), &env)?;
+                    // The policy's samples come from the collection seed, not the checkpoint's
+                    // training stream.
+                    learner.core_mut().rng = rand::SeedableRng::seed_from_u64(
+                        cobimo_store::derive_seed(seed, "behaviour"),
+                    );
+                    let mut act = |o: &[f32]| learner.act(o, false).map_err(|e| e.to_string());
+                    cobimo_env::collect_with(&env, &policy, noise, steps, seed, &mut act)?
+                } else {
+                    let cfg = cobimo_env::CollectConfig {
+                        env,
+                        policy: policy.parse()?,
+                        noise,
+                        steps,
+                    };
+                    cobimo_env::collect(&cfg, seed)?
                 };
-                let ds = cobimo_env::collect(&cfg, seed)?;
                 write_parquet(&ds, &out).with_context(|| format!("writing {}", out.display()))?;
                 let eps = ds.episodes();
                 let mean = eps.iter().map(|e| e.ret).sum::<f64>() / eps.len().max(1) as f64;
@@ -144,6 +161,7 @@ impl DataCmd {
                     out.display()
                 );
             }
+            DataCmd::TrainBehaviour(cmd) => cmd.run()?,
             DataCmd::Synth {
                 obs_dim,
                 act_dim,

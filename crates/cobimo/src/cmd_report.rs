@@ -97,7 +97,14 @@ impl ReportCmd {
                 .file_stem()
                 .map(|s| s.to_string_lossy().to_string())
                 .unwrap_or_default(),
-            (None, None) => "dataset".into(),
+            (None, None) => match &cfg.data.recipe {
+                Some(r) => format!(
+                    "{}-{}",
+                    r.env,
+                    serde_json::to_value(r.kind)?.as_str().unwrap_or("")
+                ),
+                None => "dataset".into(),
+            },
         };
         let base_variant = if cfg.use_buffer {
             cfg.rollout.variant.as_str().to_string()

@@ -18,12 +18,16 @@ use crate::artifacts::{COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, report, w
 use crate::cmd_learn::{LearnerConfig, learn_policy, print_eval};
 use crate::cmd_rollout::{BufferJob, make_buffer};
 
-/// Where D comes from: a collection recipe (made once, kept in the store) or a file.
+/// Where D comes from: a collection recipe or a D4RL-style recipe (made once, kept in the
+/// store), or a file.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {
     pub collect: Option<CollectConfig>,
     pub path: Option<PathBuf>,
+    /// random, medium, medium-replay, expert or medium-expert data of an environment, with
+    /// the online SAC behaviour run it needs (`crate::recipe`).
+    pub recipe: Option<crate::recipe::RecipeConfig>,
 }
 
 /// Everything a run is: what the experiment TOML deserialises into.
@@ -96,12 +100,16 @@ pub fn load_config(path: &Path, sets: &[String], seed: Option<u64>) -> anyhow::R
     {
         cfg.data.path = Some(path.parent().unwrap_or(Path::new(".")).join(p));
     }
-    match (&cfg.data.collect, &cfg.data.path) {
-        (Some(_), None) | (None, Some(_)) => {}
-        _ => bail!(
-            "{}: [data] needs exactly one of `collect` or `path`",
+    let sources = [
+        cfg.data.collect.is_some(),
+        cfg.data.path.is_some(),
+        cfg.data.recipe.is_some(),
+    ];
+    if sources.iter().filter(|&&s| s).count() != 1 {
+        bail!(
+            "{}: [data] needs exactly one of `collect`, `path` or `recipe`",
             path.display()
-        ),
+        );
     }
     cfg.dynamics.validate()?;
     Ok(cfg)
@@ -122,15 +130,20 @@ fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
 /// every later key unknown.
 fn run_graph(store: &Store, cfg: &RunConfig) -> anyhow::Result<Vec<(String, Option<Spec>)>> {
     let mut stages = Vec::new();
-    let file = match (&cfg.data.collect, &cfg.data.path) {
-        (Some(_), _) => {
+    let file = match (&cfg.data.collect, &cfg.data.path, &cfg.data.recipe) {
+        (Some(_), ..) => {
             let spec = collect_spec(cfg)?;
             let made = store.lookup(&spec)?.map(|a| a.path(DATASET_FILE));
             stages.push(("collect".to_string(), Some(spec)));
             made
         }
-        (None, Some(p)) => Some(p.clone()),
-        (None, None) => None,
+        (None, Some(p), _) => Some(p.clone()),
+        (None, None, Some(r)) => {
+            let (specs, made) = crate::recipe::recipe_stages(store, r, cfg.seed)?;
+            stages.extend(specs);
+            made
+        }
+        (None, None, None) => None,
     };
     let dataset = match &file {
         Some(f) => Some(crate::artifacts::dataset_spec(
@@ -223,6 +236,9 @@ fn print_plan(store: &Store, cfg: &RunConfig) -> anyhow::Result<usize> {
 pub fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
     if let Some(p) = &cfg.data.path {
         return Ok(p.clone());
+    }
+    if let Some(r) = &cfg.data.recipe {
+        return crate::recipe::recipe_dataset(store, r, cfg.seed);
     }
     let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
     let spec = collect_spec(cfg)?;

@@ -1,7 +1,9 @@
 //! `cobimo`: one subcommand per stage of the pipeline.
 //!
 //! - `cobimo run CONFIG.toml` — the whole pipeline (cmd_run.rs)
-//! - `cobimo data import | collect | info` — datasets (cmd_data.rs)
+//! - `cobimo data import | collect | synth | info` — datasets (cmd_data.rs);
+//!   `data train-behaviour` and `collect --policy checkpoint:` — online SAC behaviour
+//!   policies (cmd_behaviour.rs); D4RL's dataset kinds as `[data.recipe]` (recipe.rs)
 //! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
 //! - `cobimo rollout` — the four components and a model buffer (cmd_rollout.rs)
 //! - `cobimo learn`, `cobimo eval` — the offline learner and its evaluation (cmd_learn.rs)
@@ -16,6 +18,7 @@
 //! Every failure is one line on stderr (`error: …` with its causes) and a non-zero exit.
 
 mod artifacts;
+mod cmd_behaviour;
 mod cmd_bench;
 mod cmd_data;
 mod cmd_fidelity;
@@ -26,6 +29,7 @@ mod cmd_run;
 mod cmd_store;
 mod cmd_sweep;
 mod cmd_train;
+mod recipe;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
