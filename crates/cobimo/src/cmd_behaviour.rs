@@ -82,6 +82,9 @@ pub struct TrainBehaviourCmd {
     /// Output folder: `step-N/` checkpoints, `replay.parquet`, `behaviour.json`.
     #[arg(long)]
     out: PathBuf,
+    /// Where SAC's networks run: cpu or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 /// How a behaviour policy is trained: the online schedule, the evaluation, SAC's config
@@ -130,12 +133,13 @@ pub struct BehaviourSummary {
 }
 
 /// Trains a behaviour policy for `env` into `out` (`step-N/`, `replay.parquet`,
-/// `behaviour.json`).
+/// `behaviour.json`), its networks on `device` (`cpu` or `cuda:N`).
 pub fn train_behaviour(
     env_id: &str,
     cfg: &BehaviourConfig,
     seed: u64,
     out: &Path,
+    device: &str,
 ) -> anyhow::Result<BehaviourSummary> {
     let env = cobimo_env::make(env_id)?;
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
@@ -149,7 +153,7 @@ pub fn train_behaviour(
         // tanh scaled to the environment's bounds (pendulum's torque is ±2).
         sac_cfg.max_action = Some(env.action_space().high.clone());
     }
-    let dev = candle_core::Device::Cpu;
+    let dev = cobimo_nn::device(device)?;
     let mut sac = Cql::new(od, ad, &sac_cfg, seed, &dev)?;
     std::fs::create_dir_all(out).with_context(|| format!("{}", out.display()))?;
     let episodes = cfg.eval_episodes;
@@ -229,7 +233,7 @@ impl TrainBehaviourCmd {
             eval_episodes: self.eval_episodes,
             sac: with_overrides(&sac_config(), &self.sets)?,
         };
-        let summary = train_behaviour(&self.env, &cfg, self.seed, &self.out)?;
+        let summary = train_behaviour(&self.env, &cfg, self.seed, &self.out, &self.device)?;
         for c in &summary.checkpoints {
             let is = |pick: Option<u64>| pick == Some(c.step);
             let tag = match (is(summary.medium), is(summary.expert)) {
@@ -252,7 +256,8 @@ impl TrainBehaviourCmd {
 }
 
 /// A saved learner as a behaviour policy for `env` (sampling its stochastic policy, as
-/// D4RL's data were collected): checks that it fits the environment's dimensions.
+/// D4RL's data were collected): checks that it fits the environment's dimensions. It acts
+/// on the CPU: one observation per step is too small a batch for a GPU to pay off.
 pub fn checkpoint_policy(
     dir: &Path,
     env: &str,

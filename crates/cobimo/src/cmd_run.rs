@@ -238,7 +238,7 @@ pub fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
         return Ok(p.clone());
     }
     if let Some(r) = &cfg.data.recipe {
-        return crate::recipe::recipe_dataset(store, r, cfg.seed);
+        return crate::recipe::recipe_dataset(store, r, cfg.seed, &cfg.device);
     }
     let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
     let spec = collect_spec(cfg)?;

@@ -101,12 +101,17 @@ pub fn recipe_stages(
     ))
 }
 
-/// The behaviour run of a recipe, trained or fetched.
-fn behaviour(store: &Store, recipe: &RecipeConfig, seed: u64) -> anyhow::Result<Artifact> {
+/// The behaviour run of a recipe, trained or fetched (on `device`, not part of its key).
+fn behaviour(
+    store: &Store,
+    recipe: &RecipeConfig,
+    seed: u64,
+    device: &str,
+) -> anyhow::Result<Artifact> {
     let spec = behaviour_spec(recipe, seed)?;
     let train_seed = spec.seed;
     let (a, outcome) = store.get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
-        let s = train_behaviour(&recipe.env, &recipe.behaviour, train_seed, dir)?;
+        let s = train_behaviour(&recipe.env, &recipe.behaviour, train_seed, dir, device)?;
         Ok(json!({ "expert": s.expert, "medium": s.medium, "checkpoints": s.checkpoints.len() }))
     })?;
     report("behaviour", &a, outcome);
@@ -168,10 +173,15 @@ fn concat(mut a: Dataset, b: Dataset) -> anyhow::Result<Dataset> {
 }
 
 /// The dataset file of a recipe: made into the store once (with its behaviour run).
-pub fn recipe_dataset(store: &Store, recipe: &RecipeConfig, seed: u64) -> anyhow::Result<PathBuf> {
+pub fn recipe_dataset(
+    store: &Store,
+    recipe: &RecipeConfig,
+    seed: u64,
+    device: &str,
+) -> anyhow::Result<PathBuf> {
     let b = match recipe.kind {
         DatasetKind::Random => None,
-        _ => Some(behaviour(store, recipe, seed)?),
+        _ => Some(behaviour(store, recipe, seed, device)?),
     };
     let spec = recipe_spec(recipe, seed, b.as_ref().map(|a| a.key()))?;
     let data_seed = spec.seed;
