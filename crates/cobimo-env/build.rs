@@ -1,6 +1,8 @@
 //! With the `mujoco` feature: checks that `cargo xtask setup-mujoco` has run (one clear
-//! message instead of mujoco-rs's), and adds MuJoCo's library folder as an rpath of this
-//! crate's tests, so they run without `LD_LIBRARY_PATH`.
+//! message instead of mujoco-rs's), and copies MuJoCo's library into this build's output
+//! folder, a link-search path inside the target directory — which `cargo test` and
+//! `cargo run` put on the library path of every binary that links this crate, tests of
+//! other crates included. (The `cobimo` binary itself has an rpath: cobimo's build.rs.)
 
 fn main() {
     println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
@@ -10,13 +12,16 @@ fn main() {
     }
     let lib = std::env::var("MUJOCO_DYNAMIC_LINK_DIR").unwrap_or_default();
     let assets = std::env::var("COBIMO_MUJOCO_ASSETS").unwrap_or_default();
-    let lib_ok = std::path::Path::new(&lib).join("libmujoco.so").is_file();
+    let so = std::path::Path::new(&lib).join("libmujoco.so.3.17.0");
     let assets_ok = std::path::Path::new(&assets).join("hopper.xml").is_file();
-    if !lib_ok || !assets_ok {
+    if !so.is_file() || !assets_ok {
         panic!(
             "the mujoco feature needs MuJoCo's library in MUJOCO_DYNAMIC_LINK_DIR ('{lib}') and \
              Gymnasium's model files in COBIMO_MUJOCO_ASSETS ('{assets}'): run `cargo xtask setup-mujoco`"
         );
     }
-    println!("cargo::rustc-link-arg-tests=-Wl,-rpath,{lib}");
+    println!("cargo::rerun-if-changed={}", so.display());
+    let out = std::path::PathBuf::from(std::env::var("OUT_DIR").expect("cargo sets OUT_DIR"));
+    std::fs::copy(&so, out.join("libmujoco.so.3.17.0")).expect("copying libmujoco into OUT_DIR");
+    println!("cargo::rustc-link-search=native={}", out.display());
 }
