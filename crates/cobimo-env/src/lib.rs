@@ -10,7 +10,8 @@
 //!   [`PointMaze`] (D4RL's Maze2D layouts: `pointmaze-umaze | -medium | -large`, `-dense`).
 //! - [`Locomotion`]: hopper, walker2d, halfcheetah with the semantics of D4RL's data (gym's
 //!   v2/v3 classes, kept by Gymnasium's v4): their termination rule always, and with the
-//!   `mujoco` feature the simulator, [`MujocoEnv`] (MuJoCo 3.17 through mujoco-rs).
+//!   `mujoco` feature the simulator, [`MujocoEnv`] (MuJoCo 3.17 through mujoco-rs); and
+//!   D4RL's own MuJoCo maze, [`Maze2d`] (`maze2d-umaze | -medium | -large`, `-dense`).
 //! - [`WaypointController`]: D4RL's maze controller (Q-iteration waypoints + PD).
 //! - [`collect`]: D4RL-style datasets from a behaviour policy; [`scores`]: the native
 //!   tasks' reference returns; [`synthetic_dataset`]: seeded data of any dimensions from a
@@ -32,6 +33,8 @@ pub mod env;
 pub mod error;
 pub mod locomotion;
 #[cfg(feature = "mujoco")]
+pub mod maze2d;
+#[cfg(feature = "mujoco")]
 pub mod mujoco_env;
 pub mod pendulum;
 pub mod pointmaze;
@@ -44,6 +47,8 @@ pub use controller::WaypointController;
 pub use env::{BoxSpace, Env, NeverTerminal, Step, Termination};
 pub use error::{EnvError, Result};
 pub use locomotion::{Locomotion, LocomotionTermination};
+#[cfg(feature = "mujoco")]
+pub use maze2d::Maze2d;
 #[cfg(feature = "mujoco")]
 pub use mujoco_env::MujocoEnv;
 pub use pendulum::Pendulum;

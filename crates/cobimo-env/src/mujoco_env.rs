@@ -55,7 +55,7 @@ impl std::fmt::Debug for MujocoEnv {
 /// MuJoCo's messages through `tracing` instead of its own stdout printing (which would mix
 /// with the JSON some commands print): warnings (a diverging simulation) as warnings, but
 /// for the deprecation notes Gymnasium's models raise; everything else at debug level.
-fn route_mujoco_messages() {
+pub(crate) fn route_mujoco_messages() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     fn handler(msg: &mujoco_rs::prelude::MjLogMessage) {
         use mujoco_rs::wrappers::mj_logging::MjtLogLevel;

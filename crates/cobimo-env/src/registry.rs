@@ -12,6 +12,14 @@ pub fn known_ids() -> Vec<&'static str> {
     let mut ids = native_ids();
     if cfg!(feature = "mujoco") {
         ids.extend(Locomotion::ALL.iter().map(|t| t.name()));
+        ids.extend([
+            "maze2d-umaze",
+            "maze2d-medium",
+            "maze2d-large",
+            "maze2d-umaze-dense",
+            "maze2d-medium-dense",
+            "maze2d-large-dense",
+        ]);
     }
     ids
 }
@@ -29,9 +37,12 @@ pub fn native_ids() -> Vec<&'static str> {
     ]
 }
 
-/// A point maze by id, for callers that need its map or goal.
+/// A point maze by id, for callers that need its map or goal: a native `pointmaze-*`, or
+/// the map, goal and reward of a MuJoCo `maze2d-*` task (D4RL's controller drives both).
 pub fn make_pointmaze(id: &str) -> Option<PointMaze> {
-    let rest = id.strip_prefix("pointmaze-")?;
+    let rest = id
+        .strip_prefix("pointmaze-")
+        .or_else(|| maze2d_id(id)?.strip_prefix("maze2d-"))?;
     let (layout, reward) = match rest.strip_suffix("-dense") {
         Some(l) => (l, Reward::Dense),
         None => (rest, Reward::Sparse),
@@ -39,13 +50,35 @@ pub fn make_pointmaze(id: &str) -> Option<PointMaze> {
     PointMaze::new(layout, reward)
 }
 
+/// The `maze2d-*` id of `id`, also given as a D4RL dataset id (`maze2d-umaze-v1`).
+fn maze2d_id(id: &str) -> Option<&str> {
+    let base = id
+        .strip_suffix("-v1")
+        .or_else(|| id.strip_suffix("-v0"))
+        .unwrap_or(id);
+    let rest = base.strip_prefix("maze2d-")?;
+    let layout = rest.strip_suffix("-dense").unwrap_or(rest);
+    matches!(layout, "umaze" | "medium" | "large").then_some(base)
+}
+
 /// A new environment by id.
 pub fn make(id: &str) -> Result<Box<dyn Env>> {
     if id == "pendulum" {
         return Ok(Box::new(Pendulum::new()));
     }
-    if let Some(m) = make_pointmaze(id) {
+    if id.starts_with("pointmaze-")
+        && let Some(m) = make_pointmaze(id)
+    {
         return Ok(Box::new(m));
+    }
+    if let Some(layout) = maze2d_id(id) {
+        #[cfg(feature = "mujoco")]
+        return Ok(Box::new(crate::maze2d::Maze2d::new(layout)?));
+        #[cfg(not(feature = "mujoco"))]
+        {
+            let _ = layout;
+            return Err(EnvError::NeedsMujoco(id.to_string()));
+        }
     }
     if let Some(task) = Locomotion::parse(id) {
         #[cfg(feature = "mujoco")]

@@ -56,6 +56,8 @@ pub fn reference_scores(env_id: &str) -> Option<RefScores> {
             let task = crate::Locomotion::parse(env_id)?;
             cobimo_data::reference_scores(&format!("{}-medium-v2", task.name()))
         })
+        // A maze2d task: D4RL's v1 table.
+        .or_else(|| cobimo_data::reference_scores(&format!("{env_id}-v1")))
 }
 
 /// A policy as a closure of the environment and the observation.

@@ -230,3 +230,104 @@ fn d4rl_semantics_that_gymnasium_v5_changed() {
     let o = env.reset(Some(1));
     assert!(!rule.state_is_terminal(&o));
 }
+
+/// Away from walls, D4RL's MuJoCo maze and the native point maze are the same point mass
+/// (the native one integrates MuJoCo's Euler step with implicit damping by hand): from a
+/// cell centre, 20 steps of seeded actions agree to 1e-6.
+#[test]
+fn maze2d_in_open_space_is_the_native_point_mass() {
+    let mut mj = make("maze2d-medium").unwrap();
+    let native = cobimo_env::make_pointmaze("pointmaze-medium").unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    // Medium maze, row 1-2 x columns 1-2 is a 2 × 2 open block (in both conventions the
+    // ball stays clear of walls for 20 small steps from its middle).
+    let mut s = [1.5, 1.5, 0.0, 0.0];
+    mj.reset(Some(0));
+    mj.set_state(&s).unwrap();
+    for t in 0..20 {
+        let a = [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3)];
+        let ours = mj.step(&[a[0] as f32, a[1] as f32]).unwrap();
+        s = cobimo_env::PointMaze::dynamics(
+            native.map(),
+            s,
+            [a[0] as f32 as f64, a[1] as f32 as f64],
+        );
+        let got = mj.state();
+        for k in 0..4 {
+            assert!(
+                (got[k] - s[k]).abs() < 1e-6,
+                "step {t}, {k}: MuJoCo {}, native {}",
+                got[k],
+                s[k]
+            );
+        }
+        assert_eq!(ours.observation[0], got[0] as f32);
+    }
+}
+
+#[test]
+fn maze2d_walls_hold_and_the_goal_pays() {
+    let mut env = make("maze2d-umaze").unwrap();
+    let map = cobimo_env::make_pointmaze("pointmaze-umaze")
+        .unwrap()
+        .map()
+        .clone();
+    env.reset(Some(3));
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    for _ in 0..3000 {
+        let a = [
+            rng.random_range(-1.0..1.0f32),
+            rng.random_range(-1.0..1.0f32),
+        ];
+        let s = env.step(&a).unwrap();
+        if s.truncated {
+            env.reset(None);
+            continue;
+        }
+        // Wall (w, h) is the box (w + 1, h + 1) ± 0.5 in the world, i.e. (w − 0.2, h − 0.2)
+        // in qpos; the ball (radius 0.1) never sinks more than MuJoCo's soft contact into it.
+        let (x, y) = (s.observation[0] as f64, s.observation[1] as f64);
+        for w in 0..map.rows as i64 {
+            for h in 0..map.cols as i64 {
+                if map.is_wall(w, h) {
+                    let (dx, dy) = ((x - (w as f64 - 0.2)).abs(), (y - (h as f64 - 0.2)).abs());
+                    assert!(
+                        dx > 0.55 || dy > 0.55,
+                        "inside wall ({w}, {h}) at ({x}, {y})"
+                    );
+                }
+            }
+        }
+    }
+    // D4RL's goal for the U-maze is cell (1, 1) in qpos coordinates; sparse reward 1 there.
+    env.set_state(&[1.0, 1.0, 0.0, 0.0]).unwrap();
+    assert_eq!(env.step(&[0.0, 0.0]).unwrap().reward, 1.0);
+    env.set_state(&[3.0, 1.0, 0.0, 0.0]).unwrap();
+    assert_eq!(env.step(&[0.0, 0.0]).unwrap().reward, 0.0);
+    // D4RL dataset ids name the task; its reference scores are D4RL's.
+    assert_eq!(
+        make("maze2d-large-dense-v1").unwrap().max_episode_steps(),
+        800
+    );
+    assert!(cobimo_env::reference_scores("maze2d-umaze").is_some());
+}
+
+/// D4RL's waypoint controller drives the MuJoCo maze too (its walls 0.2 off the cells):
+/// over 20 episodes per maze its mean return is in the range of D4RL's expert reference
+/// (umaze 161.9, medium 277.4, large 274.0) — far above the random policy's.
+#[test]
+fn the_waypoint_controller_solves_the_mujoco_mazes() {
+    for (id, expert) in [
+        ("maze2d-umaze", 161.86),
+        ("maze2d-medium", 277.39),
+        ("maze2d-large", 273.99),
+    ] {
+        let r = cobimo_env::measure_reference_scores(id, 20).unwrap();
+        eprintln!(
+            "{id}: random {:.1}, controller {:.1} (D4RL expert {expert})",
+            r.min, r.max
+        );
+        assert!(r.max > 0.6 * expert, "{id}: controller {:.1}", r.max);
+        assert!(r.max > 3.0 * r.min.max(1.0), "{id}: {r:?}");
+    }
+}
