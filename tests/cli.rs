@@ -1502,6 +1502,13 @@ fn d4rl_recipes_share_one_behaviour_run() {
     {
         let a = st.get(&m.key).unwrap().unwrap();
         let ds = cobimo_data::read_parquet(&a.path("data.parquet")).unwrap();
+        assert!(
+            ds.meta
+                .ref_max_score
+                .is_some_and(|m| (m + 172.369).abs() < 1e-3),
+            "{}",
+            ds.meta.source
+        );
         rows.insert(ds.meta.source.clone(), ds.len());
     }
     assert_eq!(rows["recipe:expert"], 400, "{rows:?}");

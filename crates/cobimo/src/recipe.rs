@@ -198,6 +198,11 @@ fn make_kind(recipe: &RecipeConfig, b: Option<&Artifact>, seed: u64) -> anyhow::
     let mut ds = make_rows(recipe, b, seed)?;
     let kind = serde_json::to_value(recipe.kind)?;
     ds.meta.source = format!("recipe:{}", kind.as_str().unwrap_or(""));
+    // The replay's metadata knows no reference scores for native tasks; every kind gets them.
+    if let Some(r) = cobimo_env::reference_scores(&recipe.env) {
+        ds.meta.ref_min_score = Some(r.min);
+        ds.meta.ref_max_score = Some(r.max);
+    }
     Ok(ds)
 }
 
