@@ -13,13 +13,13 @@
 use std::sync::Arc;
 
 use mujoco_rs::prelude::{MjData, MjModel};
-use rand::{Rng, SeedableRng};
+use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, Normal};
 
 use crate::env::{BoxSpace, Env, NeverTerminal, Step, Termination, check_action, check_state};
 use crate::error::{EnvError, Result};
-use crate::pointmaze::{MAX_SPEED, MazeMap, PointMaze, Reward};
+use crate::mujoco_env::{read_state, write_state};
+use crate::pointmaze::{MAX_SPEED, MazeMap, PointMaze, Reward, draw_reset};
 
 /// The MJCF of a map, as `maze_model.point_maze` writes it (materials left out: they do
 /// not change the physics).
@@ -122,12 +122,6 @@ impl Maze2d {
             .map(|&v| v as f32)
             .collect()
     }
-
-    fn put_state(&mut self, qpos: [f64; 2], qvel: [f64; 2]) {
-        self.data.qpos_mut().copy_from_slice(&qpos);
-        self.data.qvel_mut().copy_from_slice(&qvel);
-        self.data.forward();
-    }
 }
 
 impl Env for Maze2d {
@@ -149,15 +143,8 @@ impl Env for Maze2d {
             self.rng = ChaCha8Rng::seed_from_u64(s);
         }
         self.data.reset();
-        let cells = self.maze.map().reset_cells();
-        let (i, j) = cells[self.rng.random_range(0..cells.len())];
-        let noise = Normal::new(0.0, 0.1).expect("valid");
-        let qpos = [
-            i as f64 + self.rng.random_range(-0.1..0.1),
-            j as f64 + self.rng.random_range(-0.1..0.1),
-        ];
-        let qvel = [noise.sample(&mut self.rng), noise.sample(&mut self.rng)];
-        self.put_state(qpos, qvel);
+        let s = draw_reset(self.maze.map(), &mut self.rng);
+        write_state(&mut self.data, &s[..2], &s[2..]);
         self.steps = 0;
         self.ready = true;
         self.observe()
@@ -176,7 +163,7 @@ impl Env for Maze2d {
             self.data.qvel()[0].clamp(-MAX_SPEED, MAX_SPEED),
             self.data.qvel()[1].clamp(-MAX_SPEED, MAX_SPEED),
         ];
-        self.put_state(qpos, qvel);
+        write_state(&mut self.data, &qpos, &qvel);
         for (c, &v) in self.data.ctrl_mut().iter_mut().zip(&a) {
             *c = v as f64;
         }
@@ -197,17 +184,12 @@ impl Env for Maze2d {
     }
 
     fn state(&self) -> Vec<f64> {
-        self.data
-            .qpos()
-            .iter()
-            .chain(self.data.qvel())
-            .copied()
-            .collect()
+        read_state(&self.data)
     }
 
     fn set_state(&mut self, state: &[f64]) -> Result<()> {
         check_state(&self.id, state, 4)?;
-        self.put_state([state[0], state[1]], [state[2], state[3]]);
+        write_state(&mut self.data, &state[..2], &state[2..]);
         self.ready = true;
         Ok(())
     }

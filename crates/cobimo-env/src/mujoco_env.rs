@@ -129,12 +129,18 @@ impl MujocoEnv {
     fn observe(&self) -> Vec<f32> {
         self.task.observation(self.data.qpos(), self.data.qvel())
     }
+}
 
-    fn put_state(&mut self, qpos: &[f64], qvel: &[f64]) {
-        self.data.qpos_mut().copy_from_slice(qpos);
-        self.data.qvel_mut().copy_from_slice(qvel);
-        self.data.forward();
-    }
+/// Gymnasium's and D4RL's `set_state`: qpos, qvel, then `mj_forward`.
+pub(crate) fn write_state(data: &mut MjData<Arc<MjModel>>, qpos: &[f64], qvel: &[f64]) {
+    data.qpos_mut().copy_from_slice(qpos);
+    data.qvel_mut().copy_from_slice(qvel);
+    data.forward();
+}
+
+/// qpos ++ qvel.
+pub(crate) fn read_state(data: &MjData<Arc<MjModel>>) -> Vec<f64> {
+    data.qpos().iter().chain(data.qvel()).copied().collect()
 }
 
 impl Env for MujocoEnv {
@@ -175,7 +181,7 @@ impl Env for MujocoEnv {
                 }
             })
             .collect();
-        self.put_state(&qpos, &qvel);
+        write_state(&mut self.data, &qpos, &qvel);
         self.t = 0;
         self.ready = true;
         self.observe()
@@ -227,7 +233,7 @@ impl Env for MujocoEnv {
     fn set_state(&mut self, state: &[f64]) -> Result<()> {
         let (nq, nv) = self.task.state_dims();
         check_state(&self.id, state, nq + nv)?;
-        self.put_state(&state[..nq], &state[nq..]);
+        write_state(&mut self.data, &state[..nq], &state[nq..]);
         self.ready = true;
         Ok(())
     }

@@ -221,6 +221,20 @@ impl PointMaze {
     }
 }
 
+/// D4RL's maze reset: a uniformly random open cell (the goal included) + U(−0.1, 0.1) on
+/// the position, N(0, 0.1²) velocities — (x, y, vx, vy). Shared with the MuJoCo maze2d.
+pub(crate) fn draw_reset(map: &MazeMap, rng: &mut ChaCha8Rng) -> [f64; 4] {
+    let cells = map.reset_cells();
+    let (i, j) = cells[rng.random_range(0..cells.len())];
+    let noise = Normal::new(0.0, 0.1).expect("valid");
+    [
+        i as f64 + rng.random_range(-0.1..0.1),
+        j as f64 + rng.random_range(-0.1..0.1),
+        noise.sample(rng),
+        noise.sample(rng),
+    ]
+}
+
 impl Env for PointMaze {
     fn id(&self) -> &str {
         &self.id
@@ -238,15 +252,7 @@ impl Env for PointMaze {
         if let Some(s) = seed {
             self.rng = ChaCha8Rng::seed_from_u64(s);
         }
-        let cells = self.map.reset_cells();
-        let (i, j) = cells[self.rng.random_range(0..cells.len())];
-        let noise = Normal::new(0.0, 0.1).expect("valid");
-        let s = [
-            i as f64 + self.rng.random_range(-0.1..0.1),
-            j as f64 + self.rng.random_range(-0.1..0.1),
-            noise.sample(&mut self.rng),
-            noise.sample(&mut self.rng),
-        ];
+        let s = draw_reset(&self.map, &mut self.rng);
         self.state = Some(s);
         self.steps = 0;
         Self::obs(s)
