@@ -340,6 +340,10 @@ pub struct EvalCmd {
     seed: u64,
     #[arg(long)]
     json: bool,
+    /// Where the policy's network runs: cpu or cuda:N (one observation per step: the CPU
+    /// is usually the faster).
+    #[arg(long, default_value = "cpu")]
+    device: String,
 }
 
 impl EvalCmd {
@@ -354,7 +358,7 @@ impl EvalCmd {
                 .with_context(|| format!("no artifact {key}"))?
                 .dir
         };
-        let mut learner = cobimo_cql::load(&dir, &Device::Cpu)?;
+        let mut learner = cobimo_cql::load(&dir, &cobimo_nn::device(&self.device)?)?;
         let e = evaluate(learner.as_mut(), &self.env, self.episodes, self.seed)?;
         if self.json {
             println!("{}", serde_json::to_string_pretty(&e)?);
