@@ -22,7 +22,7 @@ use std::process::Command;
 
 use anyhow::{Context, bail};
 
-use crate::wheels::{download, link_unversioned, run, unpack};
+use crate::wheels::{download, link_unversioned, root, run, unpack};
 
 /// The wheels, pinned: compiler (nvcc, crt, nvvm), runtime and headers (cudart, cccl), and
 /// the libraries candle links (nvrtc, curand, cublas with cublasLt).
@@ -36,11 +36,6 @@ const WHEELS: &[&str] = &[
     "nvidia-curand==10.4.0.35",
     "nvidia-cublas==13.0.2.14",
 ];
-
-fn root() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    root.canonicalize().unwrap_or(root)
-}
 
 fn toolkit() -> PathBuf {
     root().join(".cuda/toolkit")

@@ -10,21 +10,14 @@
 //! needs no files at run time); the build scripts of cobimo-env and cobimo add `lib/` as an
 //! rpath, so the binary and the tests find the library without `LD_LIBRARY_PATH`.
 
-use std::path::{Path, PathBuf};
-
 use anyhow::bail;
 
-use crate::wheels::{download, link_unversioned, unpack};
+use crate::wheels::{download, link_unversioned, root, unpack};
 
 /// Pinned: the C library mujoco-rs 7 expects, and the Gymnasium release whose v4 classes and
 /// model files the conformance test compares against.
 pub const MUJOCO: &str = "mujoco==3.17.0";
 pub const GYMNASIUM: &str = "gymnasium==1.4.0";
-
-fn root() -> PathBuf {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    root.canonicalize().unwrap_or(root)
-}
 
 #[derive(clap::Args)]
 pub struct SetupMujoco {

@@ -6,6 +6,12 @@ use std::process::Command;
 
 use anyhow::{Context, bail};
 
+/// The repository root (where `.cuda/` and `.mujoco/` go).
+pub fn root() -> std::path::PathBuf {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    root.canonicalize().unwrap_or(root)
+}
+
 /// Runs `cmd`; an error names it and its exit status.
 pub fn run(cmd: &mut Command) -> anyhow::Result<()> {
     let status = cmd

@@ -197,6 +197,23 @@ impl Cql {
 }
 
 impl Cql {
+    /// SAC's target r + γ(1 − done)(min Q̄(s', a') − α log π(a'|s')), without gradients
+    /// (the entropy term only with `backup_entropy`).
+    fn td_target(
+        &self,
+        batch: &Batch,
+        a2: &Tensor,
+        logp2: &Tensor,
+        alpha: &Tensor,
+    ) -> Result<Tensor> {
+        let mut q_next_t = TwinCritic::mix(&self.critic.targets(&batch.next_obs, a2)?, 1.0)?;
+        if self.config.backup_entropy {
+            q_next_t = (q_next_t - logp2.broadcast_mul(alpha)?)?;
+        }
+        let not_done = (batch.dones.neg()? + 1.0)?;
+        Ok((&batch.rewards + ((not_done * q_next_t)? * self.config.gamma)?)?.detach())
+    }
+
     /// The critic step without the conservative term: SAC's (Haarnoja et al. 2018), what
     /// `cql_weight = 0` asks for — online behaviour training uses it. Nothing of the
     /// penalty is sampled or evaluated.
@@ -211,12 +228,7 @@ impl Cql {
         let eps = noise(&mut self.core.rng, b, self.core.act_dim, &self.core.device)?;
         let next = self.actor.sample(&batch.next_obs, &eps)?;
         let (a2, logp2) = (next.action.detach(), next.log_prob.detach());
-        let mut q_next_t = TwinCritic::mix(&self.critic.targets(&batch.next_obs, &a2)?, 1.0)?;
-        if cfg.backup_entropy {
-            q_next_t = (q_next_t - logp2.broadcast_mul(alpha)?)?;
-        }
-        let not_done = (batch.dones.neg()? + 1.0)?;
-        let y = (&batch.rewards + ((not_done * q_next_t)? * cfg.gamma)?)?.detach();
+        let y = self.td_target(batch, &a2, &logp2, alpha)?;
         let mut critic_loss = Tensor::zeros((), candle_core::DType::F32, &self.core.device)?;
         for (i, q) in self
             .critic
@@ -324,13 +336,7 @@ impl OfflineLearner for Cql {
         let logp_curr = logps.narrow(0, b, b * n)?.reshape((b, n))?;
         let logp_next = logps.narrow(0, b + b * n, b * n)?.reshape((b, n))?;
 
-        // Target: r + γ(1 − done)(min Q̄(s', a') − α log π(a'|s')).
-        let mut q_next_t = TwinCritic::mix(&self.critic.targets(&batch.next_obs, &a2)?, 1.0)?;
-        if cfg.backup_entropy {
-            q_next_t = (q_next_t - logp2.broadcast_mul(&alpha)?)?;
-        }
-        let not_done = (batch.dones.neg()? + 1.0)?;
-        let y = (&batch.rewards + ((not_done * q_next_t)? * cfg.gamma)?)?.detach();
+        let y = self.td_target(batch, &a2, &logp2, &alpha)?;
 
         // Uniform actions in the box, density Π 1/(2 m_j).
         let max_action = self.actor.max_action.clone();

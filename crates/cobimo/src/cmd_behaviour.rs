@@ -255,13 +255,31 @@ impl TrainBehaviourCmd {
     }
 }
 
-/// A saved learner as a behaviour policy for `env` (sampling its stochastic policy, as
-/// D4RL's data were collected): checks that it fits the environment's dimensions. It acts
-/// on the CPU: one observation per step is too small a batch for a GPU to pay off.
-pub fn checkpoint_policy(
+/// `rows` transitions in `env` from the saved learner in `dir`, sampling its stochastic
+/// policy as D4RL's data were collected; the samples come from `seed` (not from the
+/// checkpoint's training stream), so the same seed gives the same bytes. `name` goes into
+/// the dataset's source.
+pub fn collect_with_checkpoint(
     dir: &Path,
     env: &str,
-) -> anyhow::Result<Box<dyn cobimo_cql::OfflineLearner>> {
+    name: &str,
+    noise: f32,
+    rows: usize,
+    seed: u64,
+) -> anyhow::Result<cobimo_data::Dataset> {
+    let mut learner = checkpoint_policy(dir, env)?;
+    learner.core_mut().rng =
+        rand::SeedableRng::seed_from_u64(cobimo_store::derive_seed(seed, "behaviour"));
+    let mut act = |o: &[f32]| learner.act(o, false).map_err(|e| e.to_string());
+    Ok(cobimo_env::collect_with(
+        env, name, noise, rows, seed, &mut act,
+    )?)
+}
+
+/// A saved learner as a behaviour policy for `env`: checks that it fits the environment's
+/// dimensions. It acts on the CPU: one observation per step is too small a batch for a GPU
+/// to pay off.
+fn checkpoint_policy(dir: &Path, env: &str) -> anyhow::Result<Box<dyn cobimo_cql::OfflineLearner>> {
     let learner = cobimo_cql::load(dir, &candle_core::Device::Cpu)
         .with_context(|| format!("loading the behaviour checkpoint {}", dir.display()))?;
     let e = cobimo_env::make(env)?;

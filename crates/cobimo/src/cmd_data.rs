@@ -133,15 +133,14 @@ impl DataCmd {
                     anyhow::bail!("--steps must be at least 1");
                 }
                 let ds = if let Some(dir) = policy.strip_prefix("checkpoint:") {
-                    let mut learner =
-                        crate::cmd_behaviour::checkpoint_policy(Path::new(dir), &env)?;
-                    // The policy's samples come from the collection seed, not the checkpoint's
-                    // training stream.
-                    learner.core_mut().rng = rand::SeedableRng::seed_from_u64(
-                        cobimo_store::derive_seed(seed, "behaviour"),
-                    );
-                    let mut act = |o: &[f32]| learner.act(o, false).map_err(|e| e.to_string());
-                    cobimo_env::collect_with(&env, &policy, noise, steps, seed, &mut act)?
+                    crate::cmd_behaviour::collect_with_checkpoint(
+                        Path::new(dir),
+                        &env,
+                        &policy,
+                        noise,
+                        steps,
+                        seed,
+                    )?
                 } else {
                     let cfg = cobimo_env::CollectConfig {
                         env,

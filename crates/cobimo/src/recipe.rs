@@ -19,7 +19,7 @@ use serde_json::json;
 
 use crate::artifacts::{DATASET_FILE, report};
 use crate::cmd_behaviour::{
-    BehaviourConfig, BehaviourSummary, REPLAY_FILE, SUMMARY_FILE, checkpoint_policy,
+    BehaviourConfig, BehaviourSummary, REPLAY_FILE, SUMMARY_FILE, collect_with_checkpoint,
     train_behaviour,
 };
 
@@ -126,18 +126,14 @@ fn collect_from(
     rows: usize,
     seed: u64,
 ) -> anyhow::Result<Dataset> {
-    let dir = behaviour.dir.join(format!("step-{step}"));
-    let mut learner = checkpoint_policy(&dir, env)?;
-    learner.core_mut().rng = rand::SeedableRng::seed_from_u64(derive_seed(seed, "behaviour"));
-    let mut act = |o: &[f32]| learner.act(o, false).map_err(|e| e.to_string());
-    Ok(cobimo_env::collect_with(
+    collect_with_checkpoint(
+        &behaviour.dir.join(format!("step-{step}")),
         env,
         &format!("checkpoint:step-{step}"),
         0.0,
         rows,
         seed,
-        &mut act,
-    )?)
+    )
 }
 
 /// Rows `a` then rows `b`, episodes renumbered so that `b`'s follow `a`'s.
