@@ -201,10 +201,10 @@ pub fn save(learner: &mut dyn OfflineLearner, dir: &Path) -> Result<()> {
     }
     let mut optimiser_steps = BTreeMap::new();
     for (name, opt) in &st.optimisers {
-        let (m, v) = opt.moments();
-        for (i, (m, v)) in m.iter().zip(v).enumerate() {
-            tensors.insert(format!("opt.{name}.m.{i}"), m.clone());
-            tensors.insert(format!("opt.{name}.v.{i}"), v.clone());
+        let (m, v) = opt.moments()?;
+        for (i, (m, v)) in m.into_iter().zip(v).enumerate() {
+            tensors.insert(format!("opt.{name}.m.{i}"), m);
+            tensors.insert(format!("opt.{name}.v.{i}"), v);
         }
         optimiser_steps.insert(name.to_string(), opt.step);
     }
@@ -251,7 +251,7 @@ pub fn load(dir: &Path, device: &Device) -> Result<Box<dyn OfflineLearner>> {
         var.set(&take(&mut t, &path, name, var.as_tensor().dims())?)?;
     }
     for (name, opt) in st.optimisers {
-        let (m0, v0) = opt.moments();
+        let (m0, v0) = opt.moments()?;
         let dims: Vec<Vec<usize>> = m0.iter().map(|m| m.dims().to_vec()).collect();
         debug_assert_eq!(m0.len(), v0.len());
         let (mut m, mut v) = (Vec::new(), Vec::new());
@@ -263,7 +263,7 @@ pub fn load(dir: &Path, device: &Device) -> Result<Box<dyn OfflineLearner>> {
             .optimiser_steps
             .get(name)
             .ok_or_else(|| bad(format!("no step count for optimiser '{name}'")))?;
-        opt.set_moments(m, v, step);
+        opt.set_moments(m, v, step)?;
     }
     if let Some(extra) = t.keys().next() {
         return Err(bad(format!(

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use candle_core::{D, DType, Device, Tensor, Var};
 use cobimo_data::Dataset;
+use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, with_host_slices};
 use cobimo_nn::io::{load_json, load_tensors, save_json, save_tensors, take};
 use cobimo_nn::{Activation, Adam, EnsembleMlp, Normalizer, init, softplus};
 use rand::seq::SliceRandom;
@@ -275,6 +276,7 @@ impl Ensemble {
             .collect();
 
         let mut opt = Adam::new(model.vars(), config.learning_rate)?;
+        let mut tape = Tape::default();
 
         let mut best = vec![f64::INFINITY; e];
         let mut snapshot: Vec<Vec<f32>> = model
@@ -310,9 +312,7 @@ impl Ensemble {
                 let idx = Tensor::from_vec(idx, e * (hi - lo), device)?;
                 let xb = x_train.index_select(&idx, 0)?.reshape((e, hi - lo, din))?;
                 let yb = y_train.index_select(&idx, 0)?.reshape((e, hi - lo, out))?;
-                let loss = model.loss(&xb, &yb)?;
-                loss_sum += loss.to_scalar::<f32>()? as f64;
-                opt.backward_step(&loss)?;
+                loss_sum += model.train_step(&xb, &yb, &mut opt, &mut tape)? as f64;
             }
             let (mse, nll) = model.holdout(&x_hold, &y_hold)?;
             // MBPO's _save_best: a member whose holdout MSE improved by more than the
@@ -397,6 +397,145 @@ impl Ensemble {
             loss = (loss + (layer.weight.as_tensor().sqr()?.sum_all()? * (0.5 * wd))?)?;
         }
         Ok(loss)
+    }
+
+    /// One Adam step on a minibatch (`x` standardised `[E, B, in]`, `y` `[E, B, out]`);
+    /// returns [`Ensemble::loss`]'s value. On the CPU the network runs as one host pass
+    /// ([`cobimo_nn::host_mlp`]) with the loss head differentiated by hand below and the
+    /// weight decay folded into Adam's pass; elsewhere (or with `COBIMO_UNFUSED`) through
+    /// autograd of [`Ensemble::loss`]. The two agree to float rounding (`tests/ensemble.rs`).
+    pub fn train_step(
+        &self,
+        x: &Tensor,
+        y: &Tensor,
+        opt: &mut Adam,
+        tape: &mut Tape,
+    ) -> Result<f32> {
+        if let Some((nll, grads)) = self.host_nll_and_grads(x, y, tape)? {
+            let decay = self.decay_per_var();
+            let squares = opt.apply_host_grads(grads, &decay)?;
+            let l2: f64 = squares
+                .iter()
+                .zip(&decay)
+                .map(|(s, &d)| 0.5 * d as f64 * s)
+                .sum();
+            return Ok((nll + l2) as f32);
+        }
+        let loss = self.loss(x, y)?;
+        let value = loss.to_scalar::<f32>()?;
+        opt.backward_step(&loss)?;
+        Ok(value)
+    }
+
+    /// The L2 coefficient of each parameter of [`Ensemble::vars`]: the layer's on weights,
+    /// none on biases and bounds.
+    fn decay_per_var(&self) -> Vec<f32> {
+        let mut d: Vec<f32> = self
+            .config
+            .weight_decay
+            .iter()
+            .flat_map(|&wd| [wd as f32, 0.0])
+            .collect();
+        d.extend([0.0, 0.0]);
+        d
+    }
+
+    /// [`Ensemble::loss`] and its gradient for every parameter of [`Ensemble::vars`], in
+    /// that order, on host buffers; `None` where the tensors are not CPU f32.
+    pub fn host_loss_and_grads(
+        &self,
+        x: &Tensor,
+        y: &Tensor,
+        tape: &mut Tape,
+    ) -> Result<Option<(f32, Vec<Tensor>)>> {
+        let Some((mut loss, mut grads)) = self.host_nll_and_grads(x, y, tape)? else {
+            return Ok(None);
+        };
+        let vars = self.vars();
+        for ((g, var), d) in grads.iter_mut().zip(&vars).zip(self.decay_per_var()) {
+            let w: Vec<f32> = var.as_tensor().flatten_all()?.to_vec1()?;
+            loss += 0.5 * d as f64 * w.iter().map(|&v| (v as f64) * (v as f64)).sum::<f64>();
+            g.iter_mut().zip(&w).for_each(|(g, &v)| *g += d * v);
+        }
+        let grads = grads
+            .into_iter()
+            .zip(&vars)
+            .map(|(g, v)| Tensor::from_vec(g, v.as_tensor().shape(), self.device()))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Some((loss as f32, grads)))
+    }
+
+    /// The loss without weight decay, and its host gradients in [`Ensemble::vars`]' order.
+    fn host_nll_and_grads(
+        &self,
+        x: &Tensor,
+        y: &Tensor,
+        tape: &mut Tape,
+    ) -> Result<Option<(f64, Vec<Vec<f32>>)>> {
+        let (e, b, din) = x.dims3()?;
+        let out = self.out_dim();
+        if y.dims() != [e, b, out] || e != self.config.members {
+            return Err(ModelError::Dims(format!(
+                "training batch x {:?}, y {:?} for {} members of {din} → {out}",
+                x.dims(),
+                y.dims(),
+                self.config.members
+            )));
+        }
+        let mut tensors: Vec<&Tensor> = vec![
+            x,
+            y,
+            self.max_logvar.as_tensor(),
+            self.min_logvar.as_tensor(),
+        ];
+        for l in &self.net.layers {
+            tensors.push(l.weight.as_tensor());
+            tensors.push(l.bias.as_tensor());
+        }
+        let sizes: Vec<usize> = std::iter::once(din)
+            .chain(self.config.hidden.iter().copied())
+            .chain(std::iter::once(2 * out))
+            .collect();
+        let bound = self.config.logvar_bound_weight;
+        Ok(with_host_slices(&tensors, |s| {
+            let (xs, ys, max, min) = (s[0], s[1], s[2], s[3]);
+            let depth = sizes.len() - 1;
+            let layers = (0..depth)
+                .map(|l| {
+                    let (w, bias) = (s[4 + 2 * l], s[5 + 2 * l]);
+                    let (wn, bn) = (w.len() / e, bias.len() / e);
+                    HostLayer {
+                        weight: w.chunks_exact(wn).collect(),
+                        bias: bias.chunks_exact(bn).collect(),
+                    }
+                })
+                .collect();
+            let net = HostNet {
+                sizes: sizes.clone(),
+                members: e,
+                act: self.net.activation,
+                layers,
+            };
+            net.forward(xs, b, false, tape);
+            let head = gaussian_nll_head(tape.output(), ys, max, min, b, out);
+            let grads = net.backward(tape, head.grad_out, false);
+            // The bound penalty w·(Σ max − Σ min).
+            let bound_sum: f64 = max
+                .iter()
+                .zip(min)
+                .map(|(&a, &b)| a as f64 - b as f64)
+                .sum();
+            let loss = head.loss + bound * bound_sum;
+            let mut all = Vec::with_capacity(2 * depth + 2);
+            for (dw, db) in grads.weight.into_iter().zip(grads.bias) {
+                all.push(dw);
+                all.push(db);
+            }
+            let w = bound as f32;
+            all.push(head.grad_max.iter().map(|g| g + w).collect());
+            all.push(head.grad_min.iter().map(|g| g - w).collect());
+            (loss, all)
+        }))
     }
 
     fn broadcast_members(&self, x: &Tensor) -> Result<Tensor> {
@@ -661,5 +800,98 @@ impl Ensemble {
             report: meta.report,
             ..model
         })
+    }
+}
+
+/// The loss head's value and gradients: [`Ensemble::loss`]'s NLL terms, without the bound
+/// penalty and weight decay.
+struct HeadGrads {
+    loss: f64,
+    /// ∂/∂ network output, `[rows, 2·out]` (mean part, then raw log-variance part).
+    grad_out: Vec<f32>,
+    grad_max: Vec<f32>,
+    grad_min: Vec<f32>,
+}
+
+/// (softplus(x), σ(x)) from one exponential: softplus(x) = relu(x) + ln(1 + e^{−|x|}), as
+/// [`cobimo_nn::softplus`] computes it, and σ(x) = 1/(1 + e^{−|x|}) or its complement.
+fn softplus_and_sigmoid(x: f32) -> (f32, f32) {
+    let e = (-x.abs()).exp();
+    let sp = x.max(0.0) + (1.0 + e).ln();
+    let s = if x >= 0.0 {
+        1.0 / (1.0 + e)
+    } else {
+        e / (1.0 + e)
+    };
+    (sp, s)
+}
+
+/// Σ over members of the mean over their `b` rows and `out` outputs of
+/// (μ − y)² e^{−lv} + lv, with lv = min + sp(max − sp(max − raw) − min) (MBPO's soft
+/// bounds), and its gradients. `h` is `[E·b, 2·out]` (mean, raw log-variance), `y`
+/// `[E·b, out]`.
+fn gaussian_nll_head(
+    h: &[f32],
+    y: &[f32],
+    max: &[f32],
+    min: &[f32],
+    b: usize,
+    out: usize,
+) -> HeadGrads {
+    use rayon::prelude::*;
+    // Blocks of a fixed row count, summed in order: the same bytes on any thread count.
+    const ROWS: usize = 64;
+    let scale = 1.0 / (b * out) as f32;
+    let mut grad_out = vec![0f32; h.len()];
+    let partials: Vec<(f64, Vec<f32>, Vec<f32>)> = h
+        .par_chunks(2 * out * ROWS)
+        .zip(y.par_chunks(out * ROWS))
+        .zip(grad_out.par_chunks_mut(2 * out * ROWS))
+        .map(|((hb, yb), gb)| {
+            let (mut d_max, mut d_min) = (vec![0f32; out], vec![0f32; out]);
+            let mut loss = 0f64;
+            for ((hr, yr), gr) in hb
+                .chunks_exact(2 * out)
+                .zip(yb.chunks_exact(out))
+                .zip(gb.chunks_exact_mut(2 * out))
+            {
+                let (mean, raw) = hr.split_at(out);
+                let (g_mean, g_raw) = gr.split_at_mut(out);
+                for j in 0..out {
+                    // softplus and its derivative σ from one exponential each.
+                    let upper = max[j] - raw[j];
+                    let (sp_upper, s_upper) = softplus_and_sigmoid(upper);
+                    let lv1 = max[j] - sp_upper;
+                    let lower = lv1 - min[j];
+                    let (sp_lower, s_lower) = softplus_and_sigmoid(lower);
+                    let lv = min[j] + sp_lower;
+                    let inv_var = (-lv).exp();
+                    let err = mean[j] - yr[j];
+                    let fit = err * err * inv_var;
+                    loss += (fit + lv) as f64;
+                    g_mean[j] = 2.0 * err * inv_var * scale;
+                    // ∂/∂lv, then through both soft bounds (softplus' = σ).
+                    let d_lv = (1.0 - fit) * scale;
+                    let d_lv1 = d_lv * s_lower;
+                    d_min[j] += d_lv * (1.0 - s_lower);
+                    g_raw[j] = d_lv1 * s_upper;
+                    d_max[j] += d_lv1 * (1.0 - s_upper);
+                }
+            }
+            (loss, d_max, d_min)
+        })
+        .collect();
+    let (mut grad_max, mut grad_min) = (vec![0f32; out], vec![0f32; out]);
+    let mut loss = 0f64;
+    for (l, dmax, dmin) in partials {
+        loss += l;
+        grad_max.iter_mut().zip(dmax).for_each(|(a, v)| *a += v);
+        grad_min.iter_mut().zip(dmin).for_each(|(a, v)| *a += v);
+    }
+    HeadGrads {
+        loss: loss * scale as f64,
+        grad_out,
+        grad_max,
+        grad_min,
     }
 }

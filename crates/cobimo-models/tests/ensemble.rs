@@ -300,3 +300,56 @@ fn grouped_sampling_equals_the_chosen_members_gaussian() {
         }
     }
 }
+
+#[test]
+fn host_training_step_equals_autograd_of_the_loss() {
+    // The hand-differentiated host step (network, soft log-variance bounds, their penalty,
+    // weight decay) against candle's autograd of `Ensemble::loss`, at a state where the
+    // bounds are active: raw log-variances far outside them, non-zero biases.
+    let dev = Device::Cpu;
+    let cfg = EnsembleConfig {
+        members: 3,
+        elites: 2,
+        hidden: vec![16, 16],
+        weight_decay: vec![1e-2, 2e-2, 3e-2],
+        ..small()
+    };
+    let model = Ensemble::new(4, 2, Direction::Forward, &cfg, 5, &dev).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let x = cobimo_nn::init::standard_normal(&mut rng, &[3, 20, 6], &dev).unwrap();
+    let x = (x * 3.0).unwrap();
+    let y = cobimo_nn::init::standard_normal(&mut rng, &[3, 20, 5], &dev).unwrap();
+    let vars = model.vars();
+    let want_loss = model.loss(&x, &y).unwrap();
+    let grads = want_loss.backward().unwrap();
+    let mut tape = cobimo_nn::host_mlp::Tape::default();
+    let (loss, host) = model
+        .host_loss_and_grads(&x, &y, &mut tape)
+        .unwrap()
+        .expect("CPU tensors take the host path");
+    let want = want_loss.to_scalar::<f32>().unwrap();
+    assert!(
+        (loss - want).abs() <= 1e-5 * want.abs().max(1.0),
+        "loss {loss} vs {want}"
+    );
+    assert_eq!(host.len(), vars.len());
+    for (i, (v, g)) in vars.iter().zip(&host).enumerate() {
+        let want: Vec<f32> = grads
+            .get(v.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        let got: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
+        let scale = want.iter().fold(1e-6f32, |m, v| m.max(v.abs()));
+        let err = got
+            .iter()
+            .zip(&want)
+            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+        assert!(
+            err / scale < 1e-4,
+            "parameter {i}: error {err} at scale {scale}"
+        );
+    }
+}

@@ -9,6 +9,8 @@
 //! - [`Normalizer`]: input standardisation fitted on training rows.
 //! - [`ops`]: the fused affine op every layer runs on the CPU (one op for act(x)·W + b and a
 //!   gemm-shaped backward), with the stock-candle composition elsewhere.
+//! - [`host_mlp`]: a whole MLP's forward and backward on host buffers, for the hot
+//!   training steps (ensembles, CQL critics), beside autograd.
 //! - [`Adam`]: the optimiser, with inspectable moments; [`Progress`]: a terminal progress bar.
 //! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
 //!
@@ -24,6 +26,7 @@
 
 pub mod device;
 pub mod error;
+pub mod host_mlp;
 pub mod init;
 pub mod io;
 pub mod layers;

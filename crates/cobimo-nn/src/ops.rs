@@ -20,17 +20,22 @@ use crate::layers::Activation;
 /// batched over members `x` `[E, N, in]`, `w` `[E, in, out]`, `b` `[E, 1, out]` →
 /// `[E, N, out]`.
 pub fn affine(x: &Tensor, w: &Tensor, b: &Tensor, act: Option<Activation>) -> Result<Tensor> {
-    // Read once: this runs for every layer of every step.
-    static UNFUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let unfused = *UNFUSED.get_or_init(|| std::env::var_os("COBIMO_UNFUSED").is_some());
     let fused =
-        !unfused && x.device().is_cpu() && [x, w, b].iter().all(|t| t.dtype() == DType::F32);
+        !unfused() && x.device().is_cpu() && [x, w, b].iter().all(|t| t.dtype() == DType::F32);
     if !fused {
         return affine_reference(x, w, b, act);
     }
     let (x, w, b) = (x.contiguous()?, w.contiguous()?, b.contiguous()?);
     dims(x.dims(), w.dims(), b.dims()).map_err(candle_core::Error::msg)?;
     Ok(x.apply_op3(&w, &b, Affine { act })?)
+}
+
+/// Whether `COBIMO_UNFUSED` asks for stock candle ops everywhere (the path other devices
+/// take, for tests on the CPU).
+pub(crate) fn unfused() -> bool {
+    // Read once: this runs for every layer of every step.
+    static UNFUSED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *UNFUSED.get_or_init(|| std::env::var_os("COBIMO_UNFUSED").is_some())
 }
 
 /// The stock-candle composition [`affine`] replaces (also its fallback off the CPU).
@@ -123,6 +128,34 @@ fn derivative_block(act: Activation, g: &mut [f32], x: &[f32]) {
     }
 }
 
+/// z ← act(z) in place on one block, keeping σ(z) in `sig` for Swish (its derivative
+/// then needs neither an exponential nor z).
+#[inline(always)]
+fn forward_block(act: Activation, z: &mut [f32], sig: &mut [f32]) {
+    match act {
+        Activation::Relu => z.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Activation::Swish => z.iter_mut().zip(sig.iter_mut()).for_each(|(v, s)| {
+            *s = sigmoid(*v);
+            *v *= *s;
+        }),
+    }
+}
+
+/// g ⊙ act'(z) on one block, from h = act(z) (and σ(z) for Swish):
+/// relu' = [h > 0]; swish' = σ + zσ(1 − σ) = σ + h(1 − σ).
+#[inline(always)]
+fn backward_block(act: Activation, g: &mut [f32], sig: &[f32], h: &[f32]) {
+    match act {
+        Activation::Relu => g
+            .iter_mut()
+            .zip(h)
+            .for_each(|(g, &h)| *g = if h > 0.0 { *g } else { 0.0 }),
+        Activation::Swish => g.iter_mut().zip(sig).zip(h).for_each(|((g, &s), &h)| {
+            *g *= s + h * (1.0 - s);
+        }),
+    }
+}
+
 /// The element-wise blocks compiled for AVX2 + FMA, chosen at run time.
 #[cfg(target_arch = "x86_64")]
 mod avx2 {
@@ -137,13 +170,25 @@ mod avx2 {
     pub fn derivative(act: Activation, g: &mut [f32], x: &[f32]) {
         super::derivative_block(act, g, x)
     }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub fn forward(act: Activation, z: &mut [f32], sig: &mut [f32]) {
+        super::forward_block(act, z, sig)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    pub fn backward(act: Activation, g: &mut [f32], sig: &[f32], h: &[f32]) {
+        super::backward_block(act, g, sig, h)
+    }
 }
 
 /// Elsewhere the plain blocks serve as the "fast" ones.
 #[cfg(not(target_arch = "x86_64"))]
 mod avx2 {
     pub use super::activate_block as activate;
+    pub use super::backward_block as backward;
     pub use super::derivative_block as derivative;
+    pub use super::forward_block as forward;
 }
 
 /// Runs `plain` or, where the CPU has AVX2 and FMA, its AVX2 build `fast`.
@@ -160,6 +205,37 @@ fn dispatch(
         return unsafe { fast(act, out, x) };
     }
     plain(act, out, x)
+}
+
+fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+/// z ← act(z) in place (and σ(z) into `sig` for Swish; `sig` may be empty for ReLU), on
+/// the calling thread.
+pub(crate) fn act_forward(act: Activation, z: &mut [f32], sig: &mut [f32]) {
+    if has_avx2_fma() {
+        // SAFETY: the features the function was compiled for are present.
+        #[allow(unused_unsafe)]
+        return unsafe { avx2::forward(act, z, sig) };
+    }
+    forward_block(act, z, sig)
+}
+
+/// g ⊙ act'(z) in place, from h = act(z) and the σ(z) [`act_forward`] kept, on the
+/// calling thread.
+pub(crate) fn act_backward(act: Activation, g: &mut [f32], sig: &[f32], h: &[f32]) {
+    if has_avx2_fma() {
+        // SAFETY: as above.
+        #[allow(unused_unsafe)]
+        return unsafe { avx2::backward(act, g, sig, h) };
+    }
+    backward_block(act, g, sig, h)
 }
 
 /// Element-wise work is split into blocks of this many values across the rayon pool.
@@ -185,7 +261,7 @@ fn times_derivative(act: Activation, g: &mut [f32], x: &[f32]) {
 
 /// A buffer for gemm to overwrite (`accumulate = false` writes every value), without the
 /// zero-fill pass.
-fn uninit(len: usize) -> Vec<f32> {
+pub(crate) fn uninit(len: usize) -> Vec<f32> {
     let mut v = Vec::with_capacity(len);
     // SAFETY: f32 has no invalid bit patterns, and every caller overwrites all `len`
     // values before reading any.

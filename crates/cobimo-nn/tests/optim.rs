@@ -27,9 +27,77 @@ fn moments_carry_no_autograd_history() {
     let mut opt = Adam::new(vec![x.clone()], 0.01).unwrap();
     opt.backward_step(&x.as_tensor().sqr().unwrap().sum_all().unwrap())
         .unwrap();
-    let (m, v) = opt.moments();
+    let (m, v) = opt.moments().unwrap();
     assert!(
         !m[0].track_op() && !v[0].track_op(),
         "optimiser state tracks the graph"
     );
+}
+
+/// The stock composition the in-place pass replaces, one step on tensors.
+fn stock_step(p: &Tensor, g: &Tensor, m: &Tensor, v: &Tensor, step: i32, lr: f64) -> [Tensor; 3] {
+    let (b1, b2, eps) = (0.9f64, 0.999f64, 1e-8);
+    let (c1, c2) = (1.0 / (1.0 - b1.powi(step)), 1.0 / (1.0 - b2.powi(step)));
+    let m = ((m * b1).unwrap() + (g * (1.0 - b1)).unwrap()).unwrap();
+    let v = ((v * b2).unwrap() + (g.sqr().unwrap() * (1.0 - b2)).unwrap()).unwrap();
+    let update =
+        ((&m * c1).unwrap() / ((&v * c2).unwrap().sqrt().unwrap() + eps).unwrap()).unwrap();
+    let p = (p - (update * lr).unwrap()).unwrap();
+    [p, m, v]
+}
+
+fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|v| v.to_bits())
+        .collect()
+}
+
+#[test]
+fn in_place_adam_gives_the_stock_compositions_bits() {
+    // 40 000 values: more than one parallel chunk and a ragged tail; with and without the
+    // folded L2 term (the stock side adds decay·θ to the gradient first).
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let n = 40_003;
+    let p0 = cobimo_nn::init::standard_normal(&mut rng, &[n], &Device::Cpu).unwrap();
+    for decay in [0f32, 0.05] {
+        let x = Var::from_tensor(&p0.copy().unwrap()).unwrap();
+        let mut opt = Adam::new(vec![x.clone()], 0.01).unwrap();
+        let (mut p, mut m, mut v) = (
+            p0.copy().unwrap(),
+            p0.zeros_like().unwrap(),
+            p0.zeros_like().unwrap(),
+        );
+        for step in 1..=3 {
+            let g = cobimo_nn::init::standard_normal(&mut rng, &[n], &Device::Cpu).unwrap();
+            let want_sq: f64 = p
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .map(|&a| (a as f64) * (a as f64))
+                .sum();
+            let sq = opt
+                .apply_host_grads(vec![g.to_vec1::<f32>().unwrap()], &[decay])
+                .unwrap();
+            assert!(
+                (sq[0] - want_sq).abs() < 1e-4 * want_sq,
+                "{} vs {want_sq}",
+                sq[0]
+            );
+            let g = (g + (&p * decay as f64).unwrap()).unwrap();
+            [p, m, v] = stock_step(&p, &g, &m, &v, step, 0.01);
+            assert_eq!(
+                bits(x.as_tensor()),
+                bits(&p),
+                "θ after step {step}, decay {decay}"
+            );
+            let (om, ov) = opt.moments().unwrap();
+            assert_eq!(bits(&om[0]), bits(&m), "m after step {step}");
+            assert_eq!(bits(&ov[0]), bits(&v), "v after step {step}");
+        }
+    }
 }

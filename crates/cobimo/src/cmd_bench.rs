@@ -167,6 +167,7 @@ impl BenchCmd {
             // One Adam step of the 7 × (14 → 200×4 → 2·12) ensemble, batch 256 per member.
             let model = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 0, dev)?;
             let mut opt = Adam::new(model.vars(), paper.learning_rate)?;
+            let mut tape = cobimo_nn::host_mlp::Tape::default();
             let x = random_tensor(&mut rng, &[e, bs, OBS + ACT], dev)?;
             let y = random_tensor(&mut rng, &[e, bs, OBS + 1], dev)?;
             let steps = 20;
@@ -178,7 +179,7 @@ impl BenchCmd {
                 r,
                 || {
                     for _ in 0..steps {
-                        opt.backward_step(&model.loss(&x, &y)?)?;
+                        model.train_step(&x, &y, &mut opt, &mut tape)?;
                     }
                     Ok(())
                 },

@@ -1,0 +1,406 @@
+//! A whole MLP, forward and backward, on host buffers, for the training steps that
+//! dominate a run (the dynamics ensembles, CQL's critics). Through candle's autograd a
+//! step also pays, per op, a graph node, fresh buffers, a zero-filled gradient slot and a
+//! barrier between threads; with 2 cores most of that runs on one of them while the other
+//! waits (shared/PERF-NOTES.md). Here one call runs every layer of every member as
+//! (member, block of rows) tasks, keeps what backward needs on a reusable [`Tape`] (each
+//! layer's activation, written over its pre-activation, and σ for Swish), and returns the
+//! parameter gradients.
+//! What lies outside the network — the loss head, weight decay — the caller differentiates
+//! by hand. `tests/host_mlp.rs` checks outputs and gradients against candle's autograd of
+//! the same network.
+//!
+//! Every value is computed by one single-threaded gemm call or one sequential loop whose
+//! order does not depend on how the rows were split, so the results are the same bytes
+//! whatever the thread count.
+
+use candle_core::{DType, Storage, Tensor};
+use rayon::prelude::*;
+
+use crate::layers::Activation;
+use crate::ops::{act_backward, act_forward, uninit};
+
+/// One layer's parameters per member: weight `[in, out]` and bias `[out]`, row-major.
+pub struct HostLayer<'a> {
+    pub weight: Vec<&'a [f32]>,
+    pub bias: Vec<&'a [f32]>,
+}
+
+/// An MLP of `members` members with `sizes` `[in, hidden…, out]`, `act` after every layer
+/// but the last.
+pub struct HostNet<'a> {
+    pub sizes: Vec<usize>,
+    pub members: usize,
+    pub act: Activation,
+    pub layers: Vec<HostLayer<'a>>,
+}
+
+/// What a forward pass keeps for backward; reused from step to step.
+#[derive(Debug, Default)]
+pub struct Tape {
+    rows: usize,
+    /// The input, `[E, n, in]`, or `[n, in]` shared by every member.
+    input: Vec<f32>,
+    shared_input: bool,
+    /// Per layer, `[E, n, out_l]`: act(z) for hidden layers, z for the last (the output).
+    out: Vec<Vec<f32>>,
+    /// Per hidden layer, σ(z) for Swish (empty for ReLU).
+    sig: Vec<Vec<f32>>,
+}
+
+impl Tape {
+    /// The network's output `[E, n, out]` after [`HostNet::forward`].
+    pub fn output(&self) -> &[f32] {
+        self.out.last().map(Vec::as_slice).unwrap_or(&[])
+    }
+
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+}
+
+/// Parameter gradients per layer, members stacked: weight `[E, in, out]`, bias `[E, out]`;
+/// and the input's `[E, n, in]` where asked for.
+#[derive(Debug)]
+pub struct HostGrads {
+    pub weight: Vec<Vec<f32>>,
+    pub bias: Vec<Vec<f32>>,
+    pub input: Option<Vec<f32>>,
+}
+
+/// A raw pointer that may cross into rayon tasks: every task writes a disjoint range.
+#[derive(Clone, Copy)]
+struct Ptr(*mut f32);
+unsafe impl Send for Ptr {}
+unsafe impl Sync for Ptr {}
+
+impl Ptr {
+    /// Through a method, so closures capture the whole `Ptr` (Sync), not its field.
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
+/// A read-only row-major matrix view: element (r, c) at `ptr + r·rs + c·cs`.
+#[derive(Clone, Copy)]
+struct View {
+    ptr: *const f32,
+    rs: isize,
+    cs: isize,
+}
+unsafe impl Send for View {}
+unsafe impl Sync for View {}
+
+impl View {
+    fn rows(ptr: *const f32, cols: usize) -> View {
+        View {
+            ptr,
+            rs: cols as isize,
+            cs: 1,
+        }
+    }
+
+    /// The transpose of the row-major `[_, cols]` matrix at `ptr`.
+    fn transposed(ptr: *const f32, cols: usize) -> View {
+        View {
+            ptr,
+            rs: 1,
+            cs: cols as isize,
+        }
+    }
+
+    fn skip_rows(self, r: usize) -> View {
+        View {
+            ptr: self.ptr.wrapping_offset(r as isize * self.rs),
+            ..self
+        }
+    }
+}
+
+/// dst `[m, n]` (row stride n) = (accumulate ? dst : 0) + a `[m, k]` · b `[k, n]`, on the
+/// calling thread.
+///
+/// # Safety
+/// `dst` must be valid for `m·n` writes and `a`, `b` for the reads their strides imply.
+unsafe fn gemm_one(dst: *mut f32, m: usize, n: usize, k: usize, a: View, b: View, acc: bool) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !acc {
+            // SAFETY: the caller's contract.
+            unsafe { std::slice::from_raw_parts_mut(dst, m * n).fill(0.0) };
+        }
+        return;
+    }
+    // SAFETY: the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            1,
+            n as isize,
+            acc,
+            a.ptr,
+            a.cs,
+            a.rs,
+            b.ptr,
+            b.cs,
+            b.rs,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
+}
+
+/// (member, first row, end row) tasks: enough blocks per member for about four tasks per
+/// thread, none under 32 rows, each a multiple of 16 rows (gemm's widest kernel; a
+/// ragged block runs a half-empty one).
+fn row_tasks(members: usize, rows: usize) -> Vec<(usize, usize, usize)> {
+    let threads = rayon::current_num_threads().max(1);
+    let per_member = (4 * threads)
+        .div_ceil(members)
+        .clamp(1, rows.div_ceil(32).max(1));
+    let step = rows.div_ceil(per_member).next_multiple_of(16);
+    (0..members)
+        .flat_map(|e| {
+            (0..rows)
+                .step_by(step)
+                .map(move |r| (e, r, (r + step).min(rows)))
+        })
+        .collect()
+}
+
+fn resize(v: &mut Vec<f32>, len: usize) {
+    if v.len() != len {
+        *v = uninit(len);
+    }
+}
+
+impl<'a> HostNet<'a> {
+    fn depth(&self) -> usize {
+        self.sizes.len() - 1
+    }
+
+    /// The input of layer `l` for member `e`, `[n, sizes[l]]`.
+    fn layer_input(&self, tape: &Tape, l: usize, e: usize) -> *const f32 {
+        let n = tape.rows;
+        if l == 0 {
+            let stride = if tape.shared_input {
+                0
+            } else {
+                n * self.sizes[0]
+            };
+            tape.input.as_ptr().wrapping_add(e * stride)
+        } else {
+            tape.out[l - 1].as_ptr().wrapping_add(e * n * self.sizes[l])
+        }
+    }
+
+    /// Runs the network on `input` (`[E, n, in]`, or `[n, in]` for every member when
+    /// `shared`), filling `tape`.
+    pub fn forward(&self, input: &[f32], rows: usize, shared: bool, tape: &mut Tape) {
+        let (e, depth) = (self.members, self.depth());
+        let width_in = self.sizes[0];
+        assert_eq!(
+            input.len(),
+            rows * width_in * if shared { 1 } else { e },
+            "host MLP input size"
+        );
+        tape.rows = rows;
+        tape.shared_input = shared;
+        tape.input.clear();
+        tape.input.extend_from_slice(input);
+        tape.out.resize_with(depth, Vec::new);
+        tape.sig.resize_with(depth - 1, Vec::new);
+        let tasks = row_tasks(e, rows);
+        let swish = self.act == Activation::Swish;
+        for l in 0..depth {
+            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+            let hidden = l + 1 < depth;
+            resize(&mut tape.out[l], e * rows * dout);
+            if hidden {
+                resize(&mut tape.sig[l], if swish { e * rows * dout } else { 0 });
+            }
+            let srcs: Vec<View> = (0..e)
+                .map(|m| View::rows(self.layer_input(tape, l, m), din))
+                .collect();
+            let out = Ptr(tape.out[l].as_mut_ptr());
+            let sig = if hidden && swish {
+                Ptr(tape.sig[l].as_mut_ptr())
+            } else {
+                Ptr(std::ptr::null_mut())
+            };
+            let layer = &self.layers[l];
+            tasks.par_iter().for_each(|&(m, r0, r1)| {
+                let at = (m * rows + r0) * dout;
+                let len = (r1 - r0) * dout;
+                // SAFETY: tasks cover disjoint row ranges of the buffers sized above.
+                let z = unsafe { std::slice::from_raw_parts_mut(out.at(at), len) };
+                for row in z.chunks_exact_mut(dout) {
+                    row.copy_from_slice(layer.bias[m]);
+                }
+                let w = View::rows(layer.weight[m].as_ptr(), dout);
+                // SAFETY: source and weight views cover [r1 − r0, din] and [din, dout].
+                unsafe {
+                    gemm_one(
+                        z.as_mut_ptr(),
+                        r1 - r0,
+                        dout,
+                        din,
+                        srcs[m].skip_rows(r0),
+                        w,
+                        true,
+                    )
+                };
+                if hidden {
+                    let s = if swish {
+                        // SAFETY: as above, for σ's buffer.
+                        unsafe { std::slice::from_raw_parts_mut(sig.at(at), len) }
+                    } else {
+                        &mut []
+                    };
+                    act_forward(self.act, z, s);
+                }
+            });
+        }
+    }
+
+    /// Gradients of every parameter from `grad_out` (∂loss/∂output, `[E, n, out]`), and of
+    /// the input when `want_input` (not for a shared input).
+    pub fn backward(&self, tape: &Tape, grad_out: Vec<f32>, want_input: bool) -> HostGrads {
+        let (e, depth, n) = (self.members, self.depth(), tape.rows);
+        assert_eq!(
+            grad_out.len(),
+            e * n * self.sizes[depth],
+            "host MLP grad size"
+        );
+        assert!(
+            !(want_input && tape.shared_input),
+            "input gradient of a shared input"
+        );
+        let mut weight = vec![Vec::new(); depth];
+        let mut bias = vec![Vec::new(); depth];
+        let mut g = grad_out;
+        let row_blocks = row_tasks(e, n);
+        for l in (0..depth).rev() {
+            let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
+            let need_input = l > 0 || want_input;
+            let mut dw = uninit(e * din * dout);
+            let mut db = uninit(e * dout);
+            let mut dx = if need_input {
+                uninit(e * n * din)
+            } else {
+                Vec::new()
+            };
+            // One parallel section for the three products of this layer: weight-gradient
+            // blocks of input rows, bias sums per member, input-gradient blocks of rows.
+            enum Task {
+                Weight(usize, usize, usize),
+                Bias(usize),
+                Input(usize, usize, usize),
+            }
+            let mut tasks: Vec<Task> = Vec::new();
+            let w_blocks = row_tasks(e, din);
+            tasks.extend(w_blocks.iter().map(|&(m, a, b)| Task::Weight(m, a, b)));
+            tasks.extend((0..e).map(Task::Bias));
+            if need_input {
+                tasks.extend(row_blocks.iter().map(|&(m, a, b)| Task::Input(m, a, b)));
+            }
+            let (dwp, dbp, dxp) = (
+                Ptr(dw.as_mut_ptr()),
+                Ptr(db.as_mut_ptr()),
+                Ptr(dx.as_mut_ptr()),
+            );
+            let srcs: Vec<View> = (0..e)
+                .map(|m| View::transposed(self.layer_input(tape, l, m), din))
+                .collect();
+            let gs = &g;
+            let layer = &self.layers[l];
+            let act = self.act;
+            tasks.par_iter().for_each(|t| match *t {
+                Task::Weight(m, i0, i1) => {
+                    let gm = View::rows(gs.as_ptr().wrapping_add(m * n * dout), dout);
+                    // SAFETY: a disjoint block of dW; srcᵀ is [din, n], g is [n, dout].
+                    unsafe {
+                        gemm_one(
+                            dwp.at((m * din + i0) * dout),
+                            i1 - i0,
+                            dout,
+                            n,
+                            srcs[m].skip_rows(i0),
+                            gm,
+                            false,
+                        )
+                    };
+                }
+                Task::Bias(m) => {
+                    // SAFETY: member m's own row of db.
+                    let acc = unsafe { std::slice::from_raw_parts_mut(dbp.at(m * dout), dout) };
+                    acc.fill(0.0);
+                    for row in gs[m * n * dout..(m + 1) * n * dout].chunks_exact(dout) {
+                        acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+                    }
+                }
+                Task::Input(m, r0, r1) => {
+                    let at = (m * n + r0) * din;
+                    let gm = View::rows(gs.as_ptr().wrapping_add((m * n + r0) * dout), dout);
+                    let wt = View::transposed(layer.weight[m].as_ptr(), dout);
+                    // SAFETY: a disjoint block of rows of dx; g [r1 − r0, dout], Wᵀ [dout, din].
+                    unsafe { gemm_one(dxp.at(at), r1 - r0, din, dout, gm, wt, false) };
+                    if l > 0 {
+                        let len = (r1 - r0) * din;
+                        // SAFETY: the block just written.
+                        let d = unsafe { std::slice::from_raw_parts_mut(dxp.at(at), len) };
+                        let h = &tape.out[l - 1][at..at + len];
+                        let s = if act == Activation::Swish {
+                            &tape.sig[l - 1][at..at + len]
+                        } else {
+                            &[]
+                        };
+                        act_backward(act, d, s, h);
+                    }
+                }
+            });
+            weight[l] = dw;
+            bias[l] = db;
+            g = dx;
+        }
+        HostGrads {
+            weight,
+            bias,
+            input: want_input.then_some(g),
+        }
+    }
+}
+
+/// Runs `f` on the host values of `tensors` when all are contiguous f32 on the CPU (and
+/// the fused path is not switched off), else returns `None`.
+pub fn with_host_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Option<R> {
+    if crate::ops::unfused() {
+        return None;
+    }
+    if !tensors
+        .iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous())
+    {
+        return None;
+    }
+    let guards: Vec<_> = tensors.iter().map(|t| t.storage_and_layout()).collect();
+    let mut slices = Vec::with_capacity(guards.len());
+    for (storage, layout) in &guards {
+        let Storage::Cpu(cpu) = &**storage else {
+            return None;
+        };
+        let data = cpu.as_slice::<f32>().ok()?;
+        let (a, b) = layout.contiguous_offsets()?;
+        slices.push(&data[a..b]);
+    }
+    Some(f(&slices))
+}
