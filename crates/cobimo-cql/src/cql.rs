@@ -7,6 +7,7 @@
 
 use candle_core::{Device, Tensor, Var};
 use cobimo_nn::Adam;
+use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, with_host_slices};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -131,6 +132,8 @@ pub struct Cql {
     critic_opt: Adam,
     alpha_opt: Adam,
     cql_alpha_opt: Adam,
+    /// The host critic pass's buffers, kept between updates.
+    critic_tape: Tape,
 }
 
 impl Cql {
@@ -168,6 +171,7 @@ impl Cql {
             critic,
             log_alpha,
             log_cql_alpha,
+            critic_tape: Tape::default(),
         })
     }
 
@@ -249,6 +253,149 @@ impl Cql {
     }
 }
 
+/// What the critic loss needs besides the critics' values: TD targets `[B]`, the policy
+/// samples' log-densities `[B, N]`, the uniform proposal's log-density, and the Lagrange
+/// multiplier's current value.
+struct PenaltyGroups<'a> {
+    y: &'a Tensor,
+    logp_curr: &'a Tensor,
+    logp_next: &'a Tensor,
+    log_uniform: f64,
+    cql_alpha: f32,
+}
+
+/// The host critic step's results: per critic the mean Q of the data actions and the
+/// (weighted) penalty, the total loss and every critic parameter's gradient in
+/// [`TwinCritic::vars`]' order.
+struct HostCritic {
+    q_data_mean: [f64; 2],
+    penalty: [f32; 2],
+    loss: f64,
+    grads: Vec<Vec<f32>>,
+}
+
+impl Cql {
+    /// The critic loss (TD errors plus the CQL(H) penalty of both critics, the same as the
+    /// tensor path below computes with [`cql_penalty`]) and its gradients, with both
+    /// critics run as one two-member host pass over the `B(1 + 3N)` rows
+    /// ([`cobimo_nn::host_mlp`]); the loss head is differentiated by hand: ∂/∂Q of the
+    /// temperature-scaled log-sum-exp is the softmax over the 3N values, times the
+    /// penalty's weight over B. `None` where the tensors are not CPU f32.
+    fn host_critic_step(
+        &mut self,
+        s_all: &Tensor,
+        a_all: &Tensor,
+        groups: &PenaltyGroups,
+    ) -> Result<Option<HostCritic>> {
+        let cfg = &self.config;
+        let (b, n) = (groups.y.dims1()?, cfg.num_actions);
+        let rows = b * (1 + 3 * n);
+        let x = Tensor::cat(&[s_all, a_all], 1)?;
+        let y: Vec<f32> = groups.y.to_vec1()?;
+        let logp_curr: Vec<f32> = groups.logp_curr.flatten_all()?.to_vec1()?;
+        let logp_next: Vec<f32> = groups.logp_next.flatten_all()?.to_vec1()?;
+        let nets = &self.critic.q;
+        let sizes: Vec<usize> = std::iter::once(x.dims2()?.1)
+            .chain(
+                nets[0]
+                    .layers
+                    .iter()
+                    .map(|l| l.weight.as_tensor().dims()[1]),
+            )
+            .collect();
+        let depth = sizes.len() - 1;
+        let mut tensors = vec![&x];
+        for net in nets {
+            for l in &net.layers {
+                tensors.push(l.weight.as_tensor());
+                tensors.push(l.bias.as_tensor());
+            }
+        }
+        // The penalty's weight on each critic's gradient: α, times the multiplier in the
+        // Lagrange version (whose threshold shifts the value, not the gradient).
+        let lagrange = cfg
+            .with_lagrange
+            .then_some((groups.cql_alpha, cfg.lagrange_threshold));
+        let weight = cfg.cql_weight as f32 * lagrange.map_or(1.0, |(a, _)| a);
+        let (temp, log_u) = (cfg.temperature as f32, groups.log_uniform as f32);
+        let mut tape = std::mem::take(&mut self.critic_tape);
+        let act = nets[0].activation;
+        let result = with_host_slices(&tensors, |sl| {
+            let layers = (0..depth)
+                .map(|l| HostLayer {
+                    weight: vec![sl[1 + 2 * l], sl[1 + 2 * depth + 2 * l]],
+                    bias: vec![sl[2 + 2 * l], sl[2 + 2 * depth + 2 * l]],
+                })
+                .collect();
+            let net = HostNet {
+                sizes: sizes.clone(),
+                members: 2,
+                act,
+                layers,
+            };
+            net.forward(sl[0], rows, true, &mut tape);
+            let q_all = tape.output();
+            let mut dq = vec![0f32; 2 * rows];
+            let mut out = HostCritic {
+                q_data_mean: [0.0; 2],
+                penalty: [0.0; 2],
+                loss: 0.0,
+                grads: Vec::new(),
+            };
+            let inv_b = 1.0 / b as f32;
+            let mut x = vec![0f32; 3 * n];
+            for c in 0..2 {
+                let q = &q_all[c * rows..(c + 1) * rows];
+                let d = &mut dq[c * rows..(c + 1) * rows];
+                let (mut mse, mut lse_sum, mut q_sum) = (0f64, 0f64, 0f64);
+                for i in 0..b {
+                    let err = q[i] - y[i];
+                    mse += (err * err) as f64;
+                    q_sum += q[i] as f64;
+                    d[i] = 2.0 * err * inv_b - weight * inv_b;
+                    // The 3N values of state i: uniform, current-policy, next-policy.
+                    let (rand, curr, next) = (b + i * n, b + b * n + i * n, b + 2 * b * n + i * n);
+                    for j in 0..n {
+                        x[j] = (q[rand + j] - log_u) / temp;
+                        x[n + j] = (q[curr + j] - logp_curr[i * n + j]) / temp;
+                        x[2 * n + j] = (q[next + j] - logp_next[i * n + j]) / temp;
+                    }
+                    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                    x.iter_mut().for_each(|v| *v = (*v - m).exp());
+                    let sum: f32 = x.iter().sum();
+                    lse_sum += ((sum.ln() + m) * temp) as f64;
+                    let w = weight * inv_b / sum;
+                    for j in 0..n {
+                        d[rand + j] = w * x[j];
+                        d[curr + j] = w * x[n + j];
+                        d[next + j] = w * x[2 * n + j];
+                    }
+                }
+                let pen = cfg.cql_weight * (lse_sum - q_sum) / b as f64;
+                let pen = match lagrange {
+                    Some((a, threshold)) => (pen - threshold) * a as f64,
+                    None => pen,
+                };
+                out.q_data_mean[c] = q_sum / b as f64;
+                out.penalty[c] = pen as f32;
+                out.loss += mse / b as f64 + pen;
+            }
+            let g = net.backward(&mut tape, dq, false);
+            for c in 0..2 {
+                for l in 0..depth {
+                    let (din, dout) = (sizes[l], sizes[l + 1]);
+                    out.grads
+                        .push(g.weight[l][c * din * dout..(c + 1) * din * dout].to_vec());
+                    out.grads.push(g.bias[l][c * dout..(c + 1) * dout].to_vec());
+                }
+            }
+            out
+        });
+        self.critic_tape = tape;
+        Ok(result)
+    }
+}
+
 impl OfflineLearner for Cql {
     fn core(&self) -> &LearnerCore {
         &self.core
@@ -284,7 +431,14 @@ impl OfflineLearner for Cql {
         let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
         let pi = self.actor.sample(s, &eps)?;
         let alpha = self.alpha()?.detach();
-        let q_pi = TwinCritic::mix(&self.critic.both(s, &pi.action)?, 1.0)?;
+        // The critics' weights as constants (their gradient would be discarded); the
+        // straightforward version keeps them tracked, for the test that both agree.
+        let q_pi = if cfg.unbatched {
+            self.critic.both(s, &pi.action)?
+        } else {
+            self.critic.both_frozen(s, &pi.action)?
+        };
+        let q_pi = TwinCritic::mix(&q_pi, 1.0)?;
         let actor_loss = (pi.log_prob.broadcast_mul(&alpha)? - &q_pi)?.mean_all()?;
         let grads = actor_loss.backward()?;
         self.actor_opt.apply(&grads)?;
@@ -310,7 +464,6 @@ impl OfflineLearner for Cql {
         // penalty's current- and next-policy actions: [s' (B); s ×N (BN); s' ×N (BN)].
         let s_rep = repeat_rows(s, n)?;
         let s2_rep = repeat_rows(&batch.next_obs, n)?;
-        let inputs = Tensor::cat(&[&batch.next_obs, &s_rep, &s2_rep], 0)?;
         let eps = noise(&mut self.core.rng, b + 2 * b * n, ad, &self.core.device)?;
         let (acts, logps) = if cfg.unbatched {
             let mut a = Vec::new();
@@ -326,7 +479,20 @@ impl OfflineLearner for Cql {
             }
             (Tensor::cat(&a, 0)?.detach(), Tensor::cat(&l, 0)?.detach())
         } else {
-            let all = self.actor.sample(&inputs, &eps)?;
+            // The network runs once per distinct state (s' and s); the N samples of a
+            // state share its (μ, log σ).
+            let uniq = Tensor::cat(&[&batch.next_obs, s], 0)?.detach();
+            let (mu, log_std) = self.actor.params(&uniq)?;
+            let expand = |t: &Tensor| -> Result<Tensor> {
+                let (t2, t1) = (t.narrow(0, 0, b)?, t.narrow(0, b, b)?);
+                Ok(Tensor::cat(
+                    &[&t2, &repeat_rows(&t1, n)?, &repeat_rows(&t2, n)?],
+                    0,
+                )?)
+            };
+            let all = self
+                .actor
+                .sample_from(&expand(&mu)?, &expand(&log_std)?, &eps)?;
             (all.action.detach(), all.log_prob.detach())
         };
         let a2 = acts.narrow(0, 0, b)?;
@@ -350,63 +516,86 @@ impl OfflineLearner for Cql {
         // One critic pass per critic over [data; uniform; current; next] actions.
         let s_all = Tensor::cat(&[s, &s_rep, &s_rep, &s_rep], 0)?;
         let a_all = Tensor::cat(&[&batch.actions, &a_rand, &a_curr, &a_next], 0)?;
-        let mut critic_loss = Tensor::zeros((), candle_core::DType::F32, &self.core.device)?;
         let cql_alpha = self
             .log_cql_alpha
             .as_tensor()
             .exp()?
             .clamp(0f32, 1e6f32)?
             .squeeze(0)?;
-        let mut penalties = Vec::new();
-        let qs = if cfg.unbatched {
-            let groups = [
-                (s, &batch.actions),
-                (&s_rep, &a_rand),
-                (&s_rep, &a_curr),
-                (&s_rep, &a_next),
-            ];
-            let mut per_critic = [Vec::new(), Vec::new()];
-            for (x, a) in groups {
-                for (c, q) in self.critic.both(x, a)?.into_iter().enumerate() {
-                    per_critic[c].push(q);
-                }
-            }
-            [
-                Tensor::cat(&per_critic[0], 0)?,
-                Tensor::cat(&per_critic[1], 0)?,
-            ]
+        let host = if cfg.unbatched {
+            None
         } else {
-            self.critic.both(&s_all, &a_all)?
-        };
-        for (i, q) in qs.iter().enumerate() {
-            let q_data = q.narrow(0, 0, b)?;
-            let q_rand = q.narrow(0, b, b * n)?.reshape((b, n))?;
-            let q_curr = q.narrow(0, b + b * n, b * n)?.reshape((b, n))?;
-            let q_nxt = q.narrow(0, b + 2 * b * n, b * n)?.reshape((b, n))?;
-            let mse = (&q_data - &y)?.sqr()?.mean_all()?;
-            let inputs = PenaltyInputs {
-                q_data: &q_data,
-                q_rand: &q_rand,
-                log_uniform,
-                q_next: &q_nxt,
-                logp_next: &logp_next,
-                q_curr: &q_curr,
+            let group = PenaltyGroups {
+                y: &y,
                 logp_curr: &logp_curr,
+                logp_next: &logp_next,
+                log_uniform,
+                cql_alpha: scalar(&cql_alpha)? as f32,
             };
-            let pen = (cql_penalty(&inputs, cfg.temperature)? * cfg.cql_weight)?;
-            let pen = if cfg.with_lagrange {
-                (pen - cfg.lagrange_threshold)?.broadcast_mul(&cql_alpha.detach())?
+            self.host_critic_step(&s_all, &a_all, &group)?
+        };
+        let mut penalties = Vec::new();
+        if let Some(h) = host {
+            for i in 0..2 {
+                metrics.insert(format!("q{}", i + 1), h.q_data_mean[i]);
+                metrics.insert(format!("cql_penalty{}", i + 1), h.penalty[i] as f64);
+                penalties.push(Tensor::new(h.penalty[i], &self.core.device)?);
+            }
+            metrics.insert("critic_loss".into(), h.loss);
+            let none = vec![0.0; h.grads.len()];
+            self.critic_opt.apply_host_grads(h.grads, &none)?;
+        } else {
+            let mut critic_loss = Tensor::zeros((), candle_core::DType::F32, &self.core.device)?;
+            let qs = if cfg.unbatched {
+                let groups = [
+                    (s, &batch.actions),
+                    (&s_rep, &a_rand),
+                    (&s_rep, &a_curr),
+                    (&s_rep, &a_next),
+                ];
+                let mut per_critic = [Vec::new(), Vec::new()];
+                for (x, a) in groups {
+                    for (c, q) in self.critic.both(x, a)?.into_iter().enumerate() {
+                        per_critic[c].push(q);
+                    }
+                }
+                [
+                    Tensor::cat(&per_critic[0], 0)?,
+                    Tensor::cat(&per_critic[1], 0)?,
+                ]
             } else {
-                pen
+                self.critic.both(&s_all, &a_all)?
             };
-            metrics.insert(format!("q{}", i + 1), scalar(&q_data.mean_all()?)?);
-            metrics.insert(format!("cql_penalty{}", i + 1), scalar(&pen)?);
-            critic_loss = ((critic_loss + mse)? + &pen)?;
-            penalties.push(pen.detach());
+            for (i, q) in qs.iter().enumerate() {
+                let q_data = q.narrow(0, 0, b)?;
+                let q_rand = q.narrow(0, b, b * n)?.reshape((b, n))?;
+                let q_curr = q.narrow(0, b + b * n, b * n)?.reshape((b, n))?;
+                let q_nxt = q.narrow(0, b + 2 * b * n, b * n)?.reshape((b, n))?;
+                let mse = (&q_data - &y)?.sqr()?.mean_all()?;
+                let inputs = PenaltyInputs {
+                    q_data: &q_data,
+                    q_rand: &q_rand,
+                    log_uniform,
+                    q_next: &q_nxt,
+                    logp_next: &logp_next,
+                    q_curr: &q_curr,
+                    logp_curr: &logp_curr,
+                };
+                let pen = (cql_penalty(&inputs, cfg.temperature)? * cfg.cql_weight)?;
+                let pen = if cfg.with_lagrange {
+                    (pen - cfg.lagrange_threshold)?.broadcast_mul(&cql_alpha.detach())?
+                } else {
+                    pen
+                };
+                metrics.insert(format!("q{}", i + 1), scalar(&q_data.mean_all()?)?);
+                metrics.insert(format!("cql_penalty{}", i + 1), scalar(&pen)?);
+                critic_loss = ((critic_loss + mse)? + &pen)?;
+                penalties.push(pen.detach());
+            }
+            metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
+            let grads = critic_loss.backward()?;
+            self.critic_opt.apply(&grads)?;
         }
-        metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
-        let grads = critic_loss.backward()?;
-        self.critic_opt.apply(&grads)?;
         if cfg.with_lagrange {
             // Raise the multiplier while the penalty exceeds the threshold.
             let lag = ((&penalties[0] + &penalties[1])? * -0.5)?.broadcast_mul(&cql_alpha)?;

@@ -78,11 +78,17 @@ impl TanhGaussian {
     /// 2(log 2 − u − softplus(−2u)) + log m for stability.
     pub fn sample(&self, s: &Tensor, noise: &Tensor) -> Result<Sample> {
         let (mu, log_std) = self.params(s)?;
-        let u = (&mu + (log_std.exp()? * noise)?)?;
+        self.sample_from(&mu, &log_std, noise)
+    }
+
+    /// [`TanhGaussian::sample`] from (μ, log σ) already computed: several samples of one
+    /// state share its network pass.
+    pub fn sample_from(&self, mu: &Tensor, log_std: &Tensor, noise: &Tensor) -> Result<Sample> {
+        let u = (mu + (log_std.exp()? * noise)?)?;
         let m = self.max_action_tensor()?;
         let action = u.tanh()?.broadcast_mul(&m)?;
         let gauss =
-            (((noise.sqr()? * -0.5)? - &log_std)? - 0.5 * (2.0 * std::f64::consts::PI).ln())?;
+            (((noise.sqr()? * -0.5)? - log_std)? - 0.5 * (2.0 * std::f64::consts::PI).ln())?;
         let squash = ((((u.neg()? + std::f64::consts::LN_2)? - softplus(&(&u * -2.0)?)?)? * 2.0)?
             .broadcast_add(&m.log()?))?;
         Ok(Sample {
@@ -144,6 +150,16 @@ impl TwinCritic {
         Ok([
             Self::value(&self.q[0], s, a)?,
             Self::value(&self.q[1], s, a)?,
+        ])
+    }
+
+    /// [Q1(s, a), Q2(s, a)] with the critics' weights held constant: gradients reach the
+    /// inputs only (the actor's loss needs ∂Q/∂a, never ∂Q/∂θ).
+    pub fn both_frozen(&self, s: &Tensor, a: &Tensor) -> Result<[Tensor; 2]> {
+        let x = Tensor::cat(&[s, a], 1)?;
+        Ok([
+            self.q[0].forward_frozen(&x)?.squeeze(1)?,
+            self.q[1].forward_frozen(&x)?.squeeze(1)?,
         ])
     }
 

@@ -178,12 +178,20 @@ fn saved(l: &mut dyn OfflineLearner) -> std::path::PathBuf {
 /// step by step and, after several updates, the same weights — so the same gradients.
 #[test]
 fn batched_update_equals_the_straightforward_one() {
+    // On the CPU the batched update is the host critic pass with its hand-differentiated
+    // penalty; both versions of the conservative weight.
+    for with_lagrange in [true, false] {
+        batched_equals_straightforward(with_lagrange);
+    }
+}
+
+fn batched_equals_straightforward(with_lagrange: bool) {
     let ds = bandit(500);
     let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
     let cfg = CqlConfig {
         hidden: vec![32, 32],
         batch_size: 32,
-        with_lagrange: true,
+        with_lagrange,
         ..Default::default()
     };
     let mut batched = Cql::new(1, 1, &cfg, 3, &Device::Cpu).unwrap();

@@ -18,7 +18,7 @@ use candle_core::{DType, Storage, Tensor};
 use rayon::prelude::*;
 
 use crate::layers::Activation;
-use crate::ops::{act_backward, act_forward, uninit};
+use crate::ops::{act_backward, bias_act_forward, uninit};
 
 /// One layer's parameters per member: weight `[in, out]` and bias `[out]`, row-major.
 pub struct HostLayer<'a> {
@@ -46,6 +46,8 @@ pub struct Tape {
     out: Vec<Vec<f32>>,
     /// Per hidden layer, σ(z) for Swish (empty for ReLU).
     sig: Vec<Vec<f32>>,
+    /// Gradient buffers backward hands back, for the next step.
+    spare: Vec<Vec<f32>>,
 }
 
 impl Tape {
@@ -56,6 +58,24 @@ impl Tape {
 
     pub fn rows(&self) -> usize {
         self.rows
+    }
+
+    /// A spare buffer of `len` values (contents unspecified), reusing one large enough.
+    fn take_spare(&mut self, len: usize) -> Vec<f32> {
+        match self.spare.iter().position(|v| v.capacity() >= len) {
+            Some(i) => {
+                let mut v = self.spare.swap_remove(i);
+                v.clear();
+                // SAFETY: within capacity; f32 has no invalid bit patterns and the caller
+                // overwrites every value before reading it.
+                #[allow(clippy::uninit_vec)]
+                unsafe {
+                    v.set_len(len)
+                };
+                v
+            }
+            None => uninit(len),
+        }
     }
 }
 
@@ -243,9 +263,6 @@ impl<'a> HostNet<'a> {
                 let len = (r1 - r0) * dout;
                 // SAFETY: tasks cover disjoint row ranges of the buffers sized above.
                 let z = unsafe { std::slice::from_raw_parts_mut(out.at(at), len) };
-                for row in z.chunks_exact_mut(dout) {
-                    row.copy_from_slice(layer.bias[m]);
-                }
                 let w = View::rows(layer.weight[m].as_ptr(), dout);
                 // SAFETY: source and weight views cover [r1 − r0, din] and [din, dout].
                 unsafe {
@@ -256,25 +273,25 @@ impl<'a> HostNet<'a> {
                         din,
                         srcs[m].skip_rows(r0),
                         w,
-                        true,
+                        false,
                     )
                 };
-                if hidden {
-                    let s = if swish {
-                        // SAFETY: as above, for σ's buffer.
-                        unsafe { std::slice::from_raw_parts_mut(sig.at(at), len) }
-                    } else {
-                        &mut []
-                    };
-                    act_forward(self.act, z, s);
-                }
+                // The bias and the activation in one pass over the block, still in cache.
+                let s = if hidden && swish {
+                    // SAFETY: as above, for σ's buffer.
+                    unsafe { std::slice::from_raw_parts_mut(sig.at(at), len) }
+                } else {
+                    &mut []
+                };
+                bias_act_forward(hidden.then_some(self.act), z, s, layer.bias[m]);
             });
         }
     }
 
     /// Gradients of every parameter from `grad_out` (∂loss/∂output, `[E, n, out]`), and of
-    /// the input when `want_input` (not for a shared input).
-    pub fn backward(&self, tape: &Tape, grad_out: Vec<f32>, want_input: bool) -> HostGrads {
+    /// the input when `want_input` (not for a shared input). The input-gradient buffers
+    /// come from, and go back to, the tape.
+    pub fn backward(&self, tape: &mut Tape, grad_out: Vec<f32>, want_input: bool) -> HostGrads {
         let (e, depth, n) = (self.members, self.depth(), tape.rows);
         assert_eq!(
             grad_out.len(),
@@ -289,34 +306,58 @@ impl<'a> HostNet<'a> {
         let mut bias = vec![Vec::new(); depth];
         let mut g = grad_out;
         let row_blocks = row_tasks(e, n);
+        // Many rows: the weight gradient's sum over rows runs as fixed chunks of rows
+        // (partial products added in chunk order: the same bytes on any thread count), so
+        // that no task repacks all of g; few rows: as blocks of the gradient's rows.
+        let k_chunks: Vec<(usize, usize)> = if n > 2 * K_CHUNK {
+            (0..n)
+                .step_by(K_CHUNK)
+                .map(|k| (k, (k + K_CHUNK).min(n)))
+                .collect()
+        } else {
+            Vec::new()
+        };
         for l in (0..depth).rev() {
             let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
             let need_input = l > 0 || want_input;
             let mut dw = uninit(e * din * dout);
             let mut db = uninit(e * dout);
             let mut dx = if need_input {
-                uninit(e * n * din)
+                tape.take_spare(e * n * din)
             } else {
                 Vec::new()
             };
+            let mut partial = if k_chunks.is_empty() {
+                Vec::new()
+            } else {
+                uninit(e * k_chunks.len() * din * dout)
+            };
             // One parallel section for the three products of this layer: weight-gradient
-            // blocks of input rows, bias sums per member, input-gradient blocks of rows.
+            // blocks, bias sums per member, input-gradient blocks of rows.
             enum Task {
                 Weight(usize, usize, usize),
+                WeightPart(usize, usize),
                 Bias(usize),
                 Input(usize, usize, usize),
             }
             let mut tasks: Vec<Task> = Vec::new();
-            let w_blocks = row_tasks(e, din);
-            tasks.extend(w_blocks.iter().map(|&(m, a, b)| Task::Weight(m, a, b)));
+            if k_chunks.is_empty() {
+                let w_blocks = row_tasks(e, din);
+                tasks.extend(w_blocks.iter().map(|&(m, a, b)| Task::Weight(m, a, b)));
+            } else {
+                tasks.extend(
+                    (0..e).flat_map(|m| (0..k_chunks.len()).map(move |c| Task::WeightPart(m, c))),
+                );
+            }
             tasks.extend((0..e).map(Task::Bias));
             if need_input {
                 tasks.extend(row_blocks.iter().map(|&(m, a, b)| Task::Input(m, a, b)));
             }
-            let (dwp, dbp, dxp) = (
+            let (dwp, dbp, dxp, pp) = (
                 Ptr(dw.as_mut_ptr()),
                 Ptr(db.as_mut_ptr()),
                 Ptr(dx.as_mut_ptr()),
+                Ptr(partial.as_mut_ptr()),
             );
             let srcs: Vec<View> = (0..e)
                 .map(|m| View::transposed(self.layer_input(tape, l, m), din))
@@ -324,6 +365,8 @@ impl<'a> HostNet<'a> {
             let gs = &g;
             let layer = &self.layers[l];
             let act = self.act;
+            let tape_ref = &*tape;
+            let chunks = &k_chunks;
             tasks.par_iter().for_each(|t| match *t {
                 Task::Weight(m, i0, i1) => {
                     let gm = View::rows(gs.as_ptr().wrapping_add(m * n * dout), dout);
@@ -339,6 +382,18 @@ impl<'a> HostNet<'a> {
                             false,
                         )
                     };
+                }
+                Task::WeightPart(m, c) => {
+                    let (k0, k1) = chunks[c];
+                    let gm = View::rows(gs.as_ptr().wrapping_add((m * n + k0) * dout), dout);
+                    // Columns k0.. of srcᵀ are rows k0.. of the source.
+                    let src = View {
+                        ptr: srcs[m].ptr.wrapping_add(k0 * din),
+                        ..srcs[m]
+                    };
+                    let at = (m * chunks.len() + c) * din * dout;
+                    // SAFETY: chunk c's own partial product; srcᵀ [din, k1 − k0], g [k1 − k0, dout].
+                    unsafe { gemm_one(pp.at(at), din, dout, k1 - k0, src, gm, false) };
                 }
                 Task::Bias(m) => {
                     // SAFETY: member m's own row of db.
@@ -358,9 +413,9 @@ impl<'a> HostNet<'a> {
                         let len = (r1 - r0) * din;
                         // SAFETY: the block just written.
                         let d = unsafe { std::slice::from_raw_parts_mut(dxp.at(at), len) };
-                        let h = &tape.out[l - 1][at..at + len];
+                        let h = &tape_ref.out[l - 1][at..at + len];
                         let s = if act == Activation::Swish {
-                            &tape.sig[l - 1][at..at + len]
+                            &tape_ref.sig[l - 1][at..at + len]
                         } else {
                             &[]
                         };
@@ -368,17 +423,50 @@ impl<'a> HostNet<'a> {
                     }
                 }
             });
+            if !k_chunks.is_empty() {
+                // dW = Σ over chunks, in chunk order, in parallel over blocks of dW.
+                let per = din * dout;
+                let nc = k_chunks.len();
+                dw.par_chunks_mut(per)
+                    .enumerate()
+                    .flat_map(|(m, d)| {
+                        d.par_chunks_mut(SUM_BLOCK)
+                            .enumerate()
+                            .map(move |(j, d)| (m, j, d))
+                    })
+                    .for_each(|(m, j, d)| {
+                        let base = m * nc * per + j * SUM_BLOCK;
+                        d.copy_from_slice(&partial[base..base + d.len()]);
+                        for c in 1..nc {
+                            let p = &partial[base + c * per..base + c * per + d.len()];
+                            d.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+                        }
+                    });
+            }
             weight[l] = dw;
             bias[l] = db;
-            g = dx;
+            tape.spare.push(std::mem::replace(&mut g, dx));
         }
+        let input = if want_input {
+            Some(g)
+        } else {
+            tape.spare.push(g);
+            None
+        };
+        tape.spare.retain(|v| v.capacity() > 0);
+        tape.spare.truncate(2);
         HostGrads {
             weight,
             bias,
-            input: want_input.then_some(g),
+            input,
         }
     }
 }
+
+/// Rows per partial product of a long weight-gradient sum.
+const K_CHUNK: usize = 1024;
+/// Values per task of the partial sums' reduction.
+const SUM_BLOCK: usize = 1 << 14;
 
 /// Runs `f` on the host values of `tensors` when all are contiguous f32 on the CPU (and
 /// the fused path is not switched off), else returns `None`.

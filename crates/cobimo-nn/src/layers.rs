@@ -171,6 +171,19 @@ impl Mlp {
         })
     }
 
+    /// [`Mlp::forward`] with the parameters as constants: backward computes input
+    /// gradients only, skipping every weight and bias gradient.
+    pub fn forward_frozen(&self, x: &Tensor) -> Result<Tensor> {
+        chain(&self.layers, self.activation, x, |l, h, act| {
+            affine(
+                h,
+                &l.weight.as_tensor().detach(),
+                &l.bias.as_tensor().detach(),
+                act,
+            )
+        })
+    }
+
     pub fn vars(&self) -> Vec<Var> {
         self.layers
             .iter()

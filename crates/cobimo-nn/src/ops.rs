@@ -128,16 +128,30 @@ fn derivative_block(act: Activation, g: &mut [f32], x: &[f32]) {
     }
 }
 
-/// z ← act(z) in place on one block, keeping σ(z) in `sig` for Swish (its derivative
-/// then needs neither an exponential nor z).
+/// z ← act(z + b) row by row (`b` one row), keeping σ for Swish; no activation for `None`.
 #[inline(always)]
-fn forward_block(act: Activation, z: &mut [f32], sig: &mut [f32]) {
+fn bias_forward_block(act: Option<Activation>, z: &mut [f32], sig: &mut [f32], b: &[f32]) {
+    let w = b.len();
     match act {
-        Activation::Relu => z.iter_mut().for_each(|v| *v = v.max(0.0)),
-        Activation::Swish => z.iter_mut().zip(sig.iter_mut()).for_each(|(v, s)| {
-            *s = sigmoid(*v);
-            *v *= *s;
+        None => z
+            .chunks_exact_mut(w)
+            .for_each(|row| row.iter_mut().zip(b).for_each(|(v, b)| *v += b)),
+        Some(Activation::Relu) => z.chunks_exact_mut(w).for_each(|row| {
+            row.iter_mut()
+                .zip(b)
+                .for_each(|(v, b)| *v = (*v + b).max(0.0))
         }),
+        Some(Activation::Swish) => {
+            z.chunks_exact_mut(w)
+                .zip(sig.chunks_exact_mut(w))
+                .for_each(|(row, srow)| {
+                    row.iter_mut().zip(srow).zip(b).for_each(|((v, s), b)| {
+                        let x = *v + b;
+                        *s = sigmoid(x);
+                        *v = x * *s;
+                    })
+                })
+        }
     }
 }
 
@@ -172,8 +186,8 @@ mod avx2 {
     }
 
     #[target_feature(enable = "avx2,fma")]
-    pub fn forward(act: Activation, z: &mut [f32], sig: &mut [f32]) {
-        super::forward_block(act, z, sig)
+    pub fn bias_forward(act: Option<Activation>, z: &mut [f32], sig: &mut [f32], b: &[f32]) {
+        super::bias_forward_block(act, z, sig, b)
     }
 
     #[target_feature(enable = "avx2,fma")]
@@ -187,8 +201,8 @@ mod avx2 {
 mod avx2 {
     pub use super::activate_block as activate;
     pub use super::backward_block as backward;
+    pub use super::bias_forward_block as bias_forward;
     pub use super::derivative_block as derivative;
-    pub use super::forward_block as forward;
 }
 
 /// Runs `plain` or, where the CPU has AVX2 and FMA, its AVX2 build `fast`.
@@ -216,18 +230,18 @@ fn has_avx2_fma() -> bool {
     false
 }
 
-/// z ← act(z) in place (and σ(z) into `sig` for Swish; `sig` may be empty for ReLU), on
-/// the calling thread.
-pub(crate) fn act_forward(act: Activation, z: &mut [f32], sig: &mut [f32]) {
+/// z ← act(z + b) in place, row by row (`b` is one row; σ into `sig` for Swish), on the
+/// calling thread.
+pub(crate) fn bias_act_forward(act: Option<Activation>, z: &mut [f32], sig: &mut [f32], b: &[f32]) {
     if has_avx2_fma() {
         // SAFETY: the features the function was compiled for are present.
         #[allow(unused_unsafe)]
-        return unsafe { avx2::forward(act, z, sig) };
+        return unsafe { avx2::bias_forward(act, z, sig, b) };
     }
-    forward_block(act, z, sig)
+    bias_forward_block(act, z, sig, b)
 }
 
-/// g ⊙ act'(z) in place, from h = act(z) and the σ(z) [`act_forward`] kept, on the
+/// g ⊙ act'(z) in place, from h = act(z) and the σ(z) [`bias_act_forward`] kept, on the
 /// calling thread.
 pub(crate) fn act_backward(act: Activation, g: &mut [f32], sig: &[f32], h: &[f32]) {
     if has_avx2_fma() {

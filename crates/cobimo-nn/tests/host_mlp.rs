@@ -99,7 +99,7 @@ fn check(members: usize, sizes: &[usize], act: Activation, rows: usize, shared: 
         );
         hn.forward(&host(&x), rows, shared, &mut tape);
         let out = tape.output().to_vec();
-        (out, hn.backward(&tape, host(&weights), !shared))
+        (out, hn.backward(&mut tape, host(&weights), !shared))
     })
     .expect("CPU f32 tensors");
     assert_close(&format!("output {what}"), &out, &host(&y));
@@ -123,6 +123,8 @@ fn host_mlp_equals_autograd() {
         check(1, &[5, 16, 16, 3], act, 37, false);
         check(7, &[14, 20, 20, 20, 24], act, 64, false);
         check(2, &[20, 32, 32, 1], act, 300, true);
+        // Enough rows for the weight gradient's chunked sum over rows (ragged last chunk).
+        check(2, &[20, 32, 32, 1], act, 4500, true);
         // Fewer rows than any block, one row, and a single layer.
         check(3, &[4, 8, 2], act, 1, false);
         check(2, &[6, 5], act, 40, false);
