@@ -132,8 +132,9 @@ pub struct Cql {
     critic_opt: Adam,
     alpha_opt: Adam,
     cql_alpha_opt: Adam,
-    /// The host critic pass's buffers, kept between updates.
+    /// The host passes' buffers, kept between updates.
     critic_tape: Tape,
+    actor_tape: Tape,
 }
 
 impl Cql {
@@ -172,6 +173,7 @@ impl Cql {
             log_alpha,
             log_cql_alpha,
             critic_tape: Tape::default(),
+            actor_tape: Tape::default(),
         })
     }
 
@@ -253,6 +255,10 @@ impl Cql {
     }
 }
 
+/// The host actor step's results: the loss, log π per row, the actor's gradients in its
+/// `vars()` order.
+type HostActor = (f64, Vec<f32>, Vec<Vec<f32>>);
+
 /// What the critic loss needs besides the critics' values: TD targets `[B]`, the policy
 /// samples' log-densities `[B, N]`, the uniform proposal's log-density, and the Lagrange
 /// multiplier's current value.
@@ -275,6 +281,147 @@ struct HostCritic {
 }
 
 impl Cql {
+    /// SAC's actor loss mean(α log π(a|s) − min(Q1, Q2)(s, a)) with a = m·tanh(μ + σε),
+    /// on host buffers: the actor's forward and backward, both critics' forward and input
+    /// gradient (their weights held constant), and the tanh-Gaussian between them
+    /// differentiated by hand (∂ log π/∂u = 2 − 4σ(−2u) from the squash term, −1 from
+    /// log σ, which is clamped to [−20, 2]). Returns the loss, log π per row and the
+    /// actor's gradients in its `vars()` order; `None` where the tensors are not CPU f32.
+    fn host_actor_step(
+        &mut self,
+        s: &Tensor,
+        eps: &Tensor,
+        alpha: f32,
+    ) -> Result<Option<HostActor>> {
+        let (b, od) = s.dims2()?;
+        let ad = self.core.act_dim;
+        let actor = &self.actor.net;
+        let critics = &self.critic.q;
+        let sizes_of = |net: &cobimo_nn::Mlp, input: usize| -> Vec<usize> {
+            std::iter::once(input)
+                .chain(net.layers.iter().map(|l| l.weight.as_tensor().dims()[1]))
+                .collect()
+        };
+        let (a_sizes, c_sizes) = (sizes_of(actor, od), sizes_of(&critics[0], od + ad));
+        let (a_depth, c_depth) = (a_sizes.len() - 1, c_sizes.len() - 1);
+        let mut tensors = vec![s, eps];
+        for net in [actor, &critics[0], &critics[1]] {
+            for l in &net.layers {
+                tensors.push(l.weight.as_tensor());
+                tensors.push(l.bias.as_tensor());
+            }
+        }
+        let max_action = self.actor.max_action.clone();
+        let (mut tape_a, mut tape_c) = (
+            std::mem::take(&mut self.actor_tape),
+            std::mem::take(&mut self.critic_tape),
+        );
+        let (a_act, c_act) = (actor.activation, critics[0].activation);
+        let result = with_host_slices(&tensors, |sl| {
+            let (sx, ex) = (sl[0], sl[1]);
+            let layers = |base: usize, depth: usize, members: &[usize]| -> Vec<HostLayer> {
+                (0..depth)
+                    .map(|l| HostLayer {
+                        weight: members.iter().map(|&m| sl[base + m + 2 * l]).collect(),
+                        bias: members.iter().map(|&m| sl[base + m + 2 * l + 1]).collect(),
+                    })
+                    .collect()
+            };
+            let actor_net = HostNet {
+                sizes: a_sizes.clone(),
+                members: 1,
+                act: a_act,
+                layers: layers(2, a_depth, &[0]),
+            };
+            let c_base = 2 + 2 * a_depth;
+            let critic_net = HostNet {
+                sizes: c_sizes.clone(),
+                members: 2,
+                act: c_act,
+                layers: layers(c_base, c_depth, &[0, 2 * c_depth]),
+            };
+            actor_net.forward(sx, b, false, &mut tape_a);
+            let out = tape_a.output();
+            // The sample, its log-density and what backward needs of it, per value.
+            let half_log_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+            let mut logp = vec![0f32; b];
+            let mut x = vec![0f32; 2 * b * (od + ad)];
+            let mut tanh = vec![0f32; b * ad];
+            let mut u_all = vec![0f32; b * ad];
+            for i in 0..b {
+                for j in 0..ad {
+                    let mu = out[i * 2 * ad + j];
+                    let ls = out[i * 2 * ad + ad + j].clamp(-20.0, 2.0);
+                    let e = ex[i * ad + j];
+                    let u = mu + ls.exp() * e;
+                    let t = u.tanh();
+                    let m = max_action[j];
+                    let gauss = -0.5 * e * e - ls - half_log_2pi;
+                    let sp = (-2.0 * u).max(0.0) + (1.0 + (-(2.0 * u).abs()).exp()).ln();
+                    let squash = 2.0 * (std::f32::consts::LN_2 - u - sp) + m.ln();
+                    logp[i] += gauss - squash;
+                    tanh[i * ad + j] = t;
+                    u_all[i * ad + j] = u;
+                    for c in 0..2 {
+                        x[(c * b + i) * (od + ad) + od + j] = m * t;
+                    }
+                }
+                for c in 0..2 {
+                    let row = (c * b + i) * (od + ad);
+                    x[row..row + od].copy_from_slice(&sx[i * od..(i + 1) * od]);
+                }
+            }
+            critic_net.forward(&x, b, false, &mut tape_c);
+            let q = tape_c.output();
+            let inv_b = 1.0 / b as f32;
+            let mut loss = 0f64;
+            let mut dq = vec![0f32; 2 * b];
+            for i in 0..b {
+                let (q1, q2) = (q[i], q[b + i]);
+                loss += (alpha * logp[i] - q1.min(q2)) as f64;
+                // The minimum's gradient goes to the smaller critic (halved on a tie, as
+                // candle's `minimum` does).
+                let (w1, w2) = match q1.partial_cmp(&q2) {
+                    Some(std::cmp::Ordering::Less) => (1.0, 0.0),
+                    Some(std::cmp::Ordering::Greater) => (0.0, 1.0),
+                    _ => (0.5, 0.5),
+                };
+                dq[i] = -w1 * inv_b;
+                dq[b + i] = -w2 * inv_b;
+            }
+            let dx = critic_net.input_gradient(&mut tape_c, dq);
+            let mut d_out = vec![0f32; b * 2 * ad];
+            let w = alpha * inv_b;
+            for i in 0..b {
+                for j in 0..ad {
+                    let k = i * ad + j;
+                    let da = dx[i * (od + ad) + od + j] + dx[(b + i) * (od + ad) + od + j];
+                    let (t, u) = (tanh[k], u_all[k]);
+                    let sig = 1.0 / (1.0 + (2.0 * u).exp());
+                    let du = da * max_action[j] * (1.0 - t * t) + w * (2.0 - 4.0 * sig);
+                    let raw = out[i * 2 * ad + ad + j];
+                    let ls = raw.clamp(-20.0, 2.0);
+                    d_out[i * 2 * ad + j] = du;
+                    d_out[i * 2 * ad + ad + j] = if raw > -20.0 && raw < 2.0 {
+                        du * ls.exp() * ex[k] - w
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            let g = actor_net.backward(&mut tape_a, d_out, false);
+            let mut grads = Vec::with_capacity(2 * a_depth);
+            for (dw, db) in g.weight.into_iter().zip(g.bias) {
+                grads.push(dw);
+                grads.push(db);
+            }
+            (loss / b as f64, logp, grads)
+        });
+        self.actor_tape = tape_a;
+        self.critic_tape = tape_c;
+        Ok(result)
+    }
+
     /// The critic loss (TD errors plus the CQL(H) penalty of both critics, the same as the
     /// tensor path below computes with [`cql_penalty`]) and its gradients, with both
     /// critics run as one two-member host pass over the `B(1 + 3N)` rows
@@ -429,31 +576,47 @@ impl OfflineLearner for Cql {
 
         // Actor and temperature (SAC), against the critics before their update.
         let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
-        let pi = self.actor.sample(s, &eps)?;
         let alpha = self.alpha()?.detach();
-        // The critics' weights as constants (their gradient would be discarded); the
-        // straightforward version keeps them tracked, for the test that both agree.
-        let q_pi = if cfg.unbatched {
-            self.critic.both(s, &pi.action)?
+        let host = if cfg.unbatched {
+            None
         } else {
-            self.critic.both_frozen(s, &pi.action)?
+            self.host_actor_step(s, &eps, scalar(&alpha)? as f32)?
         };
-        let q_pi = TwinCritic::mix(&q_pi, 1.0)?;
-        let actor_loss = (pi.log_prob.broadcast_mul(&alpha)? - &q_pi)?.mean_all()?;
-        let grads = actor_loss.backward()?;
-        self.actor_opt.apply(&grads)?;
+        let (actor_loss, log_prob) = match host {
+            Some((loss, logp, grads)) => {
+                let none = vec![0.0; grads.len()];
+                self.actor_opt.apply_host_grads(grads, &none)?;
+                (loss, Tensor::from_vec(logp, b, &self.core.device)?)
+            }
+            None => {
+                let pi = self.actor.sample(s, &eps)?;
+                // Off the CPU the critics' weights are constants here (their gradient
+                // would be discarded); the straightforward version keeps them tracked,
+                // for the test that both agree.
+                let q_pi = if cfg.unbatched {
+                    self.critic.both(s, &pi.action)?
+                } else {
+                    self.critic.both_frozen(s, &pi.action)?
+                };
+                let q_pi = TwinCritic::mix(&q_pi, 1.0)?;
+                let actor_loss = (pi.log_prob.broadcast_mul(&alpha)? - &q_pi)?.mean_all()?;
+                let grads = actor_loss.backward()?;
+                self.actor_opt.apply(&grads)?;
+                (scalar(&actor_loss)?, pi.log_prob.detach())
+            }
+        };
         let target_entropy = cfg.target_entropy.unwrap_or(-(ad as f64));
         if cfg.auto_alpha {
             let alpha_loss = (self
                 .log_alpha
                 .as_tensor()
-                .broadcast_mul(&(pi.log_prob.detach() + target_entropy)?)?
+                .broadcast_mul(&(&log_prob + target_entropy)?)?
                 .mean_all()?
                 * -1.0)?;
             self.alpha_opt.backward_step(&alpha_loss)?;
         }
-        metrics.insert("actor_loss".into(), scalar(&actor_loss)?);
-        metrics.insert("entropy".into(), -scalar(&pi.log_prob.mean_all()?)?);
+        metrics.insert("actor_loss".into(), actor_loss);
+        metrics.insert("entropy".into(), -scalar(&log_prob.mean_all()?)?);
         let alpha = self.alpha()?.detach();
         metrics.insert("alpha".into(), scalar(&alpha)?);
         if cfg.cql_weight == 0.0 && !cfg.with_lagrange {

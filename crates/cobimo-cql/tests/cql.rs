@@ -188,10 +188,14 @@ fn batched_update_equals_the_straightforward_one() {
 fn batched_equals_straightforward(with_lagrange: bool) {
     let ds = bandit(500);
     let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    // Learning rates high enough that an error in any gradient shows within five
+    // updates (the actor's through μ and log σ, the temperature's).
     let cfg = CqlConfig {
         hidden: vec![32, 32],
         batch_size: 32,
         with_lagrange,
+        actor_lr: 3e-2,
+        alpha_lr: 3e-2,
         ..Default::default()
     };
     let mut batched = Cql::new(1, 1, &cfg, 3, &Device::Cpu).unwrap();
@@ -210,6 +214,8 @@ fn batched_equals_straightforward(with_lagrange: bool) {
             "cql_penalty1",
             "cql_penalty2",
             "q1",
+            "entropy",
+            "alpha",
         ] {
             let (a, b) = (m1[key], m2[key]);
             assert!((a - b).abs() <= 1e-4 * (1.0 + a.abs()), "{key}: {a} vs {b}");

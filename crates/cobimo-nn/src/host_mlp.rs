@@ -292,6 +292,24 @@ impl<'a> HostNet<'a> {
     /// the input when `want_input` (not for a shared input). The input-gradient buffers
     /// come from, and go back to, the tape.
     pub fn backward(&self, tape: &mut Tape, grad_out: Vec<f32>, want_input: bool) -> HostGrads {
+        self.backward_with(tape, grad_out, want_input, true)
+    }
+
+    /// [`HostNet::backward`] of the input alone (a network held constant): no parameter
+    /// gradients are computed, and those of the result are empty.
+    pub fn input_gradient(&self, tape: &mut Tape, grad_out: Vec<f32>) -> Vec<f32> {
+        self.backward_with(tape, grad_out, true, false)
+            .input
+            .expect("asked for")
+    }
+
+    fn backward_with(
+        &self,
+        tape: &mut Tape,
+        grad_out: Vec<f32>,
+        want_input: bool,
+        want_params: bool,
+    ) -> HostGrads {
         let (e, depth, n) = (self.members, self.depth(), tape.rows);
         assert_eq!(
             grad_out.len(),
@@ -320,14 +338,17 @@ impl<'a> HostNet<'a> {
         for l in (0..depth).rev() {
             let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
             let need_input = l > 0 || want_input;
-            let mut dw = uninit(e * din * dout);
-            let mut db = uninit(e * dout);
+            let (mut dw, mut db) = if want_params {
+                (uninit(e * din * dout), uninit(e * dout))
+            } else {
+                (Vec::new(), Vec::new())
+            };
             let mut dx = if need_input {
                 tape.take_spare(e * n * din)
             } else {
                 Vec::new()
             };
-            let mut partial = if k_chunks.is_empty() {
+            let mut partial = if k_chunks.is_empty() || !want_params {
                 Vec::new()
             } else {
                 uninit(e * k_chunks.len() * din * dout)
@@ -341,15 +362,18 @@ impl<'a> HostNet<'a> {
                 Input(usize, usize, usize),
             }
             let mut tasks: Vec<Task> = Vec::new();
-            if k_chunks.is_empty() {
-                let w_blocks = row_tasks(e, din);
-                tasks.extend(w_blocks.iter().map(|&(m, a, b)| Task::Weight(m, a, b)));
-            } else {
-                tasks.extend(
-                    (0..e).flat_map(|m| (0..k_chunks.len()).map(move |c| Task::WeightPart(m, c))),
-                );
+            if want_params {
+                if k_chunks.is_empty() {
+                    let w_blocks = row_tasks(e, din);
+                    tasks.extend(w_blocks.iter().map(|&(m, a, b)| Task::Weight(m, a, b)));
+                } else {
+                    tasks
+                        .extend((0..e).flat_map(|m| {
+                            (0..k_chunks.len()).map(move |c| Task::WeightPart(m, c))
+                        }));
+                }
+                tasks.extend((0..e).map(Task::Bias));
             }
-            tasks.extend((0..e).map(Task::Bias));
             if need_input {
                 tasks.extend(row_blocks.iter().map(|&(m, a, b)| Task::Input(m, a, b)));
             }
@@ -423,7 +447,7 @@ impl<'a> HostNet<'a> {
                     }
                 }
             });
-            if !k_chunks.is_empty() {
+            if want_params && !k_chunks.is_empty() {
                 // dW = Σ over chunks, in chunk order, in parallel over blocks of dW.
                 let per = din * dout;
                 let nc = k_chunks.len();

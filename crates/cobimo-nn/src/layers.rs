@@ -225,10 +225,24 @@ impl Mlp {
     }
 
     /// Polyak averaging towards `source`: θ ← (1 − τ)θ + τθ_source.
+    /// On the CPU in place, one pass per parameter with the stock composition's f32
+    /// arithmetic (the same bits).
     pub fn soft_update(&self, source: &Mlp, tau: f64) -> Result<()> {
         for (lt, ls) in self.layers.iter().zip(&source.layers) {
             for (vt, vs) in [(&lt.weight, &ls.weight), (&lt.bias, &ls.bias)] {
-                vt.set(&((vt.as_tensor() * (1.0 - tau))? + (vs.as_tensor() * tau)?)?)?;
+                let (t, s) = (vt.as_tensor(), vs.as_tensor());
+                let host = !crate::ops::unfused()
+                    && [t, s].iter().all(|x| {
+                        x.device().is_cpu()
+                            && x.dtype() == candle_core::DType::F32
+                            && x.is_contiguous()
+                    })
+                    && t.shape() == s.shape();
+                if host {
+                    t.inplace_op2(s, &Polyak { tau })?;
+                } else {
+                    vt.set(&((t * (1.0 - tau))? + (s * tau)?)?)?;
+                }
             }
         }
         Ok(())
@@ -253,4 +267,38 @@ fn chain<L>(
 /// Numerically stable softplus: relu(x) + log(1 + exp(−|x|)).
 pub fn softplus(x: &Tensor) -> Result<Tensor> {
     Ok((x.relu()? + ((x.abs()?.neg()?.exp()? + 1.0)?.log()?))?)
+}
+
+/// θ ← θ·(1 − τ) + θ_source·τ in place, each product an affine x·a + 0 in f32 as candle's.
+struct Polyak {
+    tau: f64,
+}
+
+impl candle_core::InplaceOp2 for Polyak {
+    fn name(&self) -> &'static str {
+        "cobimo-polyak"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> candle_core::Result<()> {
+        let (Some((a1, b1)), Some((a2, b2))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("polyak: operands not contiguous");
+        };
+        let candle_core::CpuStorage::F32(t) = s1 else {
+            candle_core::bail!("polyak: not f32");
+        };
+        let src = &s2.as_slice::<f32>()?[a2..b2];
+        let (keep, take) = ((1.0 - self.tau) as f32, self.tau as f32);
+        t[a1..b1]
+            .iter_mut()
+            .zip(src)
+            .for_each(|(t, &s)| *t = (*t * keep + 0.0) + (s * take + 0.0));
+        Ok(())
+    }
 }

@@ -101,3 +101,34 @@ fn in_place_adam_gives_the_stock_compositions_bits() {
         }
     }
 }
+
+#[test]
+fn in_place_polyak_update_gives_the_stock_compositions_bits() {
+    use rand::SeedableRng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let dev = Device::Cpu;
+    let source =
+        cobimo_nn::Mlp::new(&mut rng, &[7, 33, 2], cobimo_nn::Activation::Relu, &dev).unwrap();
+    let target =
+        cobimo_nn::Mlp::new(&mut rng, &[7, 33, 2], cobimo_nn::Activation::Relu, &dev).unwrap();
+    let tau = 0.005;
+    let want: Vec<Vec<u32>> = target
+        .layers
+        .iter()
+        .zip(&source.layers)
+        .flat_map(|(t, s)| {
+            [(&t.weight, &s.weight), (&t.bias, &s.bias)].map(|(t, s)| {
+                let v = ((t.as_tensor() * (1.0 - tau)).unwrap() + (s.as_tensor() * tau).unwrap())
+                    .unwrap();
+                bits(&v)
+            })
+        })
+        .collect();
+    target.soft_update(&source, tau).unwrap();
+    let got: Vec<Vec<u32>> = target
+        .layers
+        .iter()
+        .flat_map(|l| [bits(l.weight.as_tensor()), bits(l.bias.as_tensor())])
+        .collect();
+    assert_eq!(got, want);
+}
