@@ -7,7 +7,7 @@
 
 use candle_core::{Device, Tensor, Var};
 use cobimo_nn::Adam;
-use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, with_host_slices};
+use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, on_pool, with_host_slices};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -543,31 +543,8 @@ impl Cql {
     }
 }
 
-impl OfflineLearner for Cql {
-    fn core(&self) -> &LearnerCore {
-        &self.core
-    }
-
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
-    }
-
-    fn algo(&self) -> Algo {
-        Algo::Cql
-    }
-
-    fn config_value(&self) -> serde_json::Value {
-        let mut c = self.config.clone();
-        c.max_action = Some(self.actor.max_action.clone());
-        serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn batch_size(&self) -> usize {
-        self.config.batch_size
-    }
-
-    /// One gradient step of actor, temperature and critics, then the target update.
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+impl Cql {
+    fn update_on_pool(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let b = batch.rewards.dims1()?;
         let (ad, n) = (self.core.act_dim, cfg.num_actions);
@@ -769,6 +746,36 @@ impl OfflineLearner for Cql {
         metrics.insert("model_fraction".into(), batch.model_fraction);
         self.core.steps += 1;
         Ok(metrics)
+    }
+}
+
+impl OfflineLearner for Cql {
+    fn core(&self) -> &LearnerCore {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn algo(&self) -> Algo {
+        Algo::Cql
+    }
+
+    fn config_value(&self) -> serde_json::Value {
+        let mut c = self.config.clone();
+        c.max_action = Some(self.actor.max_action.clone());
+        serde_json::to_value(c).expect("serialisable")
+    }
+
+    fn batch_size(&self) -> usize {
+        self.config.batch_size
+    }
+
+    /// One gradient step of actor, temperature and critics, then the target update (on a
+    /// worker of the thread pool: its parallel sections then need no hand-over).
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        on_pool(|| self.update_on_pool(batch))
     }
 
     /// The tanh of the mean, or a sample.

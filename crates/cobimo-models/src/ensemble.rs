@@ -6,7 +6,7 @@ use std::path::Path;
 
 use candle_core::{D, DType, Device, Tensor, Var};
 use cobimo_data::Dataset;
-use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, with_host_slices};
+use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, on_pool, with_host_slices};
 use cobimo_nn::io::{load_json, load_tensors, save_json, save_tensors, take};
 use cobimo_nn::{Activation, Adam, EnsembleMlp, Normalizer, init, softplus};
 use rand::seq::SliceRandom;
@@ -411,9 +411,15 @@ impl Ensemble {
         opt: &mut Adam,
         tape: &mut Tape,
     ) -> Result<f32> {
-        if let Some((nll, grads)) = self.host_nll_and_grads(x, y, tape)? {
+        let host = on_pool(|| -> Result<_> {
+            let Some((nll, grads)) = self.host_nll_and_grads(x, y, tape)? else {
+                return Ok(None);
+            };
             let decay = self.decay_per_var();
             let squares = opt.apply_host_grads(grads, &decay)?;
+            Ok(Some((nll, squares, decay)))
+        })?;
+        if let Some((nll, squares, decay)) = host {
             let l2: f64 = squares
                 .iter()
                 .zip(&decay)

@@ -179,12 +179,16 @@ unsafe fn gemm_one(dst: *mut f32, m: usize, n: usize, k: usize, a: View, b: View
     }
 }
 
-/// (member, first row, end row) tasks: enough blocks per member for about four tasks per
-/// thread, none under 32 rows, each a multiple of 16 rows (gemm's widest kernel; a
-/// ragged block runs a half-empty one).
+/// (member, first row, end row) tasks: enough blocks per member for about `per_thread`
+/// tasks per thread, none under 32 rows, each a multiple of 16 rows (gemm's widest kernel;
+/// a ragged block runs a half-empty one).
 fn row_tasks(members: usize, rows: usize) -> Vec<(usize, usize, usize)> {
+    row_tasks_per(members, rows, 4)
+}
+
+fn row_tasks_per(members: usize, rows: usize, per_thread: usize) -> Vec<(usize, usize, usize)> {
     let threads = rayon::current_num_threads().max(1);
-    let per_member = (4 * threads)
+    let per_member = (per_thread * threads)
         .div_ceil(members)
         .clamp(1, rows.div_ceil(32).max(1));
     let step = rows.div_ceil(per_member).next_multiple_of(16);
@@ -323,7 +327,13 @@ impl<'a> HostNet<'a> {
         let mut weight = vec![Vec::new(); depth];
         let mut bias = vec![Vec::new(); depth];
         let mut g = grad_out;
-        let row_blocks = row_tasks(e, n);
+        // Backward has two products per member in each section: with many members, one
+        // task of each per member balances the threads as well as blocks would, with less
+        // repacking (ensemble 43.4 → 43.9 steps/s); with few, blocks are still needed
+        // (CQL's two critics: 4.4 updates/s with one block each, 5.4 with four).
+        let threads = rayon::current_num_threads().max(1);
+        let per = if e >= 2 * threads { 2 } else { 4 };
+        let row_blocks = row_tasks_per(e, n, per);
         // Many rows: the weight gradient's sum over rows runs as fixed chunks of rows
         // (partial products added in chunk order: the same bytes on any thread count), so
         // that no task repacks all of g; few rows: as blocks of the gradient's rows.
@@ -364,7 +374,7 @@ impl<'a> HostNet<'a> {
             let mut tasks: Vec<Task> = Vec::new();
             if want_params {
                 if k_chunks.is_empty() {
-                    let w_blocks = row_tasks(e, din);
+                    let w_blocks = row_tasks_per(e, din, per);
                     tasks.extend(w_blocks.iter().map(|&(m, a, b)| Task::Weight(m, a, b)));
                 } else {
                     tasks
@@ -491,6 +501,17 @@ impl<'a> HostNet<'a> {
 const K_CHUNK: usize = 1024;
 /// Values per task of the partial sums' reduction.
 const SUM_BLOCK: usize = 1 << 14;
+
+/// Runs `f` on one of the thread pool's workers (directly when already on one): the
+/// parallel sections inside it then split work among the workers without each being
+/// handed over from, and waited on by, an outside thread — a step has a few dozen.
+pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::join(f, || ()).0
+    }
+}
 
 /// Runs `f` on the host values of `tensors` when all are contiguous f32 on the CPU (and
 /// the fused path is not switched off), else returns `None`.

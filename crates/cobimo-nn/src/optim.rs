@@ -320,29 +320,35 @@ impl InplaceOp1 for Pass<'_> {
             decay: s.decay,
         };
         let decay = k.decay;
-        p.par_chunks_mut(CHUNK)
-            .zip(self.g.par_chunks(CHUNK))
-            .enumerate()
-            .for_each(|(c, (p, g))| {
-                let at = c * CHUNK;
-                // SAFETY: chunk c of the moments, as long as p's chunk; no other task
-                // touches it, and the moments outlive the pass.
-                let (m, v) = unsafe {
-                    (
-                        std::slice::from_raw_parts_mut(self.m.at(at), p.len()),
-                        std::slice::from_raw_parts_mut(self.v.at(at), p.len()),
-                    )
-                };
-                let sq = if decay != 0.0 {
-                    adam_chunk_dispatch::<true>(p, g, m, v, &k)
-                } else {
-                    adam_chunk_dispatch::<false>(p, g, m, v, &k)
-                };
-                self.squares
-                    .lock()
-                    .expect("no task panicked")
-                    .push((c, sq as f64));
-            });
+        let chunk = |c: usize, p: &mut [f32], g: &[f32]| {
+            let at = c * CHUNK;
+            // SAFETY: chunk c of the moments, as long as p's chunk; no other task touches
+            // it, and the moments outlive the pass.
+            let (m, v) = unsafe {
+                (
+                    std::slice::from_raw_parts_mut(self.m.at(at), p.len()),
+                    std::slice::from_raw_parts_mut(self.v.at(at), p.len()),
+                )
+            };
+            let sq = if decay != 0.0 {
+                adam_chunk_dispatch::<true>(p, g, m, v, &k)
+            } else {
+                adam_chunk_dispatch::<false>(p, g, m, v, &k)
+            };
+            self.squares
+                .lock()
+                .expect("no task panicked")
+                .push((c, sq as f64));
+        };
+        if p.len() <= CHUNK {
+            // One chunk: on this thread (handing it to the pool costs more than it takes).
+            chunk(0, p, self.g);
+        } else {
+            p.par_chunks_mut(CHUNK)
+                .zip(self.g.par_chunks(CHUNK))
+                .enumerate()
+                .for_each(|(c, (p, g))| chunk(c, p, g));
+        }
         Ok(())
     }
 }
