@@ -16,7 +16,7 @@ use crate::error::Result;
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
-use crate::nets::{TanhGaussian, TwinCritic, noise, repeat_rows, scalar};
+use crate::nets::{TanhGaussian, TwinCritic, host_forward, noise, repeat_rows, scalar};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -135,6 +135,8 @@ pub struct Cql {
     /// The host passes' buffers, kept between updates.
     critic_tape: Tape,
     actor_tape: Tape,
+    target_tape: Tape,
+    sample_tape: Tape,
 }
 
 impl Cql {
@@ -174,6 +176,8 @@ impl Cql {
             log_cql_alpha,
             critic_tape: Tape::default(),
             actor_tape: Tape::default(),
+            target_tape: Tape::default(),
+            sample_tape: Tape::default(),
         })
     }
 
@@ -206,13 +210,20 @@ impl Cql {
     /// SAC's target r + γ(1 − done)(min Q̄(s', a') − α log π(a'|s')), without gradients
     /// (the entropy term only with `backup_entropy`).
     fn td_target(
-        &self,
+        &mut self,
         batch: &Batch,
         a2: &Tensor,
         logp2: &Tensor,
         alpha: &Tensor,
     ) -> Result<Tensor> {
-        let mut q_next_t = TwinCritic::mix(&self.critic.targets(&batch.next_obs, a2)?, 1.0)?;
+        // Both target critics as one host pass where possible.
+        let x = Tensor::cat(&[&batch.next_obs, a2], 1)?;
+        let targets = [&self.critic.target[0], &self.critic.target[1]];
+        let q = match host_forward(&targets, &x, &mut self.target_tape)? {
+            Some(q) => [q.get(0)?.squeeze(1)?, q.get(1)?.squeeze(1)?],
+            None => self.critic.targets(&batch.next_obs, a2)?,
+        };
+        let mut q_next_t = TwinCritic::mix(&q, 1.0)?;
         if self.config.backup_entropy {
             q_next_t = (q_next_t - logp2.broadcast_mul(alpha)?)?;
         }
@@ -229,7 +240,6 @@ impl Cql {
         alpha: &Tensor,
         mut metrics: Metrics,
     ) -> Result<Metrics> {
-        let cfg = &self.config;
         let b = batch.rewards.dims1()?;
         let eps = noise(&mut self.core.rng, b, self.core.act_dim, &self.core.device)?;
         let next = self.actor.sample(&batch.next_obs, &eps)?;
@@ -248,7 +258,7 @@ impl Cql {
         metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
         let grads = critic_loss.backward()?;
         self.critic_opt.apply(&grads)?;
-        self.critic.soft_update(cfg.tau)?;
+        self.critic.soft_update(self.config.tau)?;
         metrics.insert("model_fraction".into(), batch.model_fraction);
         self.core.steps += 1;
         Ok(metrics)
@@ -622,7 +632,15 @@ impl Cql {
             // The network runs once per distinct state (s' and s); the N samples of a
             // state share its (μ, log σ).
             let uniq = Tensor::cat(&[&batch.next_obs, s], 0)?.detach();
-            let (mu, log_std) = self.actor.params(&uniq)?;
+            let (mu, log_std) =
+                match host_forward(&[&self.actor.net], &uniq, &mut self.sample_tape)? {
+                    Some(h) => {
+                        let h = h.squeeze(0)?;
+                        let log_std = h.narrow(1, ad, ad)?.clamp(-20f32, 2f32)?;
+                        (h.narrow(1, 0, ad)?, log_std)
+                    }
+                    None => self.actor.params(&uniq)?,
+                };
             let expand = |t: &Tensor| -> Result<Tensor> {
                 let (t2, t1) = (t.narrow(0, 0, b)?, t.narrow(0, b, b)?);
                 Ok(Tensor::cat(

@@ -2,6 +2,7 @@
 //! and twin critics with Polyak targets (CQL, BCQ, BEAR).
 
 use candle_core::{D, Device, Tensor, Var};
+use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, with_host_slices};
 use cobimo_nn::{Activation, Mlp, init, softplus};
 use rand::Rng;
 
@@ -203,6 +204,51 @@ impl TwinCritic {
         v.extend(self.target[1].named_vars("q2_target"));
         v
     }
+}
+
+/// The outputs of several MLPs of one shape on the same input `x` `[n, in]`, as one host
+/// pass without gradients ([`cobimo_nn::host_mlp`]): `[E, n, out]` as a tensor, or `None`
+/// where the tensors are not CPU f32 (the caller then runs the networks itself).
+pub(crate) fn host_forward(nets: &[&Mlp], x: &Tensor, tape: &mut Tape) -> Result<Option<Tensor>> {
+    let (n, din) = x.dims2()?;
+    let sizes: Vec<usize> = std::iter::once(din)
+        .chain(
+            nets[0]
+                .layers
+                .iter()
+                .map(|l| l.weight.as_tensor().dims()[1]),
+        )
+        .collect();
+    let depth = sizes.len() - 1;
+    let x = x.contiguous()?;
+    let mut tensors = vec![&x];
+    for net in nets {
+        for l in &net.layers {
+            tensors.push(l.weight.as_tensor());
+            tensors.push(l.bias.as_tensor());
+        }
+    }
+    let e = nets.len();
+    let out = with_host_slices(&tensors, |sl| {
+        let layers = (0..depth)
+            .map(|l| HostLayer {
+                weight: (0..e).map(|m| sl[1 + 2 * (m * depth + l)]).collect(),
+                bias: (0..e).map(|m| sl[2 + 2 * (m * depth + l)]).collect(),
+            })
+            .collect();
+        let net = HostNet {
+            sizes: sizes.clone(),
+            members: e,
+            act: nets[0].activation,
+            layers,
+        };
+        net.forward(sl[0], n, true, tape);
+        tape.output().to_vec()
+    });
+    Ok(match out {
+        Some(v) => Some(Tensor::from_vec(v, (e, n, sizes[depth]), x.device())?),
+        None => None,
+    })
 }
 
 /// A tensor's single value as f64 (metrics).

@@ -201,9 +201,18 @@ fn row_tasks_per(members: usize, rows: usize, per_thread: usize) -> Vec<(usize, 
         .collect()
 }
 
+/// Makes `v` hold `len` values (contents unspecified), reusing its allocation when large
+/// enough.
 fn resize(v: &mut Vec<f32>, len: usize) {
-    if v.len() != len {
+    if v.capacity() < len {
         *v = uninit(len);
+    } else {
+        // SAFETY: within capacity; f32 has no invalid bit patterns and every caller
+        // overwrites all `len` values before reading any.
+        #[allow(clippy::uninit_vec)]
+        unsafe {
+            v.set_len(len)
+        };
     }
 }
 
