@@ -7,7 +7,7 @@
 
 use candle_core::{Device, Tensor, Var};
 use cobimo_nn::Adam;
-use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, on_pool, with_host_slices};
+use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -16,7 +16,10 @@ use crate::error::Result;
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
-use crate::nets::{TanhGaussian, TwinCritic, host_forward, noise, repeat_rows, scalar};
+use crate::nets::{
+    TanhGaussian, TwinCritic, host_forward, host_net, mlp_params, mlp_sizes, noise, repeat_rows,
+    scalar,
+};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -305,51 +308,22 @@ impl Cql {
     ) -> Result<Option<HostActor>> {
         let (b, od) = s.dims2()?;
         let ad = self.core.act_dim;
-        let actor = &self.actor.net;
-        let critics = &self.critic.q;
-        let sizes_of = |net: &cobimo_nn::Mlp, input: usize| -> Vec<usize> {
-            std::iter::once(input)
-                .chain(net.layers.iter().map(|l| l.weight.as_tensor().dims()[1]))
-                .collect()
-        };
-        let (a_sizes, c_sizes) = (sizes_of(actor, od), sizes_of(&critics[0], od + ad));
-        let (a_depth, c_depth) = (a_sizes.len() - 1, c_sizes.len() - 1);
+        let actor = [&self.actor.net];
+        let critics = [&self.critic.q[0], &self.critic.q[1]];
+        let (a_sizes, c_sizes) = (mlp_sizes(actor[0], od), mlp_sizes(critics[0], od + ad));
+        let a_params = 2 * (a_sizes.len() - 1);
         let mut tensors = vec![s, eps];
-        for net in [actor, &critics[0], &critics[1]] {
-            for l in &net.layers {
-                tensors.push(l.weight.as_tensor());
-                tensors.push(l.bias.as_tensor());
-            }
-        }
+        tensors.extend(mlp_params(&actor));
+        tensors.extend(mlp_params(&critics));
         let max_action = self.actor.max_action.clone();
         let (mut tape_a, mut tape_c) = (
             std::mem::take(&mut self.actor_tape),
             std::mem::take(&mut self.critic_tape),
         );
-        let (a_act, c_act) = (actor.activation, critics[0].activation);
         let result = with_host_slices(&tensors, |sl| {
             let (sx, ex) = (sl[0], sl[1]);
-            let layers = |base: usize, depth: usize, members: &[usize]| -> Vec<HostLayer> {
-                (0..depth)
-                    .map(|l| HostLayer {
-                        weight: members.iter().map(|&m| sl[base + m + 2 * l]).collect(),
-                        bias: members.iter().map(|&m| sl[base + m + 2 * l + 1]).collect(),
-                    })
-                    .collect()
-            };
-            let actor_net = HostNet {
-                sizes: a_sizes.clone(),
-                members: 1,
-                act: a_act,
-                layers: layers(2, a_depth, &[0]),
-            };
-            let c_base = 2 + 2 * a_depth;
-            let critic_net = HostNet {
-                sizes: c_sizes.clone(),
-                members: 2,
-                act: c_act,
-                layers: layers(c_base, c_depth, &[0, 2 * c_depth]),
-            };
+            let actor_net = host_net(&actor, &a_sizes, &sl[2..2 + a_params]);
+            let critic_net = host_net(&critics, &c_sizes, &sl[2 + a_params..]);
             actor_net.forward(sx, b, false, &mut tape_a);
             let out = tape_a.output();
             // The sample, its log-density and what backward needs of it, per value.
@@ -420,7 +394,7 @@ impl Cql {
                 }
             }
             let g = actor_net.backward(&mut tape_a, d_out, false);
-            let mut grads = Vec::with_capacity(2 * a_depth);
+            let mut grads = Vec::with_capacity(a_params);
             for (dw, db) in g.weight.into_iter().zip(g.bias) {
                 grads.push(dw);
                 grads.push(db);
@@ -451,23 +425,11 @@ impl Cql {
         let y: Vec<f32> = groups.y.to_vec1()?;
         let logp_curr: Vec<f32> = groups.logp_curr.flatten_all()?.to_vec1()?;
         let logp_next: Vec<f32> = groups.logp_next.flatten_all()?.to_vec1()?;
-        let nets = &self.critic.q;
-        let sizes: Vec<usize> = std::iter::once(x.dims2()?.1)
-            .chain(
-                nets[0]
-                    .layers
-                    .iter()
-                    .map(|l| l.weight.as_tensor().dims()[1]),
-            )
-            .collect();
+        let nets = [&self.critic.q[0], &self.critic.q[1]];
+        let sizes = mlp_sizes(nets[0], x.dims2()?.1);
         let depth = sizes.len() - 1;
         let mut tensors = vec![&x];
-        for net in nets {
-            for l in &net.layers {
-                tensors.push(l.weight.as_tensor());
-                tensors.push(l.bias.as_tensor());
-            }
-        }
+        tensors.extend(mlp_params(&nets));
         // The penalty's weight on each critic's gradient: α, times the multiplier in the
         // Lagrange version (whose threshold shifts the value, not the gradient).
         let lagrange = cfg
@@ -476,20 +438,8 @@ impl Cql {
         let weight = cfg.cql_weight as f32 * lagrange.map_or(1.0, |(a, _)| a);
         let (temp, log_u) = (cfg.temperature as f32, groups.log_uniform as f32);
         let mut tape = std::mem::take(&mut self.critic_tape);
-        let act = nets[0].activation;
         let result = with_host_slices(&tensors, |sl| {
-            let layers = (0..depth)
-                .map(|l| HostLayer {
-                    weight: vec![sl[1 + 2 * l], sl[1 + 2 * depth + 2 * l]],
-                    bias: vec![sl[2 + 2 * l], sl[2 + 2 * depth + 2 * l]],
-                })
-                .collect();
-            let net = HostNet {
-                sizes: sizes.clone(),
-                members: 2,
-                act,
-                layers,
-            };
+            let net = host_net(&nets, &sizes, &sl[1..]);
             net.forward(sl[0], rows, true, &mut tape);
             let q_all = tape.output();
             let mut dq = vec![0f32; 2 * rows];

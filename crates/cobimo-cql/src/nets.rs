@@ -206,47 +206,58 @@ impl TwinCritic {
     }
 }
 
+/// `[input, out of each layer…]` of an MLP taking `input` values.
+pub(crate) fn mlp_sizes(net: &Mlp, input: usize) -> Vec<usize> {
+    std::iter::once(input)
+        .chain(net.layers.iter().map(|l| l.weight.as_tensor().dims()[1]))
+        .collect()
+}
+
+/// Every layer's weight and bias, net after net: the order [`host_net`] reads them in.
+pub(crate) fn mlp_params<'a>(nets: &[&'a Mlp]) -> Vec<&'a Tensor> {
+    nets.iter()
+        .flat_map(|n| n.layers.iter())
+        .flat_map(|l| [l.weight.as_tensor(), l.bias.as_tensor()])
+        .collect()
+}
+
+/// The nets (one shape, one member each) as a host MLP over their parameters' host values
+/// `params`, laid out as [`mlp_params`] lists them.
+pub(crate) fn host_net<'a>(nets: &[&Mlp], sizes: &[usize], params: &[&'a [f32]]) -> HostNet<'a> {
+    let depth = sizes.len() - 1;
+    let at = |m: usize, l: usize| 2 * (m * depth + l);
+    HostNet {
+        sizes: sizes.to_vec(),
+        members: nets.len(),
+        act: nets[0].activation,
+        layers: (0..depth)
+            .map(|l| HostLayer {
+                weight: (0..nets.len()).map(|m| params[at(m, l)]).collect(),
+                bias: (0..nets.len()).map(|m| params[at(m, l) + 1]).collect(),
+            })
+            .collect(),
+    }
+}
+
 /// The outputs of several MLPs of one shape on the same input `x` `[n, in]`, as one host
 /// pass without gradients ([`cobimo_nn::host_mlp`]): `[E, n, out]` as a tensor, or `None`
 /// where the tensors are not CPU f32 (the caller then runs the networks itself).
 pub(crate) fn host_forward(nets: &[&Mlp], x: &Tensor, tape: &mut Tape) -> Result<Option<Tensor>> {
     let (n, din) = x.dims2()?;
-    let sizes: Vec<usize> = std::iter::once(din)
-        .chain(
-            nets[0]
-                .layers
-                .iter()
-                .map(|l| l.weight.as_tensor().dims()[1]),
-        )
-        .collect();
-    let depth = sizes.len() - 1;
+    let sizes = mlp_sizes(nets[0], din);
     let x = x.contiguous()?;
     let mut tensors = vec![&x];
-    for net in nets {
-        for l in &net.layers {
-            tensors.push(l.weight.as_tensor());
-            tensors.push(l.bias.as_tensor());
-        }
-    }
-    let e = nets.len();
+    tensors.extend(mlp_params(nets));
     let out = with_host_slices(&tensors, |sl| {
-        let layers = (0..depth)
-            .map(|l| HostLayer {
-                weight: (0..e).map(|m| sl[1 + 2 * (m * depth + l)]).collect(),
-                bias: (0..e).map(|m| sl[2 + 2 * (m * depth + l)]).collect(),
-            })
-            .collect();
-        let net = HostNet {
-            sizes: sizes.clone(),
-            members: e,
-            act: nets[0].activation,
-            layers,
-        };
-        net.forward(sl[0], n, true, tape);
+        host_net(nets, &sizes, &sl[1..]).forward(sl[0], n, true, tape);
         tape.output().to_vec()
     });
     Ok(match out {
-        Some(v) => Some(Tensor::from_vec(v, (e, n, sizes[depth]), x.device())?),
+        Some(v) => Some(Tensor::from_vec(
+            v,
+            (nets.len(), n, sizes[sizes.len() - 1]),
+            x.device(),
+        )?),
         None => None,
     })
 }

@@ -18,7 +18,7 @@ use candle_core::{DType, Storage, Tensor};
 use rayon::prelude::*;
 
 use crate::layers::Activation;
-use crate::ops::{act_backward, bias_act_forward, uninit};
+use crate::ops::{Mat, act_backward, bias_act_forward, gemm_into, uninit};
 
 /// One layer's parameters per member: weight `[in, out]` and bias `[out]`, row-major.
 pub struct HostLayer<'a> {
@@ -101,82 +101,13 @@ impl Ptr {
     }
 }
 
-/// A read-only row-major matrix view: element (r, c) at `ptr + r·rs + c·cs`.
-#[derive(Clone, Copy)]
-struct View {
-    ptr: *const f32,
-    rs: isize,
-    cs: isize,
-}
-unsafe impl Send for View {}
-unsafe impl Sync for View {}
-
-impl View {
-    fn rows(ptr: *const f32, cols: usize) -> View {
-        View {
-            ptr,
-            rs: cols as isize,
-            cs: 1,
-        }
-    }
-
-    /// The transpose of the row-major `[_, cols]` matrix at `ptr`.
-    fn transposed(ptr: *const f32, cols: usize) -> View {
-        View {
-            ptr,
-            rs: 1,
-            cs: cols as isize,
-        }
-    }
-
-    fn skip_rows(self, r: usize) -> View {
-        View {
-            ptr: self.ptr.wrapping_offset(r as isize * self.rs),
-            ..self
-        }
-    }
-}
-
-/// dst `[m, n]` (row stride n) = (accumulate ? dst : 0) + a `[m, k]` · b `[k, n]`, on the
-/// calling thread.
+/// A single-threaded product into `dst` (see [`gemm_into`]).
 ///
 /// # Safety
-/// `dst` must be valid for `m·n` writes and `a`, `b` for the reads their strides imply.
-unsafe fn gemm_one(dst: *mut f32, m: usize, n: usize, k: usize, a: View, b: View, acc: bool) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !acc {
-            // SAFETY: the caller's contract.
-            unsafe { std::slice::from_raw_parts_mut(dst, m * n).fill(0.0) };
-        }
-        return;
-    }
+/// As [`gemm_into`].
+unsafe fn gemm_one(dst: *mut f32, m: usize, n: usize, k: usize, a: Mat, b: Mat, acc: bool) {
     // SAFETY: the caller's contract.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst,
-            1,
-            n as isize,
-            acc,
-            a.ptr,
-            a.cs,
-            a.rs,
-            b.ptr,
-            b.cs,
-            b.rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        )
-    }
+    unsafe { gemm_into(dst, m, n, k, a, b, acc, gemm::Parallelism::None) }
 }
 
 /// (member, first row, end row) tasks: enough blocks per member for about `per_thread`
@@ -261,8 +192,8 @@ impl<'a> HostNet<'a> {
             if hidden {
                 resize(&mut tape.sig[l], if swish { e * rows * dout } else { 0 });
             }
-            let srcs: Vec<View> = (0..e)
-                .map(|m| View::rows(self.layer_input(tape, l, m), din))
+            let srcs: Vec<Mat> = (0..e)
+                .map(|m| Mat::rows(self.layer_input(tape, l, m), din))
                 .collect();
             let out = Ptr(tape.out[l].as_mut_ptr());
             let sig = if hidden && swish {
@@ -276,7 +207,7 @@ impl<'a> HostNet<'a> {
                 let len = (r1 - r0) * dout;
                 // SAFETY: tasks cover disjoint row ranges of the buffers sized above.
                 let z = unsafe { std::slice::from_raw_parts_mut(out.at(at), len) };
-                let w = View::rows(layer.weight[m].as_ptr(), dout);
+                let w = Mat::rows(layer.weight[m].as_ptr(), dout);
                 // SAFETY: source and weight views cover [r1 − r0, din] and [din, dout].
                 unsafe {
                     gemm_one(
@@ -402,8 +333,8 @@ impl<'a> HostNet<'a> {
                 Ptr(dx.as_mut_ptr()),
                 Ptr(partial.as_mut_ptr()),
             );
-            let srcs: Vec<View> = (0..e)
-                .map(|m| View::transposed(self.layer_input(tape, l, m), din))
+            let srcs: Vec<Mat> = (0..e)
+                .map(|m| Mat::cols(self.layer_input(tape, l, m), din))
                 .collect();
             let gs = &g;
             let layer = &self.layers[l];
@@ -412,7 +343,7 @@ impl<'a> HostNet<'a> {
             let chunks = &k_chunks;
             tasks.par_iter().for_each(|t| match *t {
                 Task::Weight(m, i0, i1) => {
-                    let gm = View::rows(gs.as_ptr().wrapping_add(m * n * dout), dout);
+                    let gm = Mat::rows(gs.as_ptr().wrapping_add(m * n * dout), dout);
                     // SAFETY: a disjoint block of dW; srcᵀ is [din, n], g is [n, dout].
                     unsafe {
                         gemm_one(
@@ -428,9 +359,9 @@ impl<'a> HostNet<'a> {
                 }
                 Task::WeightPart(m, c) => {
                     let (k0, k1) = chunks[c];
-                    let gm = View::rows(gs.as_ptr().wrapping_add((m * n + k0) * dout), dout);
+                    let gm = Mat::rows(gs.as_ptr().wrapping_add((m * n + k0) * dout), dout);
                     // Columns k0.. of srcᵀ are rows k0.. of the source.
-                    let src = View {
+                    let src = Mat {
                         ptr: srcs[m].ptr.wrapping_add(k0 * din),
                         ..srcs[m]
                     };
@@ -448,8 +379,8 @@ impl<'a> HostNet<'a> {
                 }
                 Task::Input(m, r0, r1) => {
                     let at = (m * n + r0) * din;
-                    let gm = View::rows(gs.as_ptr().wrapping_add((m * n + r0) * dout), dout);
-                    let wt = View::transposed(layer.weight[m].as_ptr(), dout);
+                    let gm = Mat::rows(gs.as_ptr().wrapping_add((m * n + r0) * dout), dout);
+                    let wt = Mat::cols(layer.weight[m].as_ptr(), dout);
                     // SAFETY: a disjoint block of rows of dx; g [r1 − r0, dout], Wᵀ [dout, din].
                     unsafe { gemm_one(dxp.at(at), r1 - r0, din, dout, gm, wt, false) };
                     if l > 0 {

@@ -290,10 +290,10 @@ pub(crate) fn uninit(len: usize) -> Vec<f32> {
 
 /// Row-major matrices as (pointer, column stride, row stride).
 #[derive(Clone, Copy)]
-struct Mat {
-    ptr: *const f32,
-    cs: isize,
-    rs: isize,
+pub(crate) struct Mat {
+    pub(crate) ptr: *const f32,
+    pub(crate) cs: isize,
+    pub(crate) rs: isize,
 }
 // Read-only views of buffers that outlive the parallel section.
 unsafe impl Send for Mat {}
@@ -301,7 +301,7 @@ unsafe impl Sync for Mat {}
 
 impl Mat {
     /// A row-major `[rows, cols]` block at `ptr`; `transposed` reads it as `[cols, rows]`.
-    fn new(ptr: *const f32, cols: usize, transposed: bool) -> Mat {
+    pub(crate) fn new(ptr: *const f32, cols: usize, transposed: bool) -> Mat {
         if transposed {
             Mat {
                 ptr,
@@ -317,6 +317,16 @@ impl Mat {
         }
     }
 
+    /// The row-major `[_, cols]` matrix at `ptr`.
+    pub(crate) fn rows(ptr: *const f32, cols: usize) -> Mat {
+        Mat::new(ptr, cols, false)
+    }
+
+    /// The transpose of the row-major `[_, cols]` matrix at `ptr`.
+    pub(crate) fn cols(ptr: *const f32, cols: usize) -> Mat {
+        Mat::new(ptr, cols, true)
+    }
+
     /// Member `e` of a stack whose members lie `stride` values apart.
     fn member(self, e: usize, stride: usize) -> Mat {
         Mat {
@@ -326,11 +336,46 @@ impl Mat {
     }
 
     /// The same matrix from row `r` on.
-    fn skip_rows(self, r: usize) -> Mat {
+    pub(crate) fn skip_rows(self, r: usize) -> Mat {
         Mat {
             ptr: self.ptr.wrapping_offset(r as isize * self.rs),
             ..self
         }
+    }
+}
+
+/// dst `[m, n]` (row stride n) = (accumulate ? dst : 0) + a `[m, k]` · b `[k, n]`.
+///
+/// # Safety
+/// `dst` must be valid for `m·n` writes and `a`, `b` for the reads their strides imply.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_into(
+    dst: *mut f32,
+    m: usize,
+    n: usize,
+    k: usize,
+    a: Mat,
+    b: Mat,
+    accumulate: bool,
+    par: gemm::Parallelism,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        // An empty product: nothing for gemm to write.
+        if !accumulate {
+            // SAFETY: the caller's contract.
+            unsafe { std::slice::from_raw_parts_mut(dst, m * n).fill(0.0) };
+        }
+        return;
+    }
+    // SAFETY: the caller's contract.
+    unsafe {
+        gemm::gemm(
+            m, n, k, dst, 1, n as isize, accumulate, a.ptr, a.cs, a.rs, b.ptr, b.cs, b.rs, 1.0,
+            1.0, false, false, false, par,
+        )
     }
 }
 
@@ -365,25 +410,14 @@ fn batched_gemm(
         // SAFETY: the pointers and strides describe live buffers of the checked sizes;
         // each call writes only its own chunk.
         unsafe {
-            gemm::gemm(
+            gemm_into(
+                chunk.as_mut_ptr(),
                 chunk.len() / n,
                 n,
                 k,
-                chunk.as_mut_ptr(),
-                1,
-                n as isize,
+                a,
+                b,
                 accumulate,
-                a.ptr,
-                a.cs,
-                a.rs,
-                b.ptr,
-                b.cs,
-                b.rs,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
                 par,
             )
         }
