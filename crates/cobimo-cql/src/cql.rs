@@ -4,6 +4,12 @@
 //! with importance-sampled log-sum-exp over 10 uniform, 10 current-policy and 10
 //! next-policy actions, temperature 1, weight 5, actor lr 1e-4, critic lr 3e-4, batch 256,
 //! 3 × 256 hidden units.
+//!
+//! On the CPU an update runs as host passes ([`cobimo_nn::host_mlp`]): the actor loss, the
+//! sampling of the penalty's actions (once per distinct state), the target critics, and
+//! both critics over all B(1 + 3N) rows, each loss head differentiated by hand. Elsewhere
+//! the same update runs through candle's autograd; `tests/cql.rs` checks that both compute
+//! the straightforward update's losses and gradients.
 
 use candle_core::{Device, Tensor, Var};
 use cobimo_nn::Adam;

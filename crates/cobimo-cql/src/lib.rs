@@ -10,7 +10,8 @@
 //!   checkpoints and resume.
 //! - [`UnionSampler`]: minibatches from D ∪ B without copying the union (uniform over all
 //!   rows, as the paper does, or a fixed real fraction).
-//! - [`Cql`]: CQL(H) on a SAC backbone, one batched critic pass over every sampled action.
+//! - [`Cql`]: CQL(H) on a SAC backbone, one batched critic pass over every sampled action
+//!   (on the CPU as hand-differentiated host passes).
 //! - [`Bcq`], [`Bear`], [`Bc`]: the paper's Table 3 learners and its baseline.
 //! - [`nets`]: the tanh-Gaussian actor and twin critics they share.
 //! - [`train_online`] ([`online`]): online SAC (CQL with `cql_weight = 0`) in an

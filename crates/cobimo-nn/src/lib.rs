@@ -10,8 +10,10 @@
 //! - [`ops`]: the fused affine op every layer runs on the CPU (one op for act(x)·W + b and a
 //!   gemm-shaped backward), with the stock-candle composition elsewhere.
 //! - [`host_mlp`]: a whole MLP's forward and backward on host buffers, for the hot
-//!   training steps (ensembles, CQL critics), beside autograd.
-//! - [`Adam`]: the optimiser, with inspectable moments; [`Progress`]: a terminal progress bar.
+//!   training steps (the ensembles, CQL's critics and actor), beside autograd; its
+//!   [`host_mlp::on_pool`] runs a step on a worker thread.
+//! - [`Adam`]: the optimiser (one in-place pass per parameter on the CPU), with
+//!   inspectable moments; [`Progress`]: a terminal progress bar.
 //! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
 //!
 //! ```
