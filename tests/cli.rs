@@ -1525,3 +1525,42 @@ fn d4rl_recipes_share_one_behaviour_run() {
         &["[data]", "recipe"],
     );
 }
+
+#[test]
+fn output_into_a_closed_pipe_ends_quietly() {
+    // `cobimo bench … | head -0`: the reader is gone before the first line is printed.
+    use std::process::Stdio;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cobimo"))
+        .args([
+            "--log-level",
+            "warn",
+            "bench",
+            "--only",
+            "env_steps_per_s/pendulum",
+        ])
+        .args(["--repeats", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("internal error"), "{stderr}");
+    #[cfg(unix)]
+    {
+        use std::os::unix::process::ExitStatusExt;
+        assert_eq!(
+            out.status.signal(),
+            Some(libc_sigpipe()),
+            "{:?}",
+            out.status
+        );
+    }
+}
+
+/// SIGPIPE's number (13 on Linux and the BSDs).
+#[cfg(unix)]
+fn libc_sigpipe() -> i32 {
+    13
+}

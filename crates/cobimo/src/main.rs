@@ -98,8 +98,19 @@ enum Command {
     Store(cmd_store::StoreCmd),
 }
 
+/// Output into a closed pipe (`cobimo … | head`) ends the process quietly, as it does for
+/// other Unix tools; Rust ignores SIGPIPE, so `println!` would panic instead.
+fn quiet_on_closed_pipe() {
+    #[cfg(unix)]
+    // SAFETY: restores the default disposition of one signal, before any thread starts.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
     keep_freed_memory();
+    quiet_on_closed_pipe();
     let cli = Cli::parse();
     // A panic is a bug; still, say it in one line rather than with a backtrace.
     std::panic::set_hook(Box::new(|info| {
