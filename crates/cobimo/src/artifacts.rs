@@ -11,10 +11,13 @@ use serde_json::Value;
 
 /// Schema versions of the artifacts the binary makes; bump one when its files change.
 pub const DATASET_SCHEMA: u32 = 1;
-pub const DYNAMICS_SCHEMA: u32 = 1;
+/// 2: trained by the host pass (session 4), which rounds differently from autograd.
+pub const DYNAMICS_SCHEMA: u32 = 2;
 pub const CVAE_SCHEMA: u32 = 1;
-pub const BUFFER_SCHEMA: u32 = 1;
-pub const POLICY_SCHEMA: u32 = 3;
+/// 2: swish's polynomial exp uses fused multiply-adds.
+pub const BUFFER_SCHEMA: u32 = 2;
+/// 4: CQL's update by host passes.
+pub const POLICY_SCHEMA: u32 = 4;
 pub const COLLECT_SCHEMA: u32 = 1;
 
 /// The file name of a model buffer inside its artifact.

@@ -23,7 +23,8 @@ use crate::cmd_behaviour::{
     train_behaviour,
 };
 
-pub const BEHAVIOUR_SCHEMA: u32 = 1;
+/// 2: online SAC's actor step by a host pass.
+pub const BEHAVIOUR_SCHEMA: u32 = 2;
 pub const RECIPE_SCHEMA: u32 = 1;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
