@@ -90,13 +90,13 @@ pub struct HostGrads {
 
 /// A raw pointer that may cross into rayon tasks: every task writes a disjoint range.
 #[derive(Clone, Copy)]
-struct Ptr(*mut f32);
+pub(crate) struct Ptr(pub(crate) *mut f32);
 unsafe impl Send for Ptr {}
 unsafe impl Sync for Ptr {}
 
 impl Ptr {
     /// Through a method, so closures capture the whole `Ptr` (Sync), not its field.
-    fn at(self, offset: usize) -> *mut f32 {
+    pub(crate) fn at(self, offset: usize) -> *mut f32 {
         self.0.wrapping_add(offset)
     }
 }

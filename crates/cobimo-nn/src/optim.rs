@@ -13,7 +13,7 @@ use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Tensor, Var};
 use rayon::prelude::*;
 
 use crate::error::Result;
-use crate::host_mlp::with_host_slices;
+use crate::host_mlp::{Ptr, with_host_slices};
 
 /// A parameter's first and second moments.
 #[derive(Debug)]
@@ -245,20 +245,9 @@ struct HostStep {
 struct Pass<'a> {
     step: HostStep,
     g: &'a [f32],
-    m: SendPtr,
-    v: SendPtr,
+    m: Ptr,
+    v: Ptr,
     squares: std::sync::Mutex<Vec<(usize, f64)>>,
-}
-
-#[derive(Clone, Copy)]
-struct SendPtr(*mut f32);
-unsafe impl Send for SendPtr {}
-unsafe impl Sync for SendPtr {}
-
-impl SendPtr {
-    fn at(self, i: usize) -> *mut f32 {
-        self.0.wrapping_add(i)
-    }
 }
 
 impl HostStep {
@@ -278,8 +267,8 @@ impl HostStep {
         let pass = Pass {
             step: self,
             g,
-            m: SendPtr(m.as_mut_ptr()),
-            v: SendPtr(v.as_mut_ptr()),
+            m: Ptr(m.as_mut_ptr()),
+            v: Ptr(v.as_mut_ptr()),
             squares: std::sync::Mutex::new(Vec::new()),
         };
         p.inplace_op1(&pass)?;
