@@ -522,24 +522,43 @@ impl Ensemble {
                 act: self.net.activation,
                 layers,
             };
-            net.forward(xs, b, false, tape);
-            let head = gaussian_nll_head(tape.output(), ys, max, min, b, out);
-            let grads = net.backward(tape, head.grad_out, false);
+            let (grads, partials) = net.train_pass(xs, b, false, tape, TRAIN_BLOCK_ROWS, |blk| {
+                let rows = blk.output.len() / (2 * out);
+                let at = (blk.member * b + blk.first_row) * out;
+                gaussian_nll_block(
+                    blk.output,
+                    &ys[at..at + rows * out],
+                    blk.grad,
+                    max,
+                    min,
+                    b,
+                    out,
+                )
+            });
+            // The blocks' partial sums, added in order.
+            let (mut grad_max, mut grad_min) = (vec![0f32; out], vec![0f32; out]);
+            let mut nll = 0f64;
+            for (l, dmax, dmin) in partials.into_iter().flatten() {
+                nll += l;
+                grad_max.iter_mut().zip(dmax).for_each(|(a, v)| *a += v);
+                grad_min.iter_mut().zip(dmin).for_each(|(a, v)| *a += v);
+            }
+            let nll = nll * (1.0 / (b * out) as f32) as f64;
             // The bound penalty w·(Σ max − Σ min).
             let bound_sum: f64 = max
                 .iter()
                 .zip(min)
                 .map(|(&a, &b)| a as f64 - b as f64)
                 .sum();
-            let loss = head.loss + bound * bound_sum;
+            let loss = nll + bound * bound_sum;
             let mut all = Vec::with_capacity(2 * depth + 2);
             for (dw, db) in grads.weight.into_iter().zip(grads.bias) {
                 all.push(dw);
                 all.push(db);
             }
             let w = bound as f32;
-            all.push(head.grad_max.iter().map(|g| g + w).collect());
-            all.push(head.grad_min.iter().map(|g| g - w).collect());
+            all.push(grad_max.iter().map(|g| g + w).collect());
+            all.push(grad_min.iter().map(|g| g - w).collect());
             (loss, all)
         }))
     }
@@ -809,16 +828,6 @@ impl Ensemble {
     }
 }
 
-/// The loss head's value and gradients: [`Ensemble::loss`]'s NLL terms, without the bound
-/// penalty and weight decay.
-struct HeadGrads {
-    loss: f64,
-    /// ∂/∂ network output, `[rows, 2·out]` (mean part, then raw log-variance part).
-    grad_out: Vec<f32>,
-    grad_max: Vec<f32>,
-    grad_min: Vec<f32>,
-}
-
 /// (softplus(x), σ(x)) from one exponential: softplus(x) = relu(x) + ln(1 + e^{−|x|}), as
 /// [`cobimo_nn::softplus`] computes it, and σ(x) = 1/(1 + e^{−|x|}) or its complement.
 fn softplus_and_sigmoid(x: f32) -> (f32, f32) {
@@ -832,27 +841,34 @@ fn softplus_and_sigmoid(x: f32) -> (f32, f32) {
     (sp, s)
 }
 
-/// Σ over members of the mean over their `b` rows and `out` outputs of
-/// (μ − y)² e^{−lv} + lv, with lv = min + sp(max − sp(max − raw) − min) (MBPO's soft
-/// bounds), and its gradients. `h` is `[E·b, 2·out]` (mean, raw log-variance), `y`
-/// `[E·b, out]`.
-fn gaussian_nll_head(
+/// Rows per block of the NLL head: its partial sums are added in block order, so the
+/// same bytes come out on any thread count.
+const HEAD_ROWS: usize = 64;
+
+/// Rows per task of the training pass, a multiple of [`HEAD_ROWS`]: 14 tasks for the
+/// paper's 7 members × 256 rows (one per member left a core idle for an eighth of the
+/// step).
+const TRAIN_BLOCK_ROWS: usize = 2 * HEAD_ROWS;
+
+/// One block's share of Σ over members of the mean over their `b` rows and `out` outputs
+/// of (μ − y)² e^{−lv} + lv, with lv = min + sp(max − sp(max − raw) − min) (MBPO's soft
+/// bounds), and its gradients: `h` is the block's `[rows, 2·out]` network output (mean,
+/// raw log-variance), `y` its `[rows, out]` targets; ∂/∂h goes into `g`, and the partial
+/// sums (loss, ∂/∂max, ∂/∂min) are returned per [`HEAD_ROWS`] rows.
+#[allow(clippy::too_many_arguments)]
+fn gaussian_nll_block(
     h: &[f32],
     y: &[f32],
+    g: &mut [f32],
     max: &[f32],
     min: &[f32],
     b: usize,
     out: usize,
-) -> HeadGrads {
-    use rayon::prelude::*;
-    // Blocks of a fixed row count, summed in order: the same bytes on any thread count.
-    const ROWS: usize = 64;
+) -> Vec<(f64, Vec<f32>, Vec<f32>)> {
     let scale = 1.0 / (b * out) as f32;
-    let mut grad_out = vec![0f32; h.len()];
-    let partials: Vec<(f64, Vec<f32>, Vec<f32>)> = h
-        .par_chunks(2 * out * ROWS)
-        .zip(y.par_chunks(out * ROWS))
-        .zip(grad_out.par_chunks_mut(2 * out * ROWS))
+    h.chunks(2 * out * HEAD_ROWS)
+        .zip(y.chunks(out * HEAD_ROWS))
+        .zip(g.chunks_mut(2 * out * HEAD_ROWS))
         .map(|((hb, yb), gb)| {
             let (mut d_max, mut d_min) = (vec![0f32; out], vec![0f32; out]);
             let mut loss = 0f64;
@@ -886,18 +902,5 @@ fn gaussian_nll_head(
             }
             (loss, d_max, d_min)
         })
-        .collect();
-    let (mut grad_max, mut grad_min) = (vec![0f32; out], vec![0f32; out]);
-    let mut loss = 0f64;
-    for (l, dmax, dmin) in partials {
-        loss += l;
-        grad_max.iter_mut().zip(dmax).for_each(|(a, v)| *a += v);
-        grad_min.iter_mut().zip(dmin).for_each(|(a, v)| *a += v);
-    }
-    HeadGrads {
-        loss: loss * scale as f64,
-        grad_out,
-        grad_max,
-        grad_min,
-    }
+        .collect()
 }

@@ -48,6 +48,8 @@ pub struct Tape {
     sig: Vec<Vec<f32>>,
     /// Gradient buffers backward hands back, for the next step.
     spare: Vec<Vec<f32>>,
+    /// Per layer, ∂loss/∂z `[E, n, out_l]` ([`HostNet::train_pass`] keeps them all).
+    grad: Vec<Vec<f32>>,
 }
 
 impl Tape {
@@ -434,6 +436,212 @@ impl<'a> HostNet<'a> {
             bias,
             input,
         }
+    }
+}
+
+/// One block of rows of one member, handed to the loss head of [`HostNet::train_pass`].
+pub struct HeadBlock<'t> {
+    pub member: usize,
+    /// The block's first row within the member's rows.
+    pub first_row: usize,
+    /// The network's output on the block, `[rows, out]`.
+    pub output: &'t [f32],
+    /// ∂loss/∂output on the block, for the head to write (every value).
+    pub grad: &'t mut [f32],
+}
+
+impl HostNet<'_> {
+    /// Forward pass, loss head and parameter gradients in one parallel section with no
+    /// barrier between layers: each (member, block of rows) runs forward through every
+    /// layer, `head` on its output and the input-gradient chain back to the first layer as
+    /// one task, its activations still in that core's cache; once a member's blocks are
+    /// done, one task per layer forms its weight and bias gradients over all the member's
+    /// rows. The layer-by-layer [`HostNet::forward`] + [`HostNet::backward`] waited for
+    /// the slowest task at every layer (the ensemble step had eleven such barriers).
+    ///
+    /// Members are cut into blocks of `block_rows` rows (the last may be shorter; the head
+    /// sees exactly these). Pass a fixed number, not one derived from the thread count:
+    /// gemm picks its kernel by shape (a small-matrix one below 256 outputs), so the
+    /// bytes depend on the blocks, and with fixed blocks they are the same on any thread
+    /// count. Where those kernels agree (the ensemble's 7 × 256 rows, blocks of 128) the
+    /// result is that of [`HostNet::forward`] + [`HostNet::backward`] byte for byte; in
+    /// general it agrees to rounding (`tests/host_mlp.rs`). Returns the gradients (no
+    /// input gradient) and the head's values in (member, block) order.
+    pub fn train_pass<T: Send>(
+        &self,
+        input: &[f32],
+        rows: usize,
+        shared: bool,
+        tape: &mut Tape,
+        block_rows: usize,
+        head: impl Fn(HeadBlock<'_>) -> T + Sync,
+    ) -> (HostGrads, Vec<T>) {
+        let (e, depth, n) = (self.members, self.depth(), rows);
+        assert_eq!(
+            input.len(),
+            n * self.sizes[0] * if shared { 1 } else { e },
+            "host MLP input size"
+        );
+        tape.rows = n;
+        tape.shared_input = shared;
+        tape.input.clear();
+        tape.input.extend_from_slice(input);
+        tape.out.resize_with(depth, Vec::new);
+        tape.sig.resize_with(depth - 1, Vec::new);
+        tape.grad.resize_with(depth, Vec::new);
+        let swish = self.act == Activation::Swish;
+        for l in 0..depth {
+            let len = e * n * self.sizes[l + 1];
+            resize(&mut tape.out[l], len);
+            resize(&mut tape.grad[l], len);
+            if l + 1 < depth {
+                resize(&mut tape.sig[l], if swish { len } else { 0 });
+            }
+        }
+        let step = block_rows.max(1);
+        let blocks: Vec<(usize, usize, usize)> = (0..e)
+            .flat_map(|m| (0..n).step_by(step).map(move |r| (m, r, (r + step).min(n))))
+            .collect();
+        let blocks_per_member = n.div_ceil(step);
+
+        let mut weight: Vec<Vec<f32>> = (0..depth)
+            .map(|l| uninit(e * self.sizes[l] * self.sizes[l + 1]))
+            .collect();
+        let mut bias: Vec<Vec<f32>> = (0..depth).map(|l| uninit(e * self.sizes[l + 1])).collect();
+        let dw: Vec<Ptr> = weight.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
+        let db: Vec<Ptr> = bias.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
+        let out: Vec<Ptr> = tape.out.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
+        let grad: Vec<Ptr> = tape.grad.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
+        let sig: Vec<Ptr> = tape.sig.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
+        let input = Ptr(tape.input.as_mut_ptr());
+        let sizes = &self.sizes;
+        let act = self.act;
+        // The input of layer l for member m, row r.
+        let layer_input = |l: usize, m: usize, r: usize| -> *const f32 {
+            let din = sizes[l];
+            if l == 0 {
+                input.at(if shared { r * din } else { (m * n + r) * din })
+            } else {
+                out[l - 1].at((m * n + r) * din)
+            }
+        };
+        // SAFETY (all slices below): tasks write disjoint (member, rows) ranges of buffers
+        // sized above, and read only what tasks before them (a block's own earlier layers,
+        // or a member's finished blocks) wrote.
+        let slice = |p: Ptr, at: usize, len: usize| unsafe {
+            std::slice::from_raw_parts_mut(p.at(at), len)
+        };
+        let block_task = |m: usize, r0: usize, r1: usize| -> T {
+            let nb = r1 - r0;
+            for l in 0..depth {
+                let (din, dout) = (sizes[l], sizes[l + 1]);
+                let hidden = l + 1 < depth;
+                let at = (m * n + r0) * dout;
+                let z = slice(out[l], at, nb * dout);
+                let w = Mat::rows(self.layers[l].weight[m].as_ptr(), dout);
+                // SAFETY: the input block is [nb, din], the weight [din, dout].
+                unsafe {
+                    gemm_one(
+                        z.as_mut_ptr(),
+                        nb,
+                        dout,
+                        din,
+                        Mat::rows(layer_input(l, m, r0), din),
+                        w,
+                        false,
+                    )
+                };
+                let s = if hidden && swish {
+                    slice(sig[l], at, nb * dout)
+                } else {
+                    &mut []
+                };
+                bias_act_forward(hidden.then_some(act), z, s, self.layers[l].bias[m]);
+            }
+            let dlast = sizes[depth];
+            let at = (m * n + r0) * dlast;
+            let value = head(HeadBlock {
+                member: m,
+                first_row: r0,
+                output: slice(out[depth - 1], at, nb * dlast),
+                grad: slice(grad[depth - 1], at, nb * dlast),
+            });
+            for l in (1..depth).rev() {
+                let (din, dout) = (sizes[l], sizes[l + 1]);
+                let g = Mat::rows(grad[l].at((m * n + r0) * dout), dout);
+                let wt = Mat::cols(self.layers[l].weight[m].as_ptr(), dout);
+                let at = (m * n + r0) * din;
+                let d = slice(grad[l - 1], at, nb * din);
+                // SAFETY: g [nb, dout], Wᵀ [dout, din] into the block's [nb, din].
+                unsafe { gemm_one(d.as_mut_ptr(), nb, din, dout, g, wt, false) };
+                let h = &*slice(out[l - 1], at, nb * din);
+                let s: &[f32] = if swish {
+                    slice(sig[l - 1], at, nb * din)
+                } else {
+                    &[]
+                };
+                act_backward(act, d, s, h);
+            }
+            value
+        };
+        let param_task = |l: usize, m: usize| {
+            let (din, dout) = (sizes[l], sizes[l + 1]);
+            let g = Mat::rows(grad[l].at(m * n * dout), dout);
+            // SAFETY: member m's block of dW; srcᵀ [din, n], g [n, dout].
+            unsafe {
+                gemm_one(
+                    dw[l].at(m * din * dout),
+                    din,
+                    dout,
+                    n,
+                    Mat::cols(layer_input(l, m, 0), din),
+                    g,
+                    false,
+                )
+            };
+            let acc = slice(db[l], m * dout, dout);
+            acc.fill(0.0);
+            for row in slice(grad[l], m * n * dout, n * dout).chunks_exact(dout) {
+                acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+            }
+        };
+        let values: Vec<std::sync::Mutex<Option<T>>> =
+            blocks.iter().map(|_| std::sync::Mutex::new(None)).collect();
+        let pending: Vec<std::sync::atomic::AtomicUsize> = (0..e)
+            .map(|_| std::sync::atomic::AtomicUsize::new(blocks_per_member))
+            .collect();
+        let (block_task, param_task, values, pending) =
+            (&block_task, &param_task, &values, &pending);
+        rayon::scope(|s| {
+            for (i, &(m, r0, r1)) in blocks.iter().enumerate() {
+                s.spawn(move |s| {
+                    let v = block_task(m, r0, r1);
+                    *values[i].lock().expect("no task panicked") = Some(v);
+                    if pending[m].fetch_sub(1, std::sync::atomic::Ordering::AcqRel) == 1 {
+                        for l in 0..depth {
+                            s.spawn(move |_| param_task(l, m));
+                        }
+                    }
+                });
+            }
+        });
+        let values = values
+            .iter()
+            .map(|v| {
+                v.lock()
+                    .expect("no task panicked")
+                    .take()
+                    .expect("every block ran")
+            })
+            .collect();
+        (
+            HostGrads {
+                weight,
+                bias,
+                input: None,
+            },
+            values,
+        )
     }
 }
 

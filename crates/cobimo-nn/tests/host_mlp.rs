@@ -99,7 +99,18 @@ fn check(members: usize, sizes: &[usize], act: Activation, rows: usize, shared: 
         );
         hn.forward(&host(&x), rows, shared, &mut tape);
         let out = tape.output().to_vec();
-        (out, hn.backward(&mut tape, host(&weights), !shared))
+        let hg = hn.backward(&mut tape, host(&weights), !shared);
+        check_train_pass(
+            &hn,
+            &host(&x),
+            rows,
+            shared,
+            &out,
+            &host(&weights),
+            &hg,
+            &what,
+        );
+        (out, hg)
     })
     .expect("CPU f32 tensors");
     assert_close(&format!("output {what}"), &out, &host(&y));
@@ -114,6 +125,67 @@ fn check(members: usize, sizes: &[usize], act: Activation, rows: usize, shared: 
         assert_close(&format!("dx {what}"), hg.input.as_ref().unwrap(), &host(gx));
     } else {
         assert!(hg.input.is_none());
+    }
+}
+
+/// [`HostNet::train_pass`] with a head that hands back `grad_out`: the layer-by-layer
+/// passes' output exactly and their parameter gradients to rounding, the head called once
+/// per block, in order, with that block's output, and the same bytes on any thread count.
+#[allow(clippy::too_many_arguments)]
+fn check_train_pass(
+    hn: &HostNet,
+    x: &[f32],
+    rows: usize,
+    shared: bool,
+    out: &[f32],
+    grad_out: &[f32],
+    want: &cobimo_nn::host_mlp::HostGrads,
+    what: &str,
+) {
+    let width = *hn.sizes.last().unwrap();
+    for block_rows in [1, 16, 128] {
+        let mut first: Option<cobimo_nn::host_mlp::HostGrads> = None;
+        for threads in [1, 2, 3] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let mut tape = Tape::default();
+            let (got, blocks) = pool.install(|| {
+                hn.train_pass(x, rows, shared, &mut tape, block_rows, |blk| {
+                    let at = (blk.member * rows + blk.first_row) * width;
+                    blk.grad
+                        .copy_from_slice(&grad_out[at..at + blk.output.len()]);
+                    (at, blk.output.to_vec())
+                })
+            });
+            let what = format!("train_pass ({threads} threads, blocks of {block_rows}) {what}");
+            let mut next = 0;
+            for (at, o) in &blocks {
+                assert_eq!(*at, next, "{what}: blocks out of order");
+                let r = at / width % rows;
+                assert!(
+                    o.len() == block_rows.min(rows - r) * width,
+                    "{what}: a block of {} rows at row {r}",
+                    o.len() / width
+                );
+                assert_close(&format!("output {what}"), o, &out[*at..*at + o.len()]);
+                next += o.len();
+            }
+            assert_eq!(next, out.len(), "{what}: blocks cover every row");
+            assert!(got.input.is_none());
+            for l in 0..hn.sizes.len() - 1 {
+                assert_close(&format!("dW{l} {what}"), &got.weight[l], &want.weight[l]);
+                assert_close(&format!("db{l} {what}"), &got.bias[l], &want.bias[l]);
+            }
+            match &first {
+                None => first = Some(got),
+                Some(f) => {
+                    assert_eq!(f.weight, got.weight, "{what}: dW against 1 thread");
+                    assert_eq!(f.bias, got.bias, "{what}: db against 1 thread");
+                }
+            }
+        }
     }
 }
 
