@@ -415,7 +415,9 @@ impl Cql {
     /// The critic loss (TD errors plus the CQL(H) penalty of both critics, the same as the
     /// tensor path below computes with [`cql_penalty`]) and its gradients, with both
     /// critics run as one two-member host pass over the `B(1 + 3N)` rows
-    /// ([`cobimo_nn::host_mlp`]); the loss head is differentiated by hand: ∂/∂Q of the
+    /// ([`cobimo_nn::host_mlp::HostNet::train_pass_whole`]: blocks of rows forward, the head
+    /// on the whole output, blocks backward with their weight-gradient partials); the loss
+    /// head is differentiated by hand: ∂/∂Q of the
     /// temperature-scaled log-sum-exp is the softmax over the 3N values, times the
     /// penalty's weight over B. `None` where the tensors are not CPU f32.
     fn host_critic_step(
@@ -446,9 +448,6 @@ impl Cql {
         let mut tape = std::mem::take(&mut self.critic_tape);
         let result = with_host_slices(&tensors, |sl| {
             let net = host_net(&nets, &sizes, &sl[1..]);
-            net.forward(sl[0], rows, true, &mut tape);
-            let q_all = tape.output();
-            let mut dq = vec![0f32; 2 * rows];
             let mut out = HostCritic {
                 q_data_mean: [0.0; 2],
                 penalty: [0.0; 2],
@@ -457,43 +456,47 @@ impl Cql {
             };
             let inv_b = 1.0 / b as f32;
             let mut x = vec![0f32; 3 * n];
-            for c in 0..2 {
-                let q = &q_all[c * rows..(c + 1) * rows];
-                let d = &mut dq[c * rows..(c + 1) * rows];
-                let (mut mse, mut lse_sum, mut q_sum) = (0f64, 0f64, 0f64);
-                for i in 0..b {
-                    let err = q[i] - y[i];
-                    mse += (err * err) as f64;
-                    q_sum += q[i] as f64;
-                    d[i] = 2.0 * err * inv_b - weight * inv_b;
-                    // The 3N values of state i: uniform, current-policy, next-policy.
-                    let (rand, curr, next) = (b + i * n, b + b * n + i * n, b + 2 * b * n + i * n);
-                    for j in 0..n {
-                        x[j] = (q[rand + j] - log_u) / temp;
-                        x[n + j] = (q[curr + j] - logp_curr[i * n + j]) / temp;
-                        x[2 * n + j] = (q[next + j] - logp_next[i * n + j]) / temp;
+            // Every value of dq is written: the data rows and each state's 3N samples.
+            let head = |q_all: &[f32], dq: &mut [f32]| {
+                for c in 0..2 {
+                    let q = &q_all[c * rows..(c + 1) * rows];
+                    let d = &mut dq[c * rows..(c + 1) * rows];
+                    let (mut mse, mut lse_sum, mut q_sum) = (0f64, 0f64, 0f64);
+                    for i in 0..b {
+                        let err = q[i] - y[i];
+                        mse += (err * err) as f64;
+                        q_sum += q[i] as f64;
+                        d[i] = 2.0 * err * inv_b - weight * inv_b;
+                        // The 3N values of state i: uniform, current-policy, next-policy.
+                        let (rand, curr, next) =
+                            (b + i * n, b + b * n + i * n, b + 2 * b * n + i * n);
+                        for j in 0..n {
+                            x[j] = (q[rand + j] - log_u) / temp;
+                            x[n + j] = (q[curr + j] - logp_curr[i * n + j]) / temp;
+                            x[2 * n + j] = (q[next + j] - logp_next[i * n + j]) / temp;
+                        }
+                        let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+                        x.iter_mut().for_each(|v| *v = (*v - m).exp());
+                        let sum: f32 = x.iter().sum();
+                        lse_sum += ((sum.ln() + m) * temp) as f64;
+                        let w = weight * inv_b / sum;
+                        for j in 0..n {
+                            d[rand + j] = w * x[j];
+                            d[curr + j] = w * x[n + j];
+                            d[next + j] = w * x[2 * n + j];
+                        }
                     }
-                    let m = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-                    x.iter_mut().for_each(|v| *v = (*v - m).exp());
-                    let sum: f32 = x.iter().sum();
-                    lse_sum += ((sum.ln() + m) * temp) as f64;
-                    let w = weight * inv_b / sum;
-                    for j in 0..n {
-                        d[rand + j] = w * x[j];
-                        d[curr + j] = w * x[n + j];
-                        d[next + j] = w * x[2 * n + j];
-                    }
+                    let pen = cfg.cql_weight * (lse_sum - q_sum) / b as f64;
+                    let pen = match lagrange {
+                        Some((a, threshold)) => (pen - threshold) * a as f64,
+                        None => pen,
+                    };
+                    out.q_data_mean[c] = q_sum / b as f64;
+                    out.penalty[c] = pen as f32;
+                    out.loss += mse / b as f64 + pen;
                 }
-                let pen = cfg.cql_weight * (lse_sum - q_sum) / b as f64;
-                let pen = match lagrange {
-                    Some((a, threshold)) => (pen - threshold) * a as f64,
-                    None => pen,
-                };
-                out.q_data_mean[c] = q_sum / b as f64;
-                out.penalty[c] = pen as f32;
-                out.loss += mse / b as f64 + pen;
-            }
-            let g = net.backward(&mut tape, dq, false);
+            };
+            let (g, ()) = net.train_pass_whole(sl[0], rows, true, &mut tape, head);
             for c in 0..2 {
                 for l in 0..depth {
                     let (din, dout) = (sizes[l], sizes[l + 1]);

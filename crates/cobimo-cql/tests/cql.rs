@@ -180,19 +180,64 @@ fn saved(l: &mut dyn OfflineLearner) -> std::path::PathBuf {
 fn batched_update_equals_the_straightforward_one() {
     // On the CPU the batched update is the host critic pass with its hand-differentiated
     // penalty; both versions of the conservative weight.
-    for with_lagrange in [true, false] {
-        batched_equals_straightforward(with_lagrange);
+    // Batch 128: 128 × 31 critic rows, enough for the weight gradient's sum over rows in
+    // chunks.
+    for (with_lagrange, batch_size) in [(true, 32), (false, 32), (false, 128)] {
+        batched_equals_straightforward(with_lagrange, batch_size);
     }
 }
 
-fn batched_equals_straightforward(with_lagrange: bool) {
+/// The same seed gives the same weights whatever the thread count: the host passes split
+/// rows among threads, and no split may change a value (gemm rounds tiny products by
+/// another kernel; the bandit's two inputs make the critics' input-gradient products
+/// tiny).
+#[test]
+fn same_bytes_on_any_thread_count() {
+    let ds = bandit(2000);
+    let cfg = CqlConfig {
+        hidden: vec![32, 32],
+        ..Default::default()
+    };
+    let run = |threads: usize| -> Vec<Vec<u8>> {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+            let mut cql = Cql::new(1, 1, &cfg, 7, &Device::Cpu).unwrap();
+            for _ in 0..3 {
+                let b = sampler.sample(cfg.batch_size, cql.rng()).unwrap();
+                cql.update(&b).unwrap();
+            }
+            let dir = saved(&mut cql);
+            let mut files: Vec<_> = std::fs::read_dir(&dir)
+                .unwrap()
+                .map(|e| e.unwrap().path())
+                .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+                .collect();
+            files.sort();
+            assert!(!files.is_empty());
+            files.iter().map(|p| std::fs::read(p).unwrap()).collect()
+        })
+    };
+    let one = run(1);
+    for threads in [2, 3, 5] {
+        assert!(
+            run(threads) == one,
+            "{threads} threads: other weights than 1 thread's"
+        );
+    }
+}
+
+fn batched_equals_straightforward(with_lagrange: bool, batch_size: usize) {
     let ds = bandit(500);
     let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
     // Learning rates high enough that an error in any gradient shows within five
     // updates (the actor's through μ and log σ, the temperature's).
     let cfg = CqlConfig {
         hidden: vec![32, 32],
-        batch_size: 32,
+        batch_size,
         with_lagrange,
         actor_lr: 3e-2,
         alpha_lr: 3e-2,

@@ -76,6 +76,19 @@ fn same_seed_same_bytes_and_round_trip() {
     let (_, c, _) = bytes(4, "c");
     assert_eq!(a, b);
     assert_ne!(a, c);
+    // On any thread count: the fused layer op splits rows among threads, and no split
+    // may change a value.
+    for threads in [1, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let (_, t, _) = pool.install(|| bytes(3, &format!("threads-{threads}")));
+        assert!(
+            t == a,
+            "{threads} threads: other bytes than the default pool's"
+        );
+    }
     let loaded = Cvae::load(&d, &Device::Cpu).unwrap();
     let s = &ds.next_observations[..20];
     let x = m.sample(s, &mut ChaCha8Rng::seed_from_u64(9)).unwrap();

@@ -10,9 +10,15 @@
 //! by hand. `tests/host_mlp.rs` checks outputs and gradients against candle's autograd of
 //! the same network.
 //!
+//! [`HostNet::train_pass`] and [`HostNet::train_pass_whole`] run a whole training step —
+//! forward, the caller's loss head, backward — as one or two parallel sections with no
+//! barrier between layers (what the ensembles and CQL's critics use); [`HostNet::forward`]
+//! and [`HostNet::backward`] go layer by layer (the actor's loss, frozen critics).
+//!
 //! Every value is computed by one single-threaded gemm call or one sequential loop whose
-//! order does not depend on how the rows were split, so the results are the same bytes
-//! whatever the thread count.
+//! order does not depend on how the rows were split, and no split leaves gemm a product
+//! small enough for its differently rounding small-matrix kernel, so the results are the
+//! same bytes whatever the thread count.
 
 use candle_core::{DType, Storage, Tensor};
 use rayon::prelude::*;
@@ -101,6 +107,16 @@ impl Ptr {
     pub(crate) fn at(self, offset: usize) -> *mut f32 {
         self.0.wrapping_add(offset)
     }
+
+    /// The `len` values from `offset` on.
+    ///
+    /// # Safety
+    /// They lie within the buffer, which outlives `'x`, and nothing else reads or writes
+    /// them meanwhile.
+    unsafe fn slice<'x>(self, offset: usize, len: usize) -> &'x mut [f32] {
+        // SAFETY: the caller's contract.
+        unsafe { std::slice::from_raw_parts_mut(self.at(offset), len) }
+    }
 }
 
 /// A single-threaded product into `dst` (see [`gemm_into`]).
@@ -116,20 +132,35 @@ unsafe fn gemm_one(dst: *mut f32, m: usize, n: usize, k: usize, a: Mat, b: Mat, 
 /// tasks per thread, none under 32 rows, each a multiple of 16 rows (gemm's widest kernel;
 /// a ragged block runs a half-empty one).
 fn row_tasks(members: usize, rows: usize) -> Vec<(usize, usize, usize)> {
-    row_tasks_per(members, rows, 4)
+    row_tasks_per(members, rows, 4, 2)
 }
 
-fn row_tasks_per(members: usize, rows: usize, per_thread: usize) -> Vec<(usize, usize, usize)> {
+/// As [`row_tasks`], with blocks of at least `min_rows` rows (a ragged last block with
+/// fewer joins the one before). The split follows the thread count, and gemm computes a
+/// product of one row, or (with these operand layouts) of at most 256 outputs, by other
+/// kernels that round differently; so that the bytes do not depend on the thread count,
+/// every block has at least `min_rows` rows (chosen by the caller to stay clear of those
+/// kernels) or is all the rows.
+fn row_tasks_per(
+    members: usize,
+    rows: usize,
+    per_thread: usize,
+    min_rows: usize,
+) -> Vec<(usize, usize, usize)> {
     let threads = rayon::current_num_threads().max(1);
     let per_member = (per_thread * threads)
         .div_ceil(members)
         .clamp(1, rows.div_ceil(32).max(1));
-    let step = rows.div_ceil(per_member).next_multiple_of(16);
+    let step = rows.div_ceil(per_member).max(min_rows).next_multiple_of(16);
+    let mut starts: Vec<usize> = (0..rows).step_by(step).collect();
+    if starts.len() > 1 && rows - starts[starts.len() - 1] < min_rows {
+        starts.pop();
+    }
     (0..members)
         .flat_map(|e| {
-            (0..rows)
-                .step_by(step)
-                .map(move |r| (e, r, (r + step).min(rows)))
+            let starts = starts.clone();
+            let ends: Vec<usize> = starts.iter().skip(1).copied().chain([rows]).collect();
+            starts.into_iter().zip(ends).map(move |(a, b)| (e, a, b))
         })
         .collect()
 }
@@ -186,6 +217,9 @@ impl<'a> HostNet<'a> {
         tape.out.resize_with(depth, Vec::new);
         tape.sig.resize_with(depth - 1, Vec::new);
         let tasks = row_tasks(e, rows);
+        // A one-output layer's product has one column: gemm's small-matrix kernel takes
+        // it up to 256 rows, so its blocks are at least 257 rows or all of them.
+        let narrow_tasks = row_tasks_per(e, rows, 4, 257);
         let swish = self.act == Activation::Swish;
         for l in 0..depth {
             let (din, dout) = (self.sizes[l], self.sizes[l + 1]);
@@ -204,6 +238,7 @@ impl<'a> HostNet<'a> {
                 Ptr(std::ptr::null_mut())
             };
             let layer = &self.layers[l];
+            let tasks = if dout == 1 { &narrow_tasks } else { &tasks };
             tasks.par_iter().for_each(|&(m, r0, r1)| {
                 let at = (m * rows + r0) * dout;
                 let len = (r1 - r0) * dout;
@@ -275,7 +310,15 @@ impl<'a> HostNet<'a> {
         // (CQL's two critics: 4.4 updates/s with one block each, 5.4 with four).
         let threads = rayon::current_num_threads().max(1);
         let per = if e >= 2 * threads { 2 } else { 4 };
-        let row_blocks = row_tasks_per(e, n, per);
+        // The input-gradient products are [rows, din]: blocks of enough rows that none has
+        // 256 outputs or fewer (see row_tasks_per).
+        let narrowest = (0..depth)
+            .filter(|&l| l > 0 || want_input)
+            .map(|l| self.sizes[l])
+            .min()
+            .unwrap_or(1)
+            .max(1);
+        let row_blocks = row_tasks_per(e, n, per, 256 / narrowest + 1);
         // Many rows: the weight gradient's sum over rows runs as fixed chunks of rows
         // (partial products added in chunk order: the same bytes on any thread count), so
         // that no task repacks all of g; few rows: as blocks of the gradient's rows.
@@ -316,7 +359,7 @@ impl<'a> HostNet<'a> {
             let mut tasks: Vec<Task> = Vec::new();
             if want_params {
                 if k_chunks.is_empty() {
-                    let w_blocks = row_tasks_per(e, din, per);
+                    let w_blocks = row_tasks_per(e, din, per, 2);
                     tasks.extend(w_blocks.iter().map(|&(m, a, b)| Task::Weight(m, a, b)));
                 } else {
                     tasks
@@ -476,151 +519,27 @@ impl HostNet<'_> {
         block_rows: usize,
         head: impl Fn(HeadBlock<'_>) -> T + Sync,
     ) -> (HostGrads, Vec<T>) {
-        let (e, depth, n) = (self.members, self.depth(), rows);
-        assert_eq!(
-            input.len(),
-            n * self.sizes[0] * if shared { 1 } else { e },
-            "host MLP input size"
-        );
-        tape.rows = n;
-        tape.shared_input = shared;
-        tape.input.clear();
-        tape.input.extend_from_slice(input);
-        tape.out.resize_with(depth, Vec::new);
-        tape.sig.resize_with(depth - 1, Vec::new);
-        tape.grad.resize_with(depth, Vec::new);
-        let swish = self.act == Activation::Swish;
-        for l in 0..depth {
-            let len = e * n * self.sizes[l + 1];
-            resize(&mut tape.out[l], len);
-            resize(&mut tape.grad[l], len);
-            if l + 1 < depth {
-                resize(&mut tape.sig[l], if swish { len } else { 0 });
-            }
-        }
-        let step = block_rows.max(1);
-        let blocks: Vec<(usize, usize, usize)> = (0..e)
-            .flat_map(|m| (0..n).step_by(step).map(move |r| (m, r, (r + step).min(n))))
-            .collect();
-        let blocks_per_member = n.div_ceil(step);
-
-        let mut weight: Vec<Vec<f32>> = (0..depth)
-            .map(|l| uninit(e * self.sizes[l] * self.sizes[l + 1]))
-            .collect();
-        let mut bias: Vec<Vec<f32>> = (0..depth).map(|l| uninit(e * self.sizes[l + 1])).collect();
-        let dw: Vec<Ptr> = weight.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
-        let db: Vec<Ptr> = bias.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
-        let out: Vec<Ptr> = tape.out.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
-        let grad: Vec<Ptr> = tape.grad.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
-        let sig: Vec<Ptr> = tape.sig.iter_mut().map(|v| Ptr(v.as_mut_ptr())).collect();
-        let input = Ptr(tape.input.as_mut_ptr());
-        let sizes = &self.sizes;
-        let act = self.act;
-        // The input of layer l for member m, row r.
-        let layer_input = |l: usize, m: usize, r: usize| -> *const f32 {
-            let din = sizes[l];
-            if l == 0 {
-                input.at(if shared { r * din } else { (m * n + r) * din })
-            } else {
-                out[l - 1].at((m * n + r) * din)
-            }
-        };
-        // SAFETY (all slices below): tasks write disjoint (member, rows) ranges of buffers
-        // sized above, and read only what tasks before them (a block's own earlier layers,
-        // or a member's finished blocks) wrote.
-        let slice = |p: Ptr, at: usize, len: usize| unsafe {
-            std::slice::from_raw_parts_mut(p.at(at), len)
-        };
-        let block_task = |m: usize, r0: usize, r1: usize| -> T {
-            let nb = r1 - r0;
-            for l in 0..depth {
-                let (din, dout) = (sizes[l], sizes[l + 1]);
-                let hidden = l + 1 < depth;
-                let at = (m * n + r0) * dout;
-                let z = slice(out[l], at, nb * dout);
-                let w = Mat::rows(self.layers[l].weight[m].as_ptr(), dout);
-                // SAFETY: the input block is [nb, din], the weight [din, dout].
-                unsafe {
-                    gemm_one(
-                        z.as_mut_ptr(),
-                        nb,
-                        dout,
-                        din,
-                        Mat::rows(layer_input(l, m, r0), din),
-                        w,
-                        false,
-                    )
-                };
-                let s = if hidden && swish {
-                    slice(sig[l], at, nb * dout)
-                } else {
-                    &mut []
-                };
-                bias_act_forward(hidden.then_some(act), z, s, self.layers[l].bias[m]);
-            }
-            let dlast = sizes[depth];
-            let at = (m * n + r0) * dlast;
-            let value = head(HeadBlock {
-                member: m,
-                first_row: r0,
-                output: slice(out[depth - 1], at, nb * dlast),
-                grad: slice(grad[depth - 1], at, nb * dlast),
-            });
-            for l in (1..depth).rev() {
-                let (din, dout) = (sizes[l], sizes[l + 1]);
-                let g = Mat::rows(grad[l].at((m * n + r0) * dout), dout);
-                let wt = Mat::cols(self.layers[l].weight[m].as_ptr(), dout);
-                let at = (m * n + r0) * din;
-                let d = slice(grad[l - 1], at, nb * din);
-                // SAFETY: g [nb, dout], Wᵀ [dout, din] into the block's [nb, din].
-                unsafe { gemm_one(d.as_mut_ptr(), nb, din, dout, g, wt, false) };
-                let h = &*slice(out[l - 1], at, nb * din);
-                let s: &[f32] = if swish {
-                    slice(sig[l - 1], at, nb * din)
-                } else {
-                    &[]
-                };
-                act_backward(act, d, s, h);
-            }
-            value
-        };
-        let param_task = |l: usize, m: usize| {
-            let (din, dout) = (sizes[l], sizes[l + 1]);
-            let g = Mat::rows(grad[l].at(m * n * dout), dout);
-            // SAFETY: member m's block of dW; srcᵀ [din, n], g [n, dout].
-            unsafe {
-                gemm_one(
-                    dw[l].at(m * din * dout),
-                    din,
-                    dout,
-                    n,
-                    Mat::cols(layer_input(l, m, 0), din),
-                    g,
-                    false,
-                )
-            };
-            let acc = slice(db[l], m * dout, dout);
-            acc.fill(0.0);
-            for row in slice(grad[l], m * n * dout, n * dout).chunks_exact(dout) {
-                acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
-            }
-        };
+        let pass = BlockPass::new(self, input, rows, shared, tape, block_rows, false);
         let values: Vec<std::sync::Mutex<Option<T>>> =
-            blocks.iter().map(|_| std::sync::Mutex::new(None)).collect();
-        let pending: Vec<std::sync::atomic::AtomicUsize> = (0..e)
-            .map(|_| std::sync::atomic::AtomicUsize::new(blocks_per_member))
-            .collect();
-        let (block_task, param_task, values, pending) =
-            (&block_task, &param_task, &values, &pending);
+            pass.blocks.iter().map(|_| Default::default()).collect();
+        let pending = pass.pending();
+        let (pass_ref, head, values, pending) = (&pass, &head, &values, &pending);
         rayon::scope(|s| {
-            for (i, &(m, r0, r1)) in blocks.iter().enumerate() {
+            for (i, &(m, r0, r1)) in pass_ref.blocks.iter().enumerate() {
                 s.spawn(move |s| {
-                    let v = block_task(m, r0, r1);
+                    pass_ref.forward_block(m, r0, r1);
+                    // SAFETY: this task's own block.
+                    let (output, grad) = unsafe { pass_ref.last_layer(m, r0, r1) };
+                    let v = head(HeadBlock {
+                        member: m,
+                        first_row: r0,
+                        output,
+                        grad,
+                    });
                     *values[i].lock().expect("no task panicked") = Some(v);
-                    if pending[m].fetch_sub(1, std::sync::atomic::Ordering::AcqRel) == 1 {
-                        for l in 0..depth {
-                            s.spawn(move |_| param_task(l, m));
-                        }
+                    pass_ref.backward_block(m, r0, r1, None);
+                    if pending[m].fetch_sub(1, AcqRel) == 1 {
+                        pass_ref.spawn_member_params(s, m);
                     }
                 });
             }
@@ -634,14 +553,308 @@ impl HostNet<'_> {
                     .expect("every block ran")
             })
             .collect();
-        (
-            HostGrads {
-                weight,
-                bias,
-                input: None,
-            },
-            values,
-        )
+        (pass.finish(), values)
+    }
+
+    /// [`HostNet::train_pass`] for a loss head that needs the whole output at once (CQL's
+    /// log-sum-exp over each state's sampled actions, which lie far apart): the forward
+    /// chains of every block in one parallel section, `head` on the calling thread, then
+    /// the backward chains in a second. Blocks are [`K_CHUNK`] rows; with more than
+    /// 2·[`K_CHUNK`] rows each chain also forms its block's partial weight gradients
+    /// while its gradient rows are in cache, and once a member's blocks are done one task
+    /// per layer adds them in block order — the sums [`HostNet::backward`] forms, so the
+    /// bytes are its bytes (as they are for fewer rows, where one product per layer and
+    /// member spans all rows). `head` gets the output `[E, n, out]` and writes every value
+    /// of ∂loss/∂output.
+    pub fn train_pass_whole<R>(
+        &self,
+        input: &[f32],
+        rows: usize,
+        shared: bool,
+        tape: &mut Tape,
+        head: impl FnOnce(&[f32], &mut [f32]) -> R,
+    ) -> (HostGrads, R) {
+        let chunked = rows > 2 * K_CHUNK;
+        let pass = BlockPass::new(self, input, rows, shared, tape, K_CHUNK, chunked);
+        let pass_ref = &pass;
+        rayon::scope(|s| {
+            for &(m, r0, r1) in &pass_ref.blocks {
+                s.spawn(move |_| pass_ref.forward_block(m, r0, r1));
+            }
+        });
+        let value = {
+            // SAFETY: between the two parallel sections.
+            let (output, grad) = unsafe { pass.last_layer_all() };
+            head(output, grad)
+        };
+        let pending = pass.pending();
+        let pending = &pending;
+        rayon::scope(|s| {
+            for (i, &(m, r0, r1)) in pass_ref.blocks.iter().enumerate() {
+                s.spawn(move |s| {
+                    let chunk = chunked.then_some(i % pass_ref.blocks_per_member);
+                    pass_ref.backward_block(m, r0, r1, chunk);
+                    if pending[m].fetch_sub(1, AcqRel) == 1 {
+                        pass_ref.spawn_member_params(s, m);
+                    }
+                });
+            }
+        });
+        (pass.finish(), value)
+    }
+}
+
+use std::sync::atomic::{AtomicUsize, Ordering::AcqRel};
+
+/// The buffers of one [`HostNet::train_pass`] as raw pointers for its tasks, and what
+/// each task does. Tasks write disjoint (member, rows) ranges of buffers sized in
+/// [`BlockPass::new`], and read only what tasks before them wrote (a block's own earlier
+/// layers, a member's finished blocks).
+struct BlockPass<'p, 'a> {
+    net: &'p HostNet<'a>,
+    n: usize,
+    shared: bool,
+    blocks: Vec<(usize, usize, usize)>,
+    blocks_per_member: usize,
+    input: Ptr,
+    out: Vec<Ptr>,
+    sig: Vec<Ptr>,
+    grad: Vec<Ptr>,
+    /// The gradients handed back, and per layer the blocks' partial weight gradients
+    /// `[E, blocks, in, out]` when the sum over rows is chunked (else empty).
+    weight: Vec<Vec<f32>>,
+    bias: Vec<Vec<f32>>,
+    partial: Vec<Vec<f32>>,
+    dw: Vec<Ptr>,
+    db: Vec<Ptr>,
+    dp: Vec<Ptr>,
+}
+
+// SAFETY: the pointers address buffers that outlive every task, and tasks touch disjoint
+// ranges (see the struct's comment).
+unsafe impl Sync for BlockPass<'_, '_> {}
+
+// SAFETY (every `Ptr::slice` below): the ranges follow the struct's comment — a task's
+// own rows of member m, or a finished member's.
+impl<'p, 'a> BlockPass<'p, 'a> {
+    fn new(
+        net: &'p HostNet<'a>,
+        input: &[f32],
+        n: usize,
+        shared: bool,
+        tape: &mut Tape,
+        block_rows: usize,
+        chunked: bool,
+    ) -> Self {
+        let (e, depth) = (net.members, net.depth());
+        assert_eq!(
+            input.len(),
+            n * net.sizes[0] * if shared { 1 } else { e },
+            "host MLP input size"
+        );
+        tape.rows = n;
+        tape.shared_input = shared;
+        tape.input.clear();
+        tape.input.extend_from_slice(input);
+        tape.out.resize_with(depth, Vec::new);
+        tape.sig.resize_with(depth - 1, Vec::new);
+        tape.grad.resize_with(depth, Vec::new);
+        let swish = net.act == Activation::Swish;
+        for l in 0..depth {
+            let len = e * n * net.sizes[l + 1];
+            resize(&mut tape.out[l], len);
+            resize(&mut tape.grad[l], len);
+            if l + 1 < depth {
+                resize(&mut tape.sig[l], if swish { len } else { 0 });
+            }
+        }
+        let step = block_rows.max(1);
+        let blocks: Vec<(usize, usize, usize)> = (0..e)
+            .flat_map(|m| (0..n).step_by(step).map(move |r| (m, r, (r + step).min(n))))
+            .collect();
+        let blocks_per_member = n.div_ceil(step);
+        let params = |l: usize| net.sizes[l] * net.sizes[l + 1];
+        let mut weight: Vec<Vec<f32>> = (0..depth).map(|l| uninit(e * params(l))).collect();
+        let mut bias: Vec<Vec<f32>> = (0..depth).map(|l| uninit(e * net.sizes[l + 1])).collect();
+        let mut partial: Vec<Vec<f32>> = (0..depth)
+            .map(|l| {
+                if chunked {
+                    uninit(e * blocks_per_member * params(l))
+                } else {
+                    Vec::new()
+                }
+            })
+            .collect();
+        let ptrs = |v: &mut Vec<Vec<f32>>| v.iter_mut().map(|b| Ptr(b.as_mut_ptr())).collect();
+        BlockPass {
+            net,
+            n,
+            shared,
+            blocks,
+            blocks_per_member,
+            input: Ptr(tape.input.as_mut_ptr()),
+            out: ptrs(&mut tape.out),
+            sig: ptrs(&mut tape.sig),
+            grad: ptrs(&mut tape.grad),
+            dw: ptrs(&mut weight),
+            db: ptrs(&mut bias),
+            dp: ptrs(&mut partial),
+            weight,
+            bias,
+            partial,
+        }
+    }
+
+    /// Blocks still to run, per member.
+    fn pending(&self) -> Vec<AtomicUsize> {
+        (0..self.net.members)
+            .map(|_| AtomicUsize::new(self.blocks_per_member))
+            .collect()
+    }
+
+    /// The input of layer `l` for member `m` from row `r`.
+    fn layer_input(&self, l: usize, m: usize, r: usize) -> *const f32 {
+        let din = self.net.sizes[l];
+        if l > 0 {
+            self.out[l - 1].at((m * self.n + r) * din)
+        } else if self.shared {
+            self.input.at(r * din)
+        } else {
+            self.input.at((m * self.n + r) * din)
+        }
+    }
+
+    /// Rows r0..r1 of member m through every layer.
+    fn forward_block(&self, m: usize, r0: usize, r1: usize) {
+        let (net, nb) = (self.net, r1 - r0);
+        let depth = net.depth();
+        let swish = net.act == Activation::Swish;
+        for l in 0..depth {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let hidden = l + 1 < depth;
+            let at = (m * self.n + r0) * dout;
+            let z = unsafe { self.out[l].slice(at, nb * dout) };
+            let w = Mat::rows(net.layers[l].weight[m].as_ptr(), dout);
+            // SAFETY: the input block is [nb, din], the weight [din, dout].
+            unsafe {
+                gemm_one(
+                    z.as_mut_ptr(),
+                    nb,
+                    dout,
+                    din,
+                    Mat::rows(self.layer_input(l, m, r0), din),
+                    w,
+                    false,
+                )
+            };
+            let s = if hidden && swish {
+                unsafe { self.sig[l].slice(at, nb * dout) }
+            } else {
+                &mut []
+            };
+            bias_act_forward(hidden.then_some(net.act), z, s, net.layers[l].bias[m]);
+        }
+    }
+
+    /// The output and its gradient on rows r0..r1 of member m.
+    ///
+    /// # Safety
+    /// Only the task of that block may hold them, and not beyond the pass.
+    unsafe fn last_layer<'x>(&self, m: usize, r0: usize, r1: usize) -> (&'x [f32], &'x mut [f32]) {
+        let (depth, width) = (self.net.depth(), *self.net.sizes.last().expect("layers"));
+        let (at, len) = ((m * self.n + r0) * width, (r1 - r0) * width);
+        (unsafe { self.out[depth - 1].slice(at, len) }, unsafe {
+            self.grad[depth - 1].slice(at, len)
+        })
+    }
+
+    /// The whole output and its gradient.
+    ///
+    /// # Safety
+    /// Only while no task runs, and not beyond the pass.
+    unsafe fn last_layer_all<'x>(&self) -> (&'x [f32], &'x mut [f32]) {
+        let (depth, width) = (self.net.depth(), *self.net.sizes.last().expect("layers"));
+        let len = self.net.members * self.n * width;
+        (unsafe { self.out[depth - 1].slice(0, len) }, unsafe {
+            self.grad[depth - 1].slice(0, len)
+        })
+    }
+
+    /// The input-gradient chain of rows r0..r1 of member m, from the output's gradient
+    /// down to the first layer's; with `chunk`, also each layer's partial weight gradient
+    /// over these rows (block `chunk` of the member).
+    fn backward_block(&self, m: usize, r0: usize, r1: usize, chunk: Option<usize>) {
+        let (net, nb, n) = (self.net, r1 - r0, self.n);
+        let swish = net.act == Activation::Swish;
+        for l in (0..net.depth()).rev() {
+            let (din, dout) = (net.sizes[l], net.sizes[l + 1]);
+            let g = Mat::rows(self.grad[l].at((m * n + r0) * dout), dout);
+            if let Some(c) = chunk {
+                let at = ((m * self.blocks_per_member + c) * din) * dout;
+                // Columns r0.. of srcᵀ are rows r0.. of the source.
+                let src = Mat::cols(self.layer_input(l, m, r0), din);
+                // SAFETY: block c's own partial; srcᵀ [din, nb], g [nb, dout].
+                unsafe { gemm_one(self.dp[l].at(at), din, dout, nb, src, g, false) };
+            }
+            if l == 0 {
+                break;
+            }
+            let wt = Mat::cols(net.layers[l].weight[m].as_ptr(), dout);
+            let at = (m * n + r0) * din;
+            let d = unsafe { self.grad[l - 1].slice(at, nb * din) };
+            // SAFETY: g [nb, dout], Wᵀ [dout, din] into the block's [nb, din].
+            unsafe { gemm_one(d.as_mut_ptr(), nb, din, dout, g, wt, false) };
+            let h = &*unsafe { self.out[l - 1].slice(at, nb * din) };
+            let s: &[f32] = if swish {
+                unsafe { self.sig[l - 1].slice(at, nb * din) }
+            } else {
+                &[]
+            };
+            act_backward(net.act, d, s, h);
+        }
+    }
+
+    /// One task per layer for member m's weight and bias gradients, once its blocks are
+    /// done.
+    fn spawn_member_params<'s>(&'s self, s: &rayon::Scope<'s>, m: usize) {
+        for l in 0..self.net.depth() {
+            s.spawn(move |_| self.member_params(l, m));
+        }
+    }
+
+    /// Layer l's weight gradient of member m over all its rows — the sum of its blocks'
+    /// partials in block order where chunked, else one product — and its bias gradient.
+    fn member_params(&self, l: usize, m: usize) {
+        let (din, dout, n) = (self.net.sizes[l], self.net.sizes[l + 1], self.n);
+        let per = din * dout;
+        let dw = unsafe { self.dw[l].slice(m * per, per) };
+        if self.partial[l].is_empty() {
+            let g = Mat::rows(self.grad[l].at(m * n * dout), dout);
+            let src = Mat::cols(self.layer_input(l, m, 0), din);
+            // SAFETY: member m's block of dW; srcᵀ [din, n], g [n, dout].
+            unsafe { gemm_one(dw.as_mut_ptr(), din, dout, n, src, g, false) };
+        } else {
+            let parts = &self.partial[l][m * self.blocks_per_member * per..];
+            dw.copy_from_slice(&parts[..per]);
+            for c in 1..self.blocks_per_member {
+                let p = &parts[c * per..(c + 1) * per];
+                dw.iter_mut().zip(p).for_each(|(a, v)| *a += v);
+            }
+        }
+        let acc = unsafe { self.db[l].slice(m * dout, dout) };
+        acc.fill(0.0);
+        let g = unsafe { self.grad[l].slice(m * n * dout, n * dout) };
+        for row in g.chunks_exact(dout) {
+            acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+        }
+    }
+
+    fn finish(self) -> HostGrads {
+        HostGrads {
+            weight: self.weight,
+            bias: self.bias,
+            input: None,
+        }
     }
 }
 

@@ -423,9 +423,16 @@ fn batched_gemm(
         }
     };
     // As many row blocks per member as threads, so that the tasks divide evenly whatever
-    // the member count; none smaller than 32 rows.
-    let blocks = threads.clamp(1, m.div_ceil(32).max(1));
-    let rows_per = m.div_ceil(blocks);
+    // the member count; none smaller than 32 rows, nor so small that gemm would take its
+    // small-matrix kernel (at most 256 outputs), whose rounding differs: the split follows
+    // the thread count, the bytes must not.
+    let min_rows = (256 / n + 1).max(32);
+    let mut blocks = threads.clamp(1, (m / min_rows).max(1));
+    let mut rows_per = m.div_ceil(blocks);
+    while blocks > 1 && m - (m.div_ceil(rows_per) - 1) * rows_per < min_rows {
+        blocks -= 1;
+        rows_per = m.div_ceil(blocks);
+    }
     dst.par_chunks_mut(m * n)
         .enumerate()
         .flat_map(|(e, d)| {

@@ -130,7 +130,8 @@ fn check(members: usize, sizes: &[usize], act: Activation, rows: usize, shared: 
 
 /// [`HostNet::train_pass`] with a head that hands back `grad_out`: the layer-by-layer
 /// passes' output exactly and their parameter gradients to rounding, the head called once
-/// per block, in order, with that block's output, and the same bytes on any thread count.
+/// per block, in order, with that block's output, and the same bytes on any thread count;
+/// then [`HostNet::train_pass_whole`] likewise.
 #[allow(clippy::too_many_arguments)]
 fn check_train_pass(
     hn: &HostNet,
@@ -184,6 +185,41 @@ fn check_train_pass(
                     assert_eq!(f.weight, got.weight, "{what}: dW against 1 thread");
                     assert_eq!(f.bias, got.bias, "{what}: db against 1 thread");
                 }
+            }
+        }
+    }
+    // The whole-output head: the layer-by-layer passes' bytes where they chunk the
+    // weight gradient's sum over rows (the same partials, added in the same order), close
+    // elsewhere; the same bytes on any thread count.
+    let mut first: Option<cobimo_nn::host_mlp::HostGrads> = None;
+    for threads in [1, 2, 3] {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        let mut tape = Tape::default();
+        let (got, seen) = pool.install(|| {
+            hn.train_pass_whole(x, rows, shared, &mut tape, |o, g| {
+                g.copy_from_slice(grad_out);
+                o.to_vec()
+            })
+        });
+        let what = format!("train_pass_whole ({threads} threads) {what}");
+        assert_eq!(seen, out, "{what}: output");
+        for l in 0..hn.sizes.len() - 1 {
+            if rows > 2048 {
+                assert_eq!(got.weight[l], want.weight[l], "{what}: dW{l}");
+                assert_eq!(got.bias[l], want.bias[l], "{what}: db{l}");
+            } else {
+                assert_close(&format!("dW{l} {what}"), &got.weight[l], &want.weight[l]);
+                assert_close(&format!("db{l} {what}"), &got.bias[l], &want.bias[l]);
+            }
+        }
+        match &first {
+            None => first = Some(got),
+            Some(f) => {
+                assert_eq!(f.weight, got.weight, "{what}: dW against 1 thread");
+                assert_eq!(f.bias, got.bias, "{what}: db against 1 thread");
             }
         }
     }
