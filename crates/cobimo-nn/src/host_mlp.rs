@@ -306,8 +306,9 @@ impl<'a> HostNet<'a> {
         let mut g = grad_out;
         // Backward has two products per member in each section: with many members, one
         // task of each per member balances the threads as well as blocks would, with less
-        // repacking (ensemble 43.4 → 43.9 steps/s); with few, blocks are still needed
-        // (CQL's two critics: 4.4 updates/s with one block each, 5.4 with four).
+        // repacking (the ensemble, when it trained through here: 43.4 → 43.9 steps/s); with
+        // few, blocks are still needed (CQL's two critics, likewise: 4.4 updates/s with one
+        // block each, 5.4 with four).
         let threads = rayon::current_num_threads().max(1);
         let per = if e >= 2 * threads { 2 } else { 4 };
         // The input-gradient products are [rows, din]: blocks of enough rows that none has
