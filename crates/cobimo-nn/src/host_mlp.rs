@@ -185,6 +185,23 @@ impl<'a> HostNet<'a> {
         self.sizes.len() - 1
     }
 
+    /// Puts `input` (`[E, n, in]`, or `[n, in]` when `shared`) on the tape and gives it a
+    /// buffer slot per layer.
+    fn start(&self, tape: &mut Tape, input: &[f32], rows: usize, shared: bool) {
+        let e = self.members;
+        assert_eq!(
+            input.len(),
+            rows * self.sizes[0] * if shared { 1 } else { e },
+            "host MLP input size"
+        );
+        tape.rows = rows;
+        tape.shared_input = shared;
+        tape.input.clear();
+        tape.input.extend_from_slice(input);
+        tape.out.resize_with(self.depth(), Vec::new);
+        tape.sig.resize_with(self.depth() - 1, Vec::new);
+    }
+
     /// The input of layer `l` for member `e`, `[n, sizes[l]]`.
     fn layer_input(&self, tape: &Tape, l: usize, e: usize) -> *const f32 {
         let n = tape.rows;
@@ -204,18 +221,7 @@ impl<'a> HostNet<'a> {
     /// `shared`), filling `tape`.
     pub fn forward(&self, input: &[f32], rows: usize, shared: bool, tape: &mut Tape) {
         let (e, depth) = (self.members, self.depth());
-        let width_in = self.sizes[0];
-        assert_eq!(
-            input.len(),
-            rows * width_in * if shared { 1 } else { e },
-            "host MLP input size"
-        );
-        tape.rows = rows;
-        tape.shared_input = shared;
-        tape.input.clear();
-        tape.input.extend_from_slice(input);
-        tape.out.resize_with(depth, Vec::new);
-        tape.sig.resize_with(depth - 1, Vec::new);
+        self.start(tape, input, rows, shared);
         let tasks = row_tasks(e, rows);
         // A one-output layer's product has one column: gemm's small-matrix kernel takes
         // it up to 256 rows, so its blocks are at least 257 rows or all of them.
@@ -648,17 +654,7 @@ impl<'p, 'a> BlockPass<'p, 'a> {
         chunked: bool,
     ) -> Self {
         let (e, depth) = (net.members, net.depth());
-        assert_eq!(
-            input.len(),
-            n * net.sizes[0] * if shared { 1 } else { e },
-            "host MLP input size"
-        );
-        tape.rows = n;
-        tape.shared_input = shared;
-        tape.input.clear();
-        tape.input.extend_from_slice(input);
-        tape.out.resize_with(depth, Vec::new);
-        tape.sig.resize_with(depth - 1, Vec::new);
+        net.start(tape, input, n, shared);
         tape.grad.resize_with(depth, Vec::new);
         let swish = net.act == Activation::Swish;
         for l in 0..depth {

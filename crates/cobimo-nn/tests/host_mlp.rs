@@ -128,6 +128,43 @@ fn check(members: usize, sizes: &[usize], act: Activation, rows: usize, shared: 
     }
 }
 
+/// `f` on a pool of `threads` threads.
+fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+        .install(f)
+}
+
+/// Every layer's gradients close to `want`'s, byte for byte where `exact`; and the same
+/// bytes as the first thread count's (kept in `first`).
+fn check_grads(
+    got: cobimo_nn::host_mlp::HostGrads,
+    want: &cobimo_nn::host_mlp::HostGrads,
+    exact: bool,
+    first: &mut Option<cobimo_nn::host_mlp::HostGrads>,
+    what: &str,
+) {
+    assert!(got.input.is_none());
+    for l in 0..want.weight.len() {
+        if exact {
+            assert_eq!(got.weight[l], want.weight[l], "{what}: dW{l}");
+            assert_eq!(got.bias[l], want.bias[l], "{what}: db{l}");
+        } else {
+            assert_close(&format!("dW{l} {what}"), &got.weight[l], &want.weight[l]);
+            assert_close(&format!("db{l} {what}"), &got.bias[l], &want.bias[l]);
+        }
+    }
+    match first {
+        None => *first = Some(got),
+        Some(f) => {
+            assert_eq!(f.weight, got.weight, "{what}: dW against 1 thread");
+            assert_eq!(f.bias, got.bias, "{what}: db against 1 thread");
+        }
+    }
+}
+
 /// [`HostNet::train_pass`] with a head that hands back `grad_out`: the layer-by-layer
 /// passes' output exactly and their parameter gradients to rounding, the head called once
 /// per block, in order, with that block's output, and the same bytes on any thread count;
@@ -147,12 +184,8 @@ fn check_train_pass(
     for block_rows in [1, 16, 128] {
         let mut first: Option<cobimo_nn::host_mlp::HostGrads> = None;
         for threads in [1, 2, 3] {
-            let pool = rayon::ThreadPoolBuilder::new()
-                .num_threads(threads)
-                .build()
-                .unwrap();
             let mut tape = Tape::default();
-            let (got, blocks) = pool.install(|| {
+            let (got, blocks) = in_pool(threads, || {
                 hn.train_pass(x, rows, shared, &mut tape, block_rows, |blk| {
                     let at = (blk.member * rows + blk.first_row) * width;
                     blk.grad
@@ -174,18 +207,7 @@ fn check_train_pass(
                 next += o.len();
             }
             assert_eq!(next, out.len(), "{what}: blocks cover every row");
-            assert!(got.input.is_none());
-            for l in 0..hn.sizes.len() - 1 {
-                assert_close(&format!("dW{l} {what}"), &got.weight[l], &want.weight[l]);
-                assert_close(&format!("db{l} {what}"), &got.bias[l], &want.bias[l]);
-            }
-            match &first {
-                None => first = Some(got),
-                Some(f) => {
-                    assert_eq!(f.weight, got.weight, "{what}: dW against 1 thread");
-                    assert_eq!(f.bias, got.bias, "{what}: db against 1 thread");
-                }
-            }
+            check_grads(got, want, false, &mut first, &what);
         }
     }
     // The whole-output head: the layer-by-layer passes' bytes where they chunk the
@@ -193,12 +215,8 @@ fn check_train_pass(
     // elsewhere; the same bytes on any thread count.
     let mut first: Option<cobimo_nn::host_mlp::HostGrads> = None;
     for threads in [1, 2, 3] {
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(threads)
-            .build()
-            .unwrap();
         let mut tape = Tape::default();
-        let (got, seen) = pool.install(|| {
+        let (got, seen) = in_pool(threads, || {
             hn.train_pass_whole(x, rows, shared, &mut tape, |o, g| {
                 g.copy_from_slice(grad_out);
                 o.to_vec()
@@ -206,22 +224,7 @@ fn check_train_pass(
         });
         let what = format!("train_pass_whole ({threads} threads) {what}");
         assert_eq!(seen, out, "{what}: output");
-        for l in 0..hn.sizes.len() - 1 {
-            if rows > 2048 {
-                assert_eq!(got.weight[l], want.weight[l], "{what}: dW{l}");
-                assert_eq!(got.bias[l], want.bias[l], "{what}: db{l}");
-            } else {
-                assert_close(&format!("dW{l} {what}"), &got.weight[l], &want.weight[l]);
-                assert_close(&format!("db{l} {what}"), &got.bias[l], &want.bias[l]);
-            }
-        }
-        match &first {
-            None => first = Some(got),
-            Some(f) => {
-                assert_eq!(f.weight, got.weight, "{what}: dW against 1 thread");
-                assert_eq!(f.bias, got.bias, "{what}: db against 1 thread");
-            }
-        }
+        check_grads(got, want, rows > 2048, &mut first, &what);
     }
 }
 
