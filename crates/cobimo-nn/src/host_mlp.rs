@@ -20,6 +20,8 @@
 //! small enough for its differently rounding small-matrix kernel, so the results are the
 //! same bytes whatever the thread count.
 
+use std::sync::atomic::{AtomicUsize, Ordering::AcqRel};
+
 use candle_core::{DType, Storage, Tensor};
 use rayon::prelude::*;
 
@@ -570,9 +572,9 @@ impl HostNet<'_> {
     /// 2·[`K_CHUNK`] rows each chain also forms its block's partial weight gradients
     /// while its gradient rows are in cache, and once a member's blocks are done one task
     /// per layer adds them in block order — the sums [`HostNet::backward`] forms, so the
-    /// bytes are its bytes (as they are for fewer rows, where one product per layer and
-    /// member spans all rows). `head` gets the output `[E, n, out]` and writes every value
-    /// of ∂loss/∂output.
+    /// bytes are its bytes (with fewer rows one product per layer and member spans all
+    /// rows). `head` gets the output `[E, n, out]` and writes every value of
+    /// ∂loss/∂output.
     pub fn train_pass_whole<R>(
         &self,
         input: &[f32],
@@ -610,8 +612,6 @@ impl HostNet<'_> {
         (pass.finish(), value)
     }
 }
-
-use std::sync::atomic::{AtomicUsize, Ordering::AcqRel};
 
 /// The buffers of one [`HostNet::train_pass`] as raw pointers for its tasks, and what
 /// each task does. Tasks write disjoint (member, rows) ranges of buffers sized in
