@@ -16,6 +16,12 @@ code computes, on the same shapes, threads and repeat scheme.
   (actor and temperature first, one no-grad actor pass for the target and both penalty
   groups, one critic pass per critic over data + uniform + current + next actions).
 
+- td3bc_updates_per_s, iql_updates_per_s: one update as CORL's `td3_bc.py` and `iql.py`
+  write it, at their defaults (256-256, batch 256).
+- bcq_updates_per_s: one update of BCQ's authors' `BCQ.py` (batch 100).
+- bear_updates_per_s: one BEAR update past its warm-up, as cobimo-cql computes it, at
+  d3rlpy's defaults.
+
 --device cuda runs the same workloads on a GPU (`scripts/device-bench.sh`).
 
 Prints one line per figure and, with --json FILE, writes the figures as objects with
@@ -233,6 +239,252 @@ class Cql:
                     pt.mul_(1 - tau).add_(pq, alpha=tau)
 
 
+def polyak(target, source, tau):
+    with torch.no_grad():
+        for pt, ps in zip(target.parameters(), source.parameters()):
+            pt.mul_(1 - tau).add_(ps, alpha=tau)
+
+
+def copy_of(net):
+    import copy
+    t = copy.deepcopy(net)
+    t.requires_grad_(False)
+    return t
+
+
+class Td3Bc:
+    """TD3+BC as CORL's `td3_bc.py` writes it (the authors' algorithm): 256-256, lr 3e-4."""
+
+    def __init__(self, od, ad, hidden=(256, 256)):
+        self.actor = torch.nn.Sequential(mlp([od, *hidden, ad]), torch.nn.Tanh())
+        self.actor_t = copy_of(self.actor)
+        self.q = [mlp([od + ad, *hidden, 1]) for _ in range(2)]
+        self.q_t = [copy_of(q) for q in self.q]
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.it = 0
+
+    def update(self, s, a, r, s2, d, gamma=0.99, tau=0.005, alpha=2.5):
+        self.it += 1
+        with torch.no_grad():
+            noise = (torch.randn_like(a) * 0.2).clamp(-0.5, 0.5)
+            a2 = (self.actor_t(s2) + noise).clamp(-1, 1)
+            x2 = torch.cat([s2, a2], 1)
+            q2 = torch.min(self.q_t[0](x2), self.q_t[1](x2)).squeeze(1)
+            y = r + (1 - d) * gamma * q2
+        x = torch.cat([s, a], 1)
+        loss = F.mse_loss(self.q[0](x).squeeze(1), y) + F.mse_loss(self.q[1](x).squeeze(1), y)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        if self.it % 2 == 0:
+            pi = self.actor(s)
+            q = self.q[0](torch.cat([s, pi], 1))
+            lmbda = alpha / q.abs().mean().detach()
+            actor_loss = -lmbda * q.mean() + F.mse_loss(pi, a)
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            self.actor_opt.step()
+            for t, q in zip(self.q_t, self.q):
+                polyak(t, q, tau)
+            polyak(self.actor_t, self.actor, tau)
+
+
+class Iql:
+    """IQL as CORL's `iql.py` writes it: twin Q, V, Gaussian actor with a
+    state-independent log-std, cosine-decayed actor rate; V, then Q, then the actor."""
+
+    def __init__(self, od, ad, hidden=(256, 256), steps=1_000_000):
+        self.q = [mlp([od + ad, *hidden, 1]) for _ in range(2)]
+        self.q_t = [copy_of(q) for q in self.q]
+        self.v = mlp([od, *hidden, 1])
+        self.actor = torch.nn.Sequential(mlp([od, *hidden, ad]), torch.nn.Tanh())
+        self.log_std = torch.zeros(ad, requires_grad=True)
+        self.q_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.v_opt = torch.optim.Adam(self.v.parameters(), lr=3e-4)
+        self.actor_opt = torch.optim.Adam([*self.actor.parameters(), self.log_std], lr=3e-4)
+        self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, steps)
+
+    def update(self, s, a, r, s2, d, gamma=0.99, tau=0.005, expectile=0.7, beta=3.0):
+        x = torch.cat([s, a], 1)
+        with torch.no_grad():
+            target_q = torch.min(self.q_t[0](x), self.q_t[1](x)).squeeze(1)
+            next_v = self.v(s2).squeeze(1)
+        v = self.v(s).squeeze(1)
+        adv = target_q - v
+        v_loss = (torch.abs(expectile - (adv < 0).float()) * adv ** 2).mean()
+        self.v_opt.zero_grad()
+        v_loss.backward()
+        self.v_opt.step()
+        y = r + (1 - d) * gamma * next_v
+        q_loss = sum(F.mse_loss(q(x).squeeze(1), y) for q in self.q) / 2
+        self.q_opt.zero_grad()
+        q_loss.backward()
+        self.q_opt.step()
+        for t, q in zip(self.q_t, self.q):
+            polyak(t, q, tau)
+        w = torch.exp(beta * adv.detach()).clamp(max=100.0)
+        dist = torch.distributions.Normal(self.actor(s), self.log_std.clamp(-20, 2).exp())
+        actor_loss = (w * -dist.log_prob(a).sum(-1)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        self.sched.step()
+
+
+class Vae(torch.nn.Module):
+    """BCQ's VAE (750-750, latent 2|A|), as its authors' `BCQ.py`."""
+
+    def __init__(self, od, ad, hidden=(750, 750)):
+        super().__init__()
+        self.ld = 2 * ad
+        self.enc = mlp([od + ad, *hidden, 2 * self.ld])
+        self.dec = mlp([od + self.ld, *hidden, ad])
+
+    def forward(self, s, a):
+        h = self.enc(torch.cat([s, a], 1))
+        mean, log_std = h[:, :self.ld], h[:, self.ld:].clamp(-4, 15)
+        std = log_std.exp()
+        z = mean + std * torch.randn_like(std)
+        return self.decode(s, z), mean, std
+
+    def decode(self, s, z=None):
+        if z is None:
+            z = torch.randn(s.shape[0], self.ld).clamp(-0.5, 0.5)
+        return torch.tanh(self.dec(torch.cat([s, z], 1)))
+
+    def loss(self, s, a):
+        rec, mean, std = self(s, a)
+        kl = -0.5 * (1 + torch.log(std.pow(2)) - mean.pow(2) - std.pow(2)).mean()
+        return F.mse_loss(rec, a) + 0.5 * kl
+
+
+class Bcq:
+    """BCQ as its authors' `BCQ.py`: VAE 750-750, perturbation and critics 400-300,
+    lr 1e-3, batch 100, 10 proposals per next state, λ = 0.75, Φ = 0.05."""
+
+    def __init__(self, od, ad):
+        self.actor = mlp([od + ad, 400, 300, ad])
+        self.actor_t = copy_of(self.actor)
+        self.q = [mlp([od + ad, 400, 300, 1]) for _ in range(2)]
+        self.q_t = [copy_of(q) for q in self.q]
+        self.vae = Vae(od, ad)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-3)
+        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=1e-3)
+        self.vae_opt = torch.optim.Adam(self.vae.parameters(), lr=1e-3)
+
+    def perturb(self, net, s, a, phi=0.05):
+        return (a + phi * torch.tanh(net(torch.cat([s, a], 1)))).clamp(-1, 1)
+
+    def update(self, s, a, r, s2, d, gamma=0.99, tau=0.005, lmbda=0.75, n=10):
+        vae_loss = self.vae.loss(s, a)
+        self.vae_opt.zero_grad()
+        vae_loss.backward()
+        self.vae_opt.step()
+        with torch.no_grad():
+            s2r = torch.repeat_interleave(s2, n, 0)
+            a2 = self.perturb(self.actor_t, s2r, self.vae.decode(s2r))
+            x2 = torch.cat([s2r, a2], 1)
+            q1, q2 = self.q_t[0](x2), self.q_t[1](x2)
+            tq = lmbda * torch.min(q1, q2) + (1 - lmbda) * torch.max(q1, q2)
+            tq = tq.reshape(s.shape[0], -1).max(1)[0]
+            y = r + (1 - d) * gamma * tq
+        x = torch.cat([s, a], 1)
+        loss = F.mse_loss(self.q[0](x).squeeze(1), y) + F.mse_loss(self.q[1](x).squeeze(1), y)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        with torch.no_grad():
+            sampled = self.vae.decode(s)
+        pert = self.perturb(self.actor, s, sampled)
+        actor_loss = -self.q[0](torch.cat([s, pert], 1)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        for t, q in zip(self.q_t, self.q):
+            polyak(t, q, tau)
+        polyak(self.actor_t, self.actor, tau)
+
+
+class Bear:
+    """BEAR as cobimo-cql's `Bear::update` computes it (d3rlpy's defaults): tanh-Gaussian
+    actor and twin critics 256-256, BCQ's VAE as imitator, 10 target samples, 4 MMD samples
+    (Laplacian, σ = 20), learned temperature and multiplier; past the warm-up."""
+
+    def __init__(self, od, ad, hidden=(256, 256)):
+        self.ad = ad
+        self.actor = mlp([od, *hidden, 2 * ad])
+        self.q = [mlp([od + ad, *hidden, 1]) for _ in range(2)]
+        self.q_t = [copy_of(q) for q in self.q]
+        self.vae = Vae(od, ad)
+        self.log_temp = torch.zeros(1, requires_grad=True)
+        self.log_mult = torch.zeros(1, requires_grad=True)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-4)
+        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.vae_opt = torch.optim.Adam(self.vae.parameters(), lr=3e-4)
+        self.temp_opt = torch.optim.Adam([self.log_temp], lr=1e-4)
+        self.mult_opt = torch.optim.Adam([self.log_mult], lr=1e-3)
+
+    def sample(self, s):
+        h = self.actor(s)
+        mu, log_std = h[:, :self.ad], h[:, self.ad:].clamp(-20, 2)
+        eps = torch.randn_like(mu)
+        u = mu + log_std.exp() * eps
+        logp = (-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)
+                - 2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), logp, u
+
+    def update(self, s, a, r, s2, d, gamma=0.99, tau=0.005, lmbda=0.75, n=10, k=4):
+        b = s.shape[0]
+        vae_loss = self.vae.loss(s, a)
+        self.vae_opt.zero_grad()
+        vae_loss.backward()
+        self.vae_opt.step()
+        temp = self.log_temp.exp().detach()
+        with torch.no_grad():
+            s2r = torch.repeat_interleave(s2, n, 0)
+            a2, logp2, _ = self.sample(s2r)
+            x2 = torch.cat([s2r, a2], 1)
+            q1, q2 = self.q_t[0](x2), self.q_t[1](x2)
+            tq = (lmbda * torch.min(q1, q2) + (1 - lmbda) * torch.max(q1, q2)).view(b, n)
+            best = tq.argmax(1, keepdim=True)
+            v2 = tq.gather(1, best).squeeze(1) - temp * logp2.view(b, n).gather(1, best).squeeze(1)
+            y = r + (1 - d) * gamma * v2
+        x = torch.cat([s, a], 1)
+        loss = F.mse_loss(self.q[0](x).squeeze(1), y) + F.mse_loss(self.q[1](x).squeeze(1), y)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        sr = torch.repeat_interleave(s, k, 0)
+        with torch.no_grad():
+            z = torch.randn(b * k, self.vae.ld).clamp(-0.5, 0.5)
+            behaviour = self.vae.dec(torch.cat([sr, z], 1)).view(b, k, self.ad)
+        _, _, raw = self.sample(sr)
+        raw = raw.view(b, k, self.ad)
+        kern = lambda x, y: torch.exp(-(x.unsqueeze(2) - y.unsqueeze(1)).abs().sum(-1) / 40.0).mean((1, 2))
+        dist = (kern(raw, raw) - 2 * kern(raw, behaviour) + kern(behaviour, behaviour) + 1e-6).sqrt()
+        mult = self.log_mult.exp()
+        a_pi, logp, _ = self.sample(s)
+        xa = torch.cat([s, a_pi], 1)
+        q_pi = torch.min(self.q[0](xa), self.q[1](xa)).squeeze(1)
+        actor_loss = (temp * logp - q_pi + mult.detach() * (dist - 0.05)).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        temp_loss = -(self.log_temp.exp() * (logp.detach() - self.ad)).mean()
+        self.temp_opt.zero_grad()
+        temp_loss.backward()
+        self.temp_opt.step()
+        mult_loss = -(mult * (dist.detach() - 0.05)).mean()
+        self.mult_opt.zero_grad()
+        mult_loss.backward()
+        self.mult_opt.step()
+        with torch.no_grad():
+            self.log_mult.clamp_(-5, 10)
+        for t, q in zip(self.q_t, self.q):
+            polyak(t, q, tau)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
@@ -311,6 +563,24 @@ def main():
                 s, a, rew, d = (t[idx] for t in data)
                 cql.update(s, a, rew, s, d)
         figs.append(measure(name, "updates/s", 5, r, work))
+
+    for name, make, batch in (("td3bc_updates_per_s", lambda: Td3Bc(OBS, ACT), 256),
+                              ("iql_updates_per_s", lambda: Iql(OBS, ACT), 256),
+                              ("bcq_updates_per_s", lambda: Bcq(OBS, ACT), 100),
+                              ("bear_updates_per_s", lambda: Bear(OBS, ACT), 256)):
+        if not want(name):
+            continue
+        learner = make()
+        n_data = 10_000
+        data = (torch.rand(n_data, OBS) * 2 - 1, torch.rand(n_data, ACT) * 2 - 1,
+                torch.rand(n_data), torch.zeros(n_data))
+
+        def work():
+            for _ in range(20):
+                idx = torch.randint(n_data, (batch,))
+                s, a, rew, d = (t[idx] for t in data)
+                learner.update(s, a, rew, s, d)
+        figs.append(measure(name, "updates/s", 20, r, work))
 
     return 0
 

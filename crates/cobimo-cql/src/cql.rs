@@ -65,6 +65,12 @@ pub struct CqlConfig {
     /// true — subtract α log π in the critic target (OfflineRL-Kit's `deterministic_backup`
     /// is false for Gym tasks).
     pub backup_entropy: bool,
+    /// 0 — for the first this many updates the actor is trained by behaviour cloning,
+    /// mean(α log π(ã|s) − log π(a|s)) on the data's actions a, before SAC's loss takes
+    /// over (the original CQL code's `policy_eval_start`, 40 000 in its Gym runs; CORL's
+    /// `bc_steps` and OfflineRL-Kit have none, hence 0). Left out of the key while 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub policy_eval_start: u64,
     /// Actions are `max_action · tanh(u)`; none means 1 in every dimension (D4RL's bounds).
     pub max_action: Option<Vec<f32>>,
     /// Tests only: compute the update the straightforward way (a separate actor pass per
@@ -93,10 +99,24 @@ impl Default for CqlConfig {
             target_entropy: None,
             alpha: 0.2,
             backup_entropy: true,
+            policy_eval_start: 0,
             max_action: None,
             unbatched: false,
         }
     }
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
+}
+
+/// The Lagrange multiplier's loss (CQL's `alpha_prime_loss`, OfflineRL-Kit's
+/// `cql_alpha_loss`): −½ α′ (g₁ + g₂), α′ = clamp(exp(log α′), 0, 1e6), where gᵢ is critic
+/// i's weighted penalty minus the threshold, a constant. Its gradient in log α′ is
+/// −½ α′ (g₁ + g₂): α′ grows while the penalties exceed the threshold.
+pub fn lagrange_loss(log_cql_alpha: &Tensor, gaps: [f32; 2]) -> Result<Tensor> {
+    let cql_alpha = log_cql_alpha.exp()?.clamp(0f32, 1e6f32)?;
+    Ok((cql_alpha * (-0.5 * (gaps[0] + gaps[1]) as f64))?.sum_all()?)
 }
 
 /// What the CQL(H) penalty of one critic is computed from. Shapes: `q_data` `[B]`, the
@@ -295,6 +315,8 @@ struct PenaltyGroups<'a> {
 struct HostCritic {
     q_data_mean: [f64; 2],
     penalty: [f32; 2],
+    /// The weighted penalty minus the Lagrange threshold, per critic (Lagrange only).
+    gap: [f32; 2],
     loss: f64,
     grads: Vec<Vec<f32>>,
 }
@@ -451,6 +473,7 @@ impl Cql {
             let mut out = HostCritic {
                 q_data_mean: [0.0; 2],
                 penalty: [0.0; 2],
+                gap: [0.0; 2],
                 loss: 0.0,
                 grads: Vec::new(),
             };
@@ -488,7 +511,10 @@ impl Cql {
                     }
                     let pen = cfg.cql_weight * (lse_sum - q_sum) / b as f64;
                     let pen = match lagrange {
-                        Some((a, threshold)) => (pen - threshold) * a as f64,
+                        Some((a, threshold)) => {
+                            out.gap[c] = (pen - threshold) as f32;
+                            (pen - threshold) * a as f64
+                        }
                         None => pen,
                     };
                     out.q_data_mean[c] = q_sum / b as f64;
@@ -523,7 +549,8 @@ impl Cql {
         // Actor and temperature (SAC), against the critics before their update.
         let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
         let alpha = self.alpha()?.detach();
-        let host = if cfg.unbatched {
+        let warm_up = self.core.steps < cfg.policy_eval_start;
+        let host = if cfg.unbatched || warm_up {
             None
         } else {
             self.host_actor_step(s, &eps, scalar(&alpha)? as f32)?
@@ -536,19 +563,27 @@ impl Cql {
             }
             None => {
                 let pi = self.actor.sample(s, &eps)?;
-                // Off the CPU the critics' weights are constants here (their gradient
-                // would be discarded); the straightforward version keeps them tracked,
-                // for the test that both agree.
-                let q_pi = if cfg.unbatched {
-                    self.critic.both(s, &pi.action)?
+                if warm_up {
+                    let logp_data = self.actor.log_prob_of(s, &batch.actions)?;
+                    let actor_loss =
+                        (pi.log_prob.broadcast_mul(&alpha)? - logp_data)?.mean_all()?;
+                    self.actor_opt.backward_step(&actor_loss)?;
+                    (scalar(&actor_loss)?, pi.log_prob.detach())
                 } else {
-                    self.critic.both_frozen(s, &pi.action)?
-                };
-                let q_pi = TwinCritic::mix(&q_pi, 1.0)?;
-                let actor_loss = (pi.log_prob.broadcast_mul(&alpha)? - &q_pi)?.mean_all()?;
-                let grads = actor_loss.backward()?;
-                self.actor_opt.apply(&grads)?;
-                (scalar(&actor_loss)?, pi.log_prob.detach())
+                    // Off the CPU the critics' weights are constants here (their gradient
+                    // would be discarded); the straightforward version keeps them tracked,
+                    // for the test that both agree.
+                    let q_pi = if cfg.unbatched {
+                        self.critic.both(s, &pi.action)?
+                    } else {
+                        self.critic.both_frozen(s, &pi.action)?
+                    };
+                    let q_pi = TwinCritic::mix(&q_pi, 1.0)?;
+                    let actor_loss = (pi.log_prob.broadcast_mul(&alpha)? - &q_pi)?.mean_all()?;
+                    let grads = actor_loss.backward()?;
+                    self.actor_opt.apply(&grads)?;
+                    (scalar(&actor_loss)?, pi.log_prob.detach())
+                }
             }
         };
         let target_entropy = cfg.target_entropy.unwrap_or(-(ad as f64));
@@ -651,13 +686,13 @@ impl Cql {
             };
             self.host_critic_step(&s_all, &a_all, &group)?
         };
-        let mut penalties = Vec::new();
+        let mut gaps = [0f32; 2];
         if let Some(h) = host {
             for i in 0..2 {
                 metrics.insert(format!("q{}", i + 1), h.q_data_mean[i]);
                 metrics.insert(format!("cql_penalty{}", i + 1), h.penalty[i] as f64);
-                penalties.push(Tensor::new(h.penalty[i], &self.core.device)?);
             }
+            gaps = h.gap;
             metrics.insert("critic_loss".into(), h.loss);
             let none = vec![0.0; h.grads.len()];
             self.critic_opt.apply_host_grads(h.grads, &none)?;
@@ -700,14 +735,15 @@ impl Cql {
                 };
                 let pen = (cql_penalty(&inputs, cfg.temperature)? * cfg.cql_weight)?;
                 let pen = if cfg.with_lagrange {
-                    (pen - cfg.lagrange_threshold)?.broadcast_mul(&cql_alpha.detach())?
+                    let gap = (pen - cfg.lagrange_threshold)?;
+                    gaps[i] = scalar(&gap)? as f32;
+                    gap.broadcast_mul(&cql_alpha.detach())?
                 } else {
                     pen
                 };
                 metrics.insert(format!("q{}", i + 1), scalar(&q_data.mean_all()?)?);
                 metrics.insert(format!("cql_penalty{}", i + 1), scalar(&pen)?);
                 critic_loss = ((critic_loss + mse)? + &pen)?;
-                penalties.push(pen.detach());
             }
             metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
             let grads = critic_loss.backward()?;
@@ -715,7 +751,7 @@ impl Cql {
         }
         if cfg.with_lagrange {
             // Raise the multiplier while the penalty exceeds the threshold.
-            let lag = ((&penalties[0] + &penalties[1])? * -0.5)?.broadcast_mul(&cql_alpha)?;
+            let lag = lagrange_loss(self.log_cql_alpha.as_tensor(), gaps)?;
             self.cql_alpha_opt.backward_step(&lag)?;
             metrics.insert("cql_alpha".into(), scalar(&cql_alpha)?);
         }

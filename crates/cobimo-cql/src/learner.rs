@@ -14,7 +14,10 @@ use serde_json::Value;
 
 use crate::error::{LearnError, Result};
 use crate::sampler::Batch;
-use crate::{Bc, BcConfig, Bcq, BcqConfig, Bear, BearConfig, Cql, CqlConfig};
+use crate::{
+    Bc, BcConfig, Bcq, BcqConfig, Bear, BearConfig, Cql, CqlConfig, Iql, IqlConfig, Td3Bc,
+    Td3BcConfig,
+};
 
 /// The weights of a saved learner.
 pub const WEIGHTS_FILE: &str = "learner.safetensors";
@@ -36,10 +39,22 @@ pub enum Algo {
     Bear,
     /// Behaviour cloning: the baseline of Tables 1–3.
     Bc,
+    /// TD3 with a behaviour-cloning term (Fujimoto & Gu 2021).
+    #[serde(rename = "td3bc")]
+    Td3Bc,
+    /// Implicit Q-learning (Kostrikov et al. 2021).
+    Iql,
 }
 
 impl Algo {
-    pub const ALL: [Algo; 4] = [Algo::Cql, Algo::Bcq, Algo::Bear, Algo::Bc];
+    pub const ALL: [Algo; 6] = [
+        Algo::Cql,
+        Algo::Bcq,
+        Algo::Bear,
+        Algo::Bc,
+        Algo::Td3Bc,
+        Algo::Iql,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -47,6 +62,8 @@ impl Algo {
             Algo::Bcq => "bcq",
             Algo::Bear => "bear",
             Algo::Bc => "bc",
+            Algo::Td3Bc => "td3bc",
+            Algo::Iql => "iql",
         }
     }
 }
@@ -165,6 +182,20 @@ pub fn build(
             obs_dim,
             act_dim,
             &parse::<BcConfig>(algo, config)?,
+            seed,
+            device,
+        )?),
+        Algo::Td3Bc => Box::new(Td3Bc::new(
+            obs_dim,
+            act_dim,
+            &parse::<Td3BcConfig>(algo, config)?,
+            seed,
+            device,
+        )?),
+        Algo::Iql => Box::new(Iql::new(
+            obs_dim,
+            act_dim,
+            &parse::<IqlConfig>(algo, config)?,
             seed,
             device,
         )?),

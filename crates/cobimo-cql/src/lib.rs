@@ -1,8 +1,8 @@
 //! # cobimo-cql
 //!
 //! The last step of COBiMO's Algorithm 1: a model-free offline learner trained on the
-//! dataset extended by the model buffer. The crate's name is the design card's; all four
-//! learners the paper reports live here behind one trait.
+//! dataset extended by the model buffer. The crate's name is the design card's; the four
+//! learners the paper reports and two modern baselines live here behind one trait.
 //!
 //! - [`OfflineLearner`] ([`learner`]): update, act, state; [`save`] / [`load`] write and
 //!   restore any learner exactly (weights, targets, optimiser moments, generator position).
@@ -13,6 +13,8 @@
 //! - [`Cql`]: CQL(H) on a SAC backbone, one batched critic pass over every sampled action
 //!   (on the CPU as hand-differentiated host passes).
 //! - [`Bcq`], [`Bear`], [`Bc`]: the paper's Table 3 learners and its baseline.
+//! - [`Td3Bc`], [`Iql`]: the modern model-free baselines, a fraction of CQL's cost per
+//!   update (what a study of many seeds can afford).
 //! - [`nets`]: the tanh-Gaussian actor and twin critics they share.
 //! - [`train_online`] ([`online`]): online SAC (CQL with `cql_weight = 0`) in an
 //!   environment the caller supplies, with a replay buffer and evaluated checkpoints — the
@@ -35,17 +37,20 @@ pub mod bcq;
 pub mod bear;
 pub mod cql;
 pub mod error;
+pub mod iql;
 pub mod learner;
 pub mod nets;
 pub mod online;
 pub mod sampler;
+pub mod td3bc;
 pub mod train;
 
 pub use bc::{Bc, BcConfig, BcPolicy};
 pub use bcq::{Bcq, BcqConfig};
 pub use bear::{Bear, BearConfig, MmdKernel, mmd};
-pub use cql::{Cql, CqlConfig, PenaltyInputs, cql_penalty};
+pub use cql::{Cql, CqlConfig, PenaltyInputs, cql_penalty, lagrange_loss};
 pub use error::{LearnError, Result};
+pub use iql::{Iql, IqlConfig, IqlPolicy, advantage_weights, expectile_loss};
 pub use learner::{
     Algo, LearnerCore, LearnerState, META_FILE, Metrics, OfflineLearner, WEIGHTS_FILE, build, load,
     save, saved_algo,
@@ -54,4 +59,5 @@ pub use online::{
     CheckpointRecord, EnvStep, Interaction, OnlineConfig, OnlineRun, pick_medium, train_online,
 };
 pub use sampler::{Batch, UnionSampler};
+pub use td3bc::{Td3Bc, Td3BcConfig, td3bc_actor_loss};
 pub use train::{EvalHook, EvalPoint, LoopConfig, Trained, train};

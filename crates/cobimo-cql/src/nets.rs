@@ -3,10 +3,10 @@
 
 use candle_core::{D, Device, Tensor, Var};
 use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, with_host_slices};
-use cobimo_nn::{Activation, Mlp, init, softplus};
+use cobimo_nn::{Activation, Mlp, Normalizer, init, softplus};
 use rand::Rng;
 
-use crate::error::Result;
+use crate::error::{LearnError, Result};
 
 /// `[input, hidden…, output]`.
 pub(crate) fn sizes(input: usize, hidden: &[usize], output: usize) -> Vec<usize> {
@@ -97,6 +97,20 @@ impl TanhGaussian {
             log_prob: (gauss - squash)?.sum(D::Minus1)?,
             raw: u,
         })
+    }
+
+    /// log π(a|s) of given actions a `[N, ad]` (the data's): u = atanh(a/m), with a/m
+    /// clipped to ±(1 − 1e-6) as rlkit's `TanhNormal` does for actions on the bound.
+    pub fn log_prob_of(&self, s: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let (mu, log_std) = self.params(s)?;
+        let m = self.max_action_tensor()?;
+        let x = a.broadcast_div(&m)?.clamp(-1.0 + 1e-6, 1.0 - 1e-6)?;
+        let u = (((&x + 1.0)?.log()? - (x.neg()? + 1.0)?.log()?)? * 0.5)?;
+        let z = (u.broadcast_sub(&mu)? / log_std.exp()?)?;
+        let gauss = (((z.sqr()? * -0.5)? - &log_std)? - 0.5 * (2.0 * std::f64::consts::PI).ln())?;
+        let squash = ((((u.neg()? + std::f64::consts::LN_2)? - softplus(&(&u * -2.0)?)?)? * 2.0)?
+            .broadcast_add(&m.log()?))?;
+        Ok((gauss - squash)?.sum(D::Minus1)?)
     }
 
     /// m·tanh(μ): the deterministic action.
@@ -267,4 +281,35 @@ pub(crate) fn scalar(t: &Tensor) -> Result<f64> {
     Ok(t.to_dtype(candle_core::DType::F32)?
         .flatten_all()?
         .to_vec1::<f32>()?[0] as f64)
+}
+
+/// The state standardisation a learner with a `normalize_states` switch uses: the given
+/// one when on (its width checked), none when off.
+pub(crate) fn resolve_state_norm(
+    on: bool,
+    norm: &Option<Normalizer>,
+    obs_dim: usize,
+) -> Result<Option<Normalizer>> {
+    if !on {
+        return Ok(None);
+    }
+    let n = norm.as_ref().ok_or_else(|| LearnError::Config {
+        field: "state_norm".into(),
+        what: "normalize_states is on but no state_norm is given (cobimo learn fits one on \
+               the training data; UnionSampler::state_norm does the same)"
+            .into(),
+    })?;
+    if n.dim() != obs_dim || n.std.len() != obs_dim {
+        return Err(LearnError::Config {
+            field: "state_norm".into(),
+            what: format!("has {} dimensions, observations have {obs_dim}", n.dim()),
+        });
+    }
+    if n.std.iter().chain(&n.mean).any(|x| !x.is_finite()) || n.std.iter().any(|s| *s <= 0.0) {
+        return Err(LearnError::Config {
+            field: "state_norm".into(),
+            what: "every mean must be finite and every std positive and finite".into(),
+        });
+    }
+    Ok(Some(n.clone()))
 }

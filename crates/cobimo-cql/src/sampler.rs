@@ -3,6 +3,7 @@
 
 use candle_core::{Device, Tensor};
 use cobimo_data::Dataset;
+use cobimo_nn::Normalizer;
 use rand::Rng;
 
 use crate::error::{LearnError, Result};
@@ -72,6 +73,33 @@ impl<'a> UnionSampler<'a> {
     }
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The mean and std (+ 1e-3, TD3+BC's and CORL's ε) of every state of D ∪ B, in f64:
+    /// the state standardisation of TD3+BC and IQL, fitted on what they train on.
+    pub fn state_norm(&self) -> Normalizer {
+        let od = self.obs_dim();
+        let parts: Vec<&Dataset> = std::iter::once(self.real).chain(self.model).collect();
+        let n: f64 = parts.iter().map(|d| d.len() as f64).sum();
+        let mut mean = vec![0f64; od];
+        for d in &parts {
+            for row in d.observations.chunks_exact(od) {
+                mean.iter_mut().zip(row).for_each(|(m, x)| *m += *x as f64);
+            }
+        }
+        mean.iter_mut().for_each(|m| *m /= n);
+        let mut var = vec![0f64; od];
+        for d in &parts {
+            for row in d.observations.chunks_exact(od) {
+                for j in 0..od {
+                    var[j] += (row[j] as f64 - mean[j]).powi(2);
+                }
+            }
+        }
+        Normalizer {
+            mean: mean.iter().map(|m| *m as f32).collect(),
+            std: var.iter().map(|v| ((v / n).sqrt() + 1e-3) as f32).collect(),
+        }
     }
 
     /// Draws `n` rows with replacement.

@@ -278,3 +278,26 @@ fn batched_equals_straightforward(with_lagrange: bool, batch_size: usize) {
         );
     }
 }
+
+#[test]
+fn behaviour_cloning_warm_up_keeps_the_actor_on_the_data() {
+    // Without the conservative term the critic extrapolates towards a = 1 (see above) and
+    // SAC's actor follows it; during the warm-up the actor clones the data's actions,
+    // which lie in [−1, −0.5].
+    let warm = CqlConfig {
+        cql_weight: 0.0,
+        policy_eval_start: 10_000,
+        ..small()
+    };
+    let a = train(&warm, 400, 2).act(&[0.0], true).unwrap()[0];
+    assert!((-1.0..=-0.45).contains(&a), "warm-up actor at {a}");
+    let sac = CqlConfig {
+        cql_weight: 0.0,
+        ..small()
+    };
+    let b = train(&sac, 400, 2).act(&[0.0], true).unwrap()[0];
+    assert!(
+        b > a + 0.2,
+        "SAC's actor {b} should leave the data, warm-up {a}"
+    );
+}

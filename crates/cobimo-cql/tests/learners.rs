@@ -8,9 +8,11 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use cobimo_cql::{
     Algo, Bc, BcConfig, BcPolicy, Bcq, BcqConfig, Bear, BearConfig, CqlConfig, EvalPoint,
-    LoopConfig, MmdKernel, OfflineLearner, UnionSampler, WEIGHTS_FILE, build, mmd, train,
+    IqlConfig, LoopConfig, MmdKernel, OfflineLearner, Td3BcConfig, UnionSampler, WEIGHTS_FILE,
+    build, mmd, train,
 };
 use cobimo_data::Dataset;
+use cobimo_nn::Normalizer;
 use common::{bandit, behaviour_data};
 
 /// Small networks so that each algorithm's test runs in seconds.
@@ -41,6 +43,26 @@ fn small_config(algo: Algo) -> serde_json::Value {
             policy: BcPolicy::Gaussian,
             hidden: vec![32, 32],
             batch_size: 32,
+            ..Default::default()
+        }),
+        // The loop's tests run on one-dimensional states; a fitted standardisation.
+        Algo::Td3Bc => serde_json::to_value(Td3BcConfig {
+            hidden: vec![32, 32],
+            batch_size: 32,
+            state_norm: Some(Normalizer {
+                mean: vec![0.1],
+                std: vec![0.5],
+            }),
+            ..Default::default()
+        }),
+        Algo::Iql => serde_json::to_value(IqlConfig {
+            hidden: vec![32, 32],
+            batch_size: 32,
+            actor_lr_decay_steps: Some(20),
+            state_norm: Some(Normalizer {
+                mean: vec![0.1],
+                std: vec![0.5],
+            }),
             ..Default::default()
         }),
     }

@@ -306,6 +306,44 @@ impl BenchCmd {
                 Ok(())
             })?)?;
         }
+        for (name, algo) in [
+            ("td3bc_updates_per_s", cobimo_cql::Algo::Td3Bc),
+            ("iql_updates_per_s", cobimo_cql::Algo::Iql),
+            ("bcq_updates_per_s", cobimo_cql::Algo::Bcq),
+            ("bear_updates_per_s", cobimo_cql::Algo::Bear),
+        ] {
+            if !want(name) {
+                continue;
+            }
+            // Each learner at its defaults (the authors' sizes) on hopper dimensions.
+            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
+            for _ in 0..10_000 {
+                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
+                ds.push(&s, &a, rng.random(), &s, false, false);
+            }
+            let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, dev)?;
+            let mut config = match algo {
+                cobimo_cql::Algo::Td3Bc => {
+                    serde_json::to_value(cobimo_cql::Td3BcConfig::default())?
+                }
+                cobimo_cql::Algo::Iql => serde_json::to_value(cobimo_cql::IqlConfig::default())?,
+                cobimo_cql::Algo::Bcq => serde_json::to_value(cobimo_cql::BcqConfig::default())?,
+                _ => serde_json::to_value(cobimo_cql::BearConfig::default())?,
+            };
+            if config.get("state_norm").is_some() {
+                config["state_norm"] = serde_json::to_value(sampler.state_norm())?;
+            }
+            let mut learner = cobimo_cql::build(algo, OBS, ACT, &config, 0, dev)?;
+            let updates = 20;
+            figures.push(measure(dev, name, "updates/s", updates as f64, r, || {
+                for _ in 0..updates {
+                    let b = sampler.sample(learner.batch_size(), learner.rng())?;
+                    learner.update(&b)?;
+                }
+                Ok(())
+            })?)?;
+        }
         if want("cql_peak_rss_mb") {
             // In a fresh process, so that nothing else this benchmark did counts.
             let out = std::process::Command::new(std::env::current_exe()?)

@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use crate::stats::mean_std;
 use anyhow::Context;
 use clap::{Subcommand, ValueEnum};
 use cobimo_data::{
@@ -201,15 +202,6 @@ fn refs(meta: &DatasetMeta) -> Option<RefScores> {
         min: meta.ref_min_score?,
         max: meta.ref_max_score?,
     })
-}
-
-fn mean_std(xs: &[f64]) -> (f64, f64) {
-    if xs.is_empty() {
-        return (f64::NAN, f64::NAN);
-    }
-    let m = xs.iter().sum::<f64>() / xs.len() as f64;
-    let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64;
-    (m, v.sqrt())
 }
 
 /// What `data info` reports, as JSON (the table is printed from it).

@@ -8,8 +8,8 @@ use candle_core::Device;
 
 use anyhow::Context;
 use cobimo_cql::{
-    Algo, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, LoopConfig, OfflineLearner,
-    UnionSampler,
+    Algo, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, IqlConfig, LoopConfig,
+    OfflineLearner, Td3BcConfig, UnionSampler,
 };
 use cobimo_eval::Evaluation;
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
@@ -26,7 +26,9 @@ pub struct LearnerConfig {
     pub algo: Algo,
     /// Gradient steps (1M at paper scale, CQL).
     pub steps: usize,
-    /// None: uniform over D ∪ B (Algorithm 1); Some(f): that fraction of real rows per batch.
+    /// None: uniform over D ∪ B (Algorithm 1 adds B to D; the paper's setting); Some(f):
+    /// that fraction of real rows in every batch. The peers fix it: ROMI 0.9 real on
+    /// MuJoCo and 0.5–0.7 on maze2d, CABI 0.7, MOPO and COMBO 0.05 and 0.5.
     pub real_ratio: Option<f64>,
     /// Evaluate every this many steps (0: only at the end), with `eval_episodes` episodes.
     pub eval_every: usize,
@@ -38,6 +40,8 @@ pub struct LearnerConfig {
     pub bcq: BcqConfig,
     pub bear: BearConfig,
     pub bc: BcConfig,
+    pub td3bc: Td3BcConfig,
+    pub iql: IqlConfig,
 }
 
 impl Default for LearnerConfig {
@@ -54,6 +58,8 @@ impl Default for LearnerConfig {
             bcq: BcqConfig::default(),
             bear: BearConfig::default(),
             bc: BcConfig::default(),
+            td3bc: Td3BcConfig::default(),
+            iql: IqlConfig::default(),
         }
     }
 }
@@ -66,6 +72,8 @@ impl LearnerConfig {
             Algo::Bcq => serde_json::to_value(&self.bcq),
             Algo::Bear => serde_json::to_value(&self.bear),
             Algo::Bc => serde_json::to_value(&self.bc),
+            Algo::Td3Bc => serde_json::to_value(&self.td3bc),
+            Algo::Iql => serde_json::to_value(&self.iql),
         }
         .expect("serialisable")
     }
@@ -96,7 +104,7 @@ fn parse_algo(s: &str) -> Result<Algo, String> {
 
 #[derive(clap::Args)]
 pub struct LearnCmd {
-    /// cql, bcq, bear or bc (default: cql).
+    /// cql, bcq, bear, bc, td3bc or iql (default: cql).
     #[arg(long, value_parser = parse_algo)]
     algo: Option<Algo>,
     /// The dataset D.
@@ -278,6 +286,13 @@ fn train(
     let mut algo_cfg = cfg.algo_config();
     if algo_cfg["max_action"].is_null() {
         algo_cfg["max_action"] = json!(data_max_action(d));
+    }
+    // What TD3+BC and IQL fit on the training data, and IQL's decay over the whole run.
+    if algo_cfg["normalize_states"] == json!(true) && algo_cfg["state_norm"].is_null() {
+        algo_cfg["state_norm"] = serde_json::to_value(sampler.state_norm())?;
+    }
+    if cfg.algo == Algo::Iql && algo_cfg["actor_lr_decay_steps"].is_null() {
+        algo_cfg["actor_lr_decay_steps"] = json!(cfg.steps);
     }
     let work = store.root().join(".checkpoints").join(key);
     let eval_seed = derive_seed(seed, "eval") % 1_000_000;

@@ -15,6 +15,7 @@ use serde_json::Value;
 
 use crate::cmd_run::load_config;
 use crate::cmd_sweep::{RunResult, read_results, read_sweep, sweep_dir};
+use crate::stats::{self, mean_std};
 
 /// The variants in the paper's column order, with the paper's names.
 const VARIANTS: [(&str, &str); 5] = [
@@ -38,20 +39,19 @@ fn text(v: &Value) -> String {
     v.as_str().map_or(v.to_string(), String::from)
 }
 
-fn mean_std(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len() as f64;
-    let m = xs.iter().sum::<f64>() / n;
-    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
-    (m, var.sqrt())
-}
-
-/// The variant of a run: its `variant` axis, else the base config's.
+/// The variant of a run: its `variant` axis, else the base config's; a `learner.real_ratio`
+/// axis makes its own column ("cobimo, real 0.5").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
-    r.axes
+    let v = r
+        .axes
         .get("variant")
         .or_else(|| r.axes.get("rollout.variant"))
         .map(text)
-        .unwrap_or_else(|| base_variant.to_string())
+        .unwrap_or_else(|| base_variant.to_string());
+    match r.axes.get("learner.real_ratio") {
+        Some(x) if x != "-" && !x.is_null() => format!("{v}, real {}", text(x)),
+        _ => v,
+    }
 }
 
 /// The row a run belongs to: dataset, then every other axis but seed, variant, k1 and k2.
@@ -78,7 +78,12 @@ fn row_of(r: &RunResult, base_dataset: &str) -> String {
         if !(k.starts_with("data.")
             || matches!(
                 k.as_str(),
-                "seed" | "variant" | "rollout.variant" | "rollout.k1" | "rollout.k2"
+                "seed"
+                    | "variant"
+                    | "rollout.variant"
+                    | "rollout.k1"
+                    | "rollout.k2"
+                    | "learner.real_ratio"
             ))
         {
             parts.push(format!("{}={}", k.trim_start_matches("learner."), text(v)));
@@ -135,11 +140,21 @@ impl ReportCmd {
         }
         let rows: BTreeSet<&String> = cells.keys().map(|(r, _)| r).collect();
         let present: BTreeSet<&String> = cells.keys().map(|(_, v)| v).collect();
-        let columns: Vec<(&str, &str)> = VARIANTS
+        // The paper's variants in its order, then any others (real-ratio columns) by name.
+        let mut columns: Vec<(&str, &str)> = VARIANTS
             .iter()
             .copied()
             .filter(|(v, _)| present.iter().any(|p| p.as_str() == *v))
             .collect();
+        for p in &present {
+            if !VARIANTS.iter().any(|(v, _)| v == p) {
+                let at = columns
+                    .iter()
+                    .position(|(v, _)| *v == "none")
+                    .unwrap_or(columns.len());
+                columns.insert(at, (p.as_str(), p.as_str()));
+            }
+        }
 
         let mut md = String::new();
         writeln!(md, "# Sweep report: {}\n", self.sweep.display())?;
@@ -193,6 +208,27 @@ impl ReportCmd {
             }
             writeln!(md)?;
         }
+
+        // Per (row, variant), the final score of each seed (averaged over a seed's runs
+        // where k1 or k2 vary): what the intervals and the paired comparisons use.
+        let mut by_seed: BTreeMap<(String, String), BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
+        for r in &ok {
+            if let Some(s) = r.score {
+                by_seed
+                    .entry((row_of(r, &base_dataset), variant_of(r, &base_variant)))
+                    .or_default()
+                    .entry(r.seed)
+                    .or_default()
+                    .push(s);
+            }
+        }
+        let seeds_of = |row: &str, v: &str| -> Vec<(u64, f64)> {
+            by_seed
+                .get(&(row.to_string(), v.to_string()))
+                .map(|m| m.iter().map(|(s, xs)| (*s, mean_std(xs).0)).collect())
+                .unwrap_or_default()
+        };
+        statistics(&mut md, &rows, &columns, &seeds_of)?;
 
         // k1 × k2 grids (mean final score), a table and a heat map per variant.
         let k = |r: &RunResult, axis: &str, fallback: usize| -> Option<String> {
@@ -379,6 +415,145 @@ impl ReportCmd {
         println!("{}", path.display());
         Ok(ExitCode::SUCCESS)
     }
+}
+
+/// The study's statistics: a 95 % bootstrap interval per cell, COBiMO against every other
+/// variant paired by seed, and the IQM of each variant across the rows (tasks).
+fn statistics(
+    md: &mut String,
+    rows: &BTreeSet<&String>,
+    columns: &[(&str, &str)],
+    seeds_of: &dyn Fn(&str, &str) -> Vec<(u64, f64)>,
+) -> anyhow::Result<()> {
+    let fmt_ci = |ci: Option<(f64, f64)>| {
+        ci.map_or("–".to_string(), |(lo, hi)| format!("[{lo:.1}, {hi:.1}]"))
+    };
+    writeln!(
+        md,
+        "## Intervals\n\nFinal score per seed (the mean of a seed's runs where k1 or k2 \
+         vary): mean and 95 % percentile bootstrap interval over seeds ({} resamples).\n",
+        stats::RESAMPLES
+    )?;
+    let mut header = String::from("| dataset / setting |");
+    let mut rule = String::from("| --- |");
+    for (_, name) in columns {
+        write!(header, " {name} |")?;
+        rule.push_str(" --- |");
+    }
+    writeln!(md, "{header}\n{rule}")?;
+    for row in rows {
+        let mut line = format!("| {row} |");
+        for (v, _) in columns {
+            let xs: Vec<f64> = seeds_of(row, v).iter().map(|p| p.1).collect();
+            if xs.is_empty() {
+                line.push_str(" – |");
+            } else {
+                let m = mean_std(&xs).0;
+                write!(line, " {m:.1} {} |", fmt_ci(stats::mean_ci(&xs)))?;
+            }
+        }
+        writeln!(md, "{line}")?;
+    }
+    writeln!(md)?;
+
+    // Every variant with a buffer against D alone (H1), and COBiMO against every other
+    // variant with a buffer (H2).
+    let has = |v: &str| columns.iter().any(|(c, _)| *c == v);
+    let mut comparisons: Vec<(&str, &str, &str, &str)> = Vec::new();
+    if has("none") {
+        for (v, name) in columns.iter().filter(|(v, _)| *v != "none") {
+            comparisons.push((v, name, "none", "D alone"));
+        }
+    }
+    if has("cobimo") {
+        for (v, name) in columns
+            .iter()
+            .filter(|(v, _)| !matches!(*v, "cobimo" | "none"))
+        {
+            comparisons.push(("cobimo", "COBiMO", v, name));
+        }
+    }
+    if comparisons.is_empty() {
+        return Ok(());
+    }
+    writeln!(
+        md,
+        "## Paired comparisons\n\nA − B per seed (same dataset, components and evaluation \
+         episodes): the mean difference of final scores with its 95 % bootstrap interval \
+         (\"above 0\" or \"below 0\" where it excludes zero), the share of seeds A wins, \
+         and P(A > B) over all pairs of runs (the probability of improvement).\n"
+    )?;
+    writeln!(
+        md,
+        "| dataset / setting | A | B | pairs | mean A − B | 95 % CI | interval | seeds A wins | P(A > B) |"
+    )?;
+    writeln!(
+        md,
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+    )?;
+    let mut across: BTreeMap<(&str, &str), Vec<f64>> = BTreeMap::new();
+    for row in rows {
+        for (a, a_name, b, b_name) in &comparisons {
+            let Some(p) = stats::paired(&seeds_of(row, a), &seeds_of(row, b)) else {
+                continue;
+            };
+            across
+                .entry((a_name, b_name))
+                .or_default()
+                .push(p.prob_improvement);
+            let side = match p.ci {
+                Some((lo, _)) if lo > 0.0 => "above 0",
+                Some((_, hi)) if hi < 0.0 => "below 0",
+                Some(_) => "includes 0",
+                None => "–",
+            };
+            writeln!(
+                md,
+                "| {row} | {a_name} | {b_name} | {} | {:+.1} | {} | {side} | {:.0} % | {:.2} |",
+                p.pairs,
+                p.mean_diff,
+                fmt_ci(p.ci),
+                100.0 * p.seed_wins,
+                p.prob_improvement
+            )?;
+        }
+    }
+    writeln!(md)?;
+    writeln!(md, "Mean over rows of P(A > B):\n")?;
+    writeln!(md, "| A | B | rows | mean P(A > B) |")?;
+    writeln!(md, "| --- | --- | --- | --- |")?;
+    for ((a, b), ps) in &across {
+        writeln!(md, "| {a} | {b} | {} | {:.2} |", ps.len(), mean_std(ps).0)?;
+    }
+    writeln!(md)?;
+
+    writeln!(
+        md,
+        "## Across tasks\n\nThe interquartile mean of every run's final score over the rows \
+         above, with a 95 % stratified bootstrap interval (runs resampled within each row).\n"
+    )?;
+    writeln!(md, "| variant | rows | runs | IQM | 95 % CI |")?;
+    writeln!(md, "| --- | --- | --- | --- | --- |")?;
+    for (v, name) in columns {
+        let tasks: Vec<Vec<f64>> = rows
+            .iter()
+            .map(|row| seeds_of(row, v).iter().map(|p| p.1).collect::<Vec<f64>>())
+            .filter(|t| !t.is_empty())
+            .collect();
+        if tasks.is_empty() {
+            continue;
+        }
+        let (point, ci) = stats::iqm_ci(&tasks);
+        writeln!(
+            md,
+            "| {name} | {} | {} | {point:.1} | {} |",
+            tasks.len(),
+            tasks.iter().map(Vec::len).sum::<usize>(),
+            fmt_ci(ci)
+        )?;
+    }
+    writeln!(md)?;
+    Ok(())
 }
 
 /// The rollout statistics of a run's buffer (its manifest's `stats`), if it has one.

@@ -44,6 +44,10 @@ pub struct SweepFile {
     pub set: BTreeMap<String, toml::Value>,
     /// The grid.
     pub axes: BTreeMap<String, Vec<toml::Value>>,
+    /// More grids (`[[also]]` tables of axes) whose points join the first: a study's
+    /// comparisons need not be one full cross product.
+    #[serde(default)]
+    pub also: Vec<BTreeMap<String, Vec<toml::Value>>>,
 }
 
 /// One point of the grid.
@@ -95,7 +99,7 @@ pub fn read_sweep(path: &Path) -> anyhow::Result<(SweepFile, PathBuf)> {
     } else {
         sweep.base.clone()
     };
-    for (name, values) in &sweep.axes {
+    for (name, values) in std::iter::once(&sweep.axes).chain(&sweep.also).flatten() {
         if values.is_empty() {
             bail!("{}: axis '{name}' has no values", path.display());
         }
@@ -103,30 +107,36 @@ pub fn read_sweep(path: &Path) -> anyhow::Result<(SweepFile, PathBuf)> {
     Ok((sweep, base))
 }
 
-/// Whether a point trains on D alone.
+/// Whether a point trains on D alone (then its `rollout.*` and `learner.real_ratio` values
+/// do not apply).
 fn without_buffer(axes: &BTreeMap<String, Value>) -> bool {
     axes.get("variant").and_then(Value::as_str) == Some("none")
 }
 
-/// Every combination of the axes, in a stable order; `variant = none` points drop their
-/// `rollout.*` values (shown as "-") and collapse into one.
+/// Every combination of the axes of each grid, in a stable order; `variant = none` points
+/// drop their `rollout.*` and `learner.real_ratio` values (shown as "-") and collapse into
+/// one, as do points that two grids share.
 pub fn expand(sweep: &SweepFile, base: &Path) -> anyhow::Result<Vec<RunPoint>> {
     let base_hash =
         blake3::hash(&std::fs::read(base).with_context(|| format!("{}", base.display()))?)
             .to_hex()
             .to_string();
-    let mut points: Vec<BTreeMap<String, Value>> = vec![BTreeMap::new()];
-    for (name, values) in &sweep.axes {
-        points = points
-            .into_iter()
-            .flat_map(|p| {
-                values.iter().map(move |v| {
-                    let mut q = p.clone();
-                    q.insert(name.clone(), to_json(v));
-                    q
+    let mut points: Vec<BTreeMap<String, Value>> = Vec::new();
+    for grid in std::iter::once(&sweep.axes).chain(&sweep.also) {
+        let mut grid_points: Vec<BTreeMap<String, Value>> = vec![BTreeMap::new()];
+        for (name, values) in grid {
+            grid_points = grid_points
+                .into_iter()
+                .flat_map(|p| {
+                    values.iter().map(move |v| {
+                        let mut q = p.clone();
+                        q.insert(name.clone(), to_json(v));
+                        q
+                    })
                 })
-            })
-            .collect();
+                .collect();
+        }
+        points.extend(grid_points);
     }
     let fixed: BTreeMap<&String, Value> = sweep.set.iter().map(|(k, v)| (k, to_json(v))).collect();
     let mut seen = BTreeSet::new();
@@ -134,7 +144,7 @@ pub fn expand(sweep: &SweepFile, base: &Path) -> anyhow::Result<Vec<RunPoint>> {
     for mut axes in points {
         if without_buffer(&axes) {
             for (k, v) in axes.iter_mut() {
-                if k.starts_with("rollout.") {
+                if k.starts_with("rollout.") || k == "learner.real_ratio" {
                     *v = json!("-");
                 }
             }
@@ -345,6 +355,7 @@ impl SweepCmd {
         let queue = Arc::new(Mutex::new(todo));
         let log = Arc::new(Mutex::new((0usize, 0usize)));
         let exe = std::env::current_exe().context("locating the cobimo binary")?;
+        let threads = threads_per_run(self.jobs);
         std::thread::scope(|scope| {
             for _ in 0..self.jobs.max(1) {
                 scope.spawn(|| -> anyhow::Result<()> {
@@ -352,7 +363,7 @@ impl SweepCmd {
                         let Some(point) = queue.lock().expect("queue").pop_front() else {
                             return Ok(());
                         };
-                        let result = run_one(&exe, store, &base, &sweep, &point, &dir);
+                        let result = run_one(&exe, store, &base, &sweep, &point, &dir, threads);
                         let mut counts = log.lock().expect("results");
                         counts.0 += 1;
                         counts.1 += (result.status != "ok") as usize;
@@ -604,7 +615,7 @@ mod slurm {
             .find(|p| &p.run_id == id)
             .with_context(|| format!("run {id} is not in the sweep any more"))?;
         let exe = std::env::current_exe().context("locating the cobimo binary")?;
-        let result = run_one(&exe, store, base, sweep, point, dir);
+        let result = run_one(&exe, store, base, sweep, point, dir, None);
         record(dir, &result)?;
         eprintln!("{} {}: {}", point.run_id, label(&point.axes), result.status);
         Ok(if result.status == "ok" {
@@ -686,6 +697,17 @@ pub fn label(axes: &BTreeMap<String, Value>) -> String {
         .join(" ")
 }
 
+/// Threads for each of `jobs` concurrent runs: the cores this process may use, shared out
+/// (at least one), so that the runs do not oversubscribe the machine. `RAYON_NUM_THREADS`
+/// set by the caller wins.
+fn threads_per_run(jobs: usize) -> Option<usize> {
+    if std::env::var_os("RAYON_NUM_THREADS").is_some() {
+        return None;
+    }
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    Some((cores / jobs.max(1)).max(1))
+}
+
 fn run_one(
     exe: &Path,
     store: &Path,
@@ -693,6 +715,7 @@ fn run_one(
     sweep: &SweepFile,
     point: &RunPoint,
     dir: &Path,
+    threads: Option<usize>,
 ) -> RunResult {
     let started = std::time::Instant::now();
     let log_path = dir.join("logs").join(format!("{}.log", point.run_id));
@@ -715,7 +738,11 @@ fn run_one(
     let outcome = (|| -> anyhow::Result<Value> {
         let log =
             std::fs::File::create(&log_path).with_context(|| format!("{}", log_path.display()))?;
-        let out = Command::new(exe)
+        let mut cmd = Command::new(exe);
+        if let Some(n) = threads {
+            cmd.env("RAYON_NUM_THREADS", n.to_string());
+        }
+        let out = cmd
             .arg("--store")
             .arg(store)
             .args(["--log-level", "info", "run"])

@@ -30,6 +30,7 @@ mod cmd_store;
 mod cmd_sweep;
 mod cmd_train;
 mod recipe;
+mod stats;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -41,3 +41,30 @@ pub fn behaviour_data(rows: usize, noise: f32, behaviour: impl Fn(&[f32]) -> f32
     }
     ds
 }
+
+/// A two-state MDP whose optimum is known. In A (s = 0) an action a > 0 leads to B with
+/// reward 0, a ≤ 0 ends the episode with reward 0.3; in B (s = 1) every action ends it
+/// with reward 1 − a². So Q*(A, a > 0) = γ = 0.99 > 0.3 and the optimal policy is a > 0 in
+/// A and a = 0 in B. The data holds both choices in A (a = ±0.5 + N(0, 0.05²)) and
+/// uniform actions in B: half the data's actions in A are the wrong ones, and their mean
+/// is neither.
+pub fn two_state_mdp(rows: usize) -> Dataset {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut ds = Dataset::empty(DatasetMeta::new("two-state", 1, 1, "test"));
+    for i in 0..rows {
+        if i % 2 == 0 {
+            let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+            let eps: f32 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+            let a = (0.5 * sign + 0.05 * eps).clamp(-1.0, 1.0);
+            if a > 0.0 {
+                ds.push(&[0.0], &[a], 0.0, &[1.0], false, false);
+            } else {
+                ds.push(&[0.0], &[a], 0.3, &[0.0], true, false);
+            }
+        } else {
+            let a: f32 = rng.random_range(-1.0..1.0);
+            ds.push(&[1.0], &[a], 1.0 - a * a, &[1.0], true, false);
+        }
+    }
+    ds
+}

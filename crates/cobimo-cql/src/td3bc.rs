@@ -1,0 +1,276 @@
+//! TD3+BC (Fujimoto & Gu 2021): TD3's twin critics, target policy smoothing and delayed
+//! deterministic actor, with the actor's loss −λ·Q1(s, π(s)) + mean (π(s) − a)², where
+//! λ = α / mean |Q1(s, π(s))| (held constant in the gradient). Defaults are the authors'
+//! code (`TD3_BC.py` and `main.py`): α = 2.5, policy noise 0.2·m clipped at 0.5·m, actor
+//! and targets every 2 updates, τ = 0.005, γ = 0.99, 256-256 ReLU networks, lr 3e-4,
+//! batch 256, states standardised with the training data's mean and std + 1e-3.
+
+use candle_core::{Device, Tensor};
+use cobimo_nn::{Activation, Adam, Mlp, Normalizer};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::Result;
+use crate::learner::{
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+};
+use crate::nets::{TwinCritic, noise, resolve_state_norm, scalar, sizes};
+use crate::sampler::Batch;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Td3BcConfig {
+    /// [256, 256] — actor and critic hidden layers (TD3+BC).
+    pub hidden: Vec<usize>,
+    /// 3e-4 — actor and critic learning rates (TD3+BC).
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    /// 2.5 — the weight α of the Q term against behaviour cloning (TD3+BC).
+    pub alpha: f64,
+    /// 0.99 (TD3+BC).
+    pub gamma: f64,
+    /// 0.005 — Polyak rate of every target network (TD3+BC).
+    pub tau: f64,
+    /// 0.2 — σ of the target policy's smoothing noise, as a fraction of the action bound
+    /// (TD3+BC).
+    pub policy_noise: f64,
+    /// 0.5 — the smoothing noise is clipped to ±this fraction of the action bound (TD3+BC).
+    pub noise_clip: f64,
+    /// 2 — the actor and the targets are updated every this many critic updates (TD3+BC).
+    pub policy_freq: u64,
+    /// 256 (TD3+BC).
+    pub batch_size: usize,
+    /// true — standardise states by the training data's mean and std (TD3+BC's
+    /// `normalize`).
+    pub normalize_states: bool,
+    /// The standardisation itself; `cobimo learn` fills it in from D ∪ B (std + 1e-3,
+    /// as TD3+BC) when `normalize_states` is on and none is given.
+    pub state_norm: Option<Normalizer>,
+    /// Action bounds m (actions in [−m, m]); none means 1 per dimension.
+    pub max_action: Option<Vec<f32>>,
+}
+
+impl Default for Td3BcConfig {
+    fn default() -> Self {
+        Td3BcConfig {
+            hidden: vec![256, 256],
+            actor_lr: 3e-4,
+            critic_lr: 3e-4,
+            alpha: 2.5,
+            gamma: 0.99,
+            tau: 0.005,
+            policy_noise: 0.2,
+            noise_clip: 0.5,
+            policy_freq: 2,
+            batch_size: 256,
+            normalize_states: true,
+            state_norm: None,
+            max_action: None,
+        }
+    }
+}
+
+/// The deterministic actor π(s) = m·tanh(f(s)) (TD3's).
+#[derive(Debug, Clone)]
+pub(crate) struct TanhActor {
+    pub net: Mlp,
+    pub max_action: Tensor,
+}
+
+impl TanhActor {
+    pub fn new(
+        rng: &mut ChaCha8Rng,
+        obs_dim: usize,
+        act_dim: usize,
+        hidden: &[usize],
+        max_action: &[f32],
+        device: &Device,
+    ) -> Result<Self> {
+        Ok(TanhActor {
+            net: Mlp::new(
+                rng,
+                &sizes(obs_dim, hidden, act_dim),
+                Activation::Relu,
+                device,
+            )?,
+            max_action: Tensor::from_slice(max_action, act_dim, device)?,
+        })
+    }
+
+    pub fn forward(&self, s: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .net
+            .forward(s)?
+            .tanh()?
+            .broadcast_mul(&self.max_action)?)
+    }
+}
+
+pub struct Td3Bc {
+    pub config: Td3BcConfig,
+    core: LearnerCore,
+    max_action: Vec<f32>,
+    norm: Option<Normalizer>,
+    actor: TanhActor,
+    actor_target: Mlp,
+    critic: TwinCritic,
+    actor_opt: Adam,
+    critic_opt: Adam,
+}
+
+impl Td3Bc {
+    pub fn new(
+        obs_dim: usize,
+        act_dim: usize,
+        config: &Td3BcConfig,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Td3Bc> {
+        let max_action = resolve_max_action(&config.max_action, act_dim)?;
+        let norm = resolve_state_norm(config.normalize_states, &config.state_norm, obs_dim)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        // The authors' order: actor, its target copy, then the critics and theirs.
+        let actor = TanhActor::new(
+            &mut rng,
+            obs_dim,
+            act_dim,
+            &config.hidden,
+            &max_action,
+            device,
+        )?;
+        let actor_target = actor.net.deep_copy()?;
+        let critic = TwinCritic::new(&mut rng, obs_dim, act_dim, &config.hidden, device)?;
+        Ok(Td3Bc {
+            actor_opt: Adam::new(actor.net.vars(), config.actor_lr)?,
+            critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
+            config: config.clone(),
+            core: LearnerCore::new(obs_dim, act_dim, rng, device),
+            max_action,
+            norm,
+            actor,
+            actor_target,
+            critic,
+        })
+    }
+
+    fn normalise(&self, s: &Tensor) -> Result<Tensor> {
+        Ok(match &self.norm {
+            Some(n) => n.apply(s)?,
+            None => s.clone(),
+        })
+    }
+
+    /// Q1(s, a) of the current critic for raw (unstandardised) states, one value per
+    /// row (tests).
+    pub fn q1(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
+        let a = Tensor::from_slice(actions, (rows, self.core.act_dim), &self.core.device)?;
+        Ok(TwinCritic::value(&self.critic.q[0], &self.normalise(&s)?, &a)?.to_vec1()?)
+    }
+}
+
+/// TD3+BC's actor loss for Q1(s, π(s)) `[B]` and π(s), a `[B, ad]`: −λ·mean Q + mean
+/// (π(s) − a)² with λ = α / mean |Q| held constant. Returns (loss, λ).
+pub fn td3bc_actor_loss(q: &Tensor, pi: &Tensor, a: &Tensor, alpha: f64) -> Result<(Tensor, f64)> {
+    let lambda = alpha / q.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
+    let bc = (pi - a)?.sqr()?.mean_all()?;
+    Ok((((q.mean_all()? * -lambda)? + bc)?, lambda))
+}
+
+impl OfflineLearner for Td3Bc {
+    fn core(&self) -> &LearnerCore {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn algo(&self) -> Algo {
+        Algo::Td3Bc
+    }
+
+    fn config_value(&self) -> serde_json::Value {
+        let mut c = self.config.clone();
+        c.max_action = Some(self.max_action.clone());
+        c.state_norm = self.norm.clone();
+        serde_json::to_value(c).expect("serialisable")
+    }
+
+    fn batch_size(&self) -> usize {
+        self.config.batch_size
+    }
+
+    /// TD3+BC's `train` step: the critics every update; the actor and all targets every
+    /// `policy_freq`-th (the authors count updates from 1).
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        let cfg = &self.config;
+        let b = batch.rewards.dims1()?;
+        let ad = self.core.act_dim;
+        let (s, s2) = (
+            self.normalise(&batch.obs)?,
+            self.normalise(&batch.next_obs)?,
+        );
+        let m = &self.actor.max_action;
+        let mut metrics = Metrics::new();
+
+        // y = r + γ(1 − done)·min Q̄(s', clip(π̄(s') + clip(ε, ±c·m), ±m)), ε ~ N(0, (σm)²).
+        let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
+        let clip = (m * cfg.noise_clip)?;
+        let smooth = (eps.broadcast_mul(&(m * cfg.policy_noise)?)?)
+            .broadcast_maximum(&clip.neg()?)?
+            .broadcast_minimum(&clip)?;
+        let a2 = (self.actor_target.forward(&s2)?.tanh()?.broadcast_mul(m)? + smooth)?
+            .broadcast_maximum(&m.neg()?)?
+            .broadcast_minimum(m)?;
+        let q2 = TwinCritic::mix(&self.critic.targets(&s2, &a2)?, 1.0)?;
+        let not_done = (batch.dones.neg()? + 1.0)?;
+        let y = (&batch.rewards + ((not_done * q2)? * cfg.gamma)?)?.detach();
+        let [q1, q2] = self.critic.both(&s, &batch.actions)?;
+        let critic_loss = ((&q1 - &y)?.sqr()?.mean_all()? + (&q2 - &y)?.sqr()?.mean_all()?)?;
+        self.critic_opt.backward_step(&critic_loss)?;
+        metrics.insert("q1".into(), scalar(&q1.mean_all()?)?);
+        metrics.insert("q2".into(), scalar(&q2.mean_all()?)?);
+        metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
+
+        self.core.steps += 1;
+        if self.core.steps.is_multiple_of(cfg.policy_freq.max(1)) {
+            let pi = self.actor.forward(&s)?;
+            let x = Tensor::cat(&[&s, &pi], 1)?;
+            let q = self.critic.q[0].forward_frozen(&x)?.squeeze(1)?;
+            let (actor_loss, lambda) = td3bc_actor_loss(&q, &pi, &batch.actions, cfg.alpha)?;
+            self.actor_opt.backward_step(&actor_loss)?;
+            self.critic.soft_update(cfg.tau)?;
+            self.actor_target.soft_update(&self.actor.net, cfg.tau)?;
+            metrics.insert("actor_loss".into(), scalar(&actor_loss)?);
+            metrics.insert("lambda".into(), lambda);
+        }
+        metrics.insert("model_fraction".into(), batch.model_fraction);
+        Ok(metrics)
+    }
+
+    /// π(s); TD3+BC evaluates without exploration noise, so a sample is the same action.
+    fn act(&mut self, obs: &[f32], _deterministic: bool) -> Result<Vec<f32>> {
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
+        let a = self.actor.forward(&self.normalise(&s)?)?;
+        Ok(a.flatten_all()?.to_vec1()?)
+    }
+
+    fn state(&mut self) -> LearnerState<'_> {
+        let mut params = self.actor.net.named_vars("actor");
+        params.extend(self.actor_target.named_vars("actor_target"));
+        params.extend(self.critic.named_vars());
+        LearnerState {
+            params,
+            optimisers: vec![
+                ("actor", &mut self.actor_opt),
+                ("critic", &mut self.critic_opt),
+            ],
+            rng: &mut self.core.rng,
+            steps: &mut self.core.steps,
+        }
+    }
+}

@@ -1,0 +1,210 @@
+//! TD3+BC and IQL: their losses against hand computations, and on an MDP whose optimum
+//! is known, each recovers the optimal action from data that also holds a wrong one.
+
+mod common;
+
+use candle_core::{Device, Tensor, Var};
+use cobimo_cql::{
+    Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler, advantage_weights,
+    expectile_loss, lagrange_loss, td3bc_actor_loss,
+};
+use cobimo_data::Dataset;
+use common::two_state_mdp;
+
+fn vec1(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1().unwrap()
+}
+
+#[test]
+fn td3bc_actor_loss_and_lambda_by_hand() {
+    // Q = [1, −3]: mean |Q| = 2, so λ = 2.5 / 2 = 1.25; mean Q = −1; the BC term is
+    // mean((0.5 − 0)², (0 − 1)²) = 0.625; loss = 1.25 + 0.625 = 1.875.
+    let dev = Device::Cpu;
+    let q = Var::new(&[1f32, -3.0], &dev).unwrap();
+    let pi = Var::new(&[[0.5f32], [0.0]], &dev).unwrap();
+    let a = Tensor::new(&[[0f32], [1.0]], &dev).unwrap();
+    let (loss, lambda) = td3bc_actor_loss(q.as_tensor(), pi.as_tensor(), &a, 2.5).unwrap();
+    assert!((lambda - 1.25).abs() < 1e-6, "λ {lambda}");
+    let l = loss.to_scalar::<f32>().unwrap();
+    assert!((l - 1.875).abs() < 1e-6, "loss {l}");
+    // λ is a constant in the gradient: ∂/∂Qᵢ = −λ/B = −0.625 for every row (were λ
+    // differentiated, the rows would differ through |Q|).
+    let g = loss.backward().unwrap();
+    assert_eq!(vec1(g.get(q.as_tensor()).unwrap()), vec![-0.625, -0.625]);
+    // ∂/∂π = 2(π − a)/(B·|A|) = [0.5, −1].
+    assert_eq!(vec1(g.get(pi.as_tensor()).unwrap()), vec![0.5, -1.0]);
+}
+
+#[test]
+fn expectile_loss_is_asymmetric_with_the_right_gradient() {
+    let dev = Device::Cpu;
+    // u = [2, −1], τ = 0.7: weights 0.7 above zero, 0.3 below; (0.7·4 + 0.3·1)/2 = 1.55.
+    let u = Var::new(&[2f32, -1.0], &dev).unwrap();
+    let loss = expectile_loss(u.as_tensor(), 0.7).unwrap();
+    assert!((loss.to_scalar::<f32>().unwrap() - 1.55).abs() < 1e-6);
+    // ∂/∂u = 2·w·u/n = [1.4, −0.3].
+    let g = vec1(loss.backward().unwrap().get(u.as_tensor()).unwrap());
+    assert!(
+        (g[0] - 1.4).abs() < 1e-6 && (g[1] + 0.3).abs() < 1e-6,
+        "{g:?}"
+    );
+    // τ = 0.5 is half the squared error: symmetric.
+    let sym = |x: f32| {
+        expectile_loss(&Tensor::new(&[x], &dev).unwrap(), 0.5)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    assert_eq!(sym(1.5), sym(-1.5));
+    assert!((sym(2.0) - 2.0).abs() < 1e-6);
+    // τ = 0.9 punishes V below Q (u > 0) nine times more than above.
+    let hi = |x: f32| {
+        expectile_loss(&Tensor::new(&[x], &dev).unwrap(), 0.9)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    assert!((hi(1.0) / hi(-1.0) - 9.0).abs() < 1e-4);
+}
+
+#[test]
+fn advantage_weights_by_hand() {
+    let u = Tensor::new(&[0f32, 1.0, 10.0, -2.0], &Device::Cpu).unwrap();
+    let w = vec1(&advantage_weights(&u, 3.0, 100.0).unwrap());
+    let want = [1.0, 3f32.exp(), 100.0, (-6f32).exp()];
+    for (g, w) in w.iter().zip(want) {
+        assert!((g - w).abs() < 1e-4 * w.max(1.0), "{g} vs {w}");
+    }
+}
+
+#[test]
+fn lagrange_multiplier_gradient_by_hand() {
+    // log α′ = ln 2, gaps (penalty − threshold) 3 and 5: ∂/∂ log α′ of −½ α′ (3 + 5)
+    // is −½ · 2 · 8 = −8 (multiplying the gaps by α′ once more would give −16).
+    let log_alpha = Var::new(&[2f32.ln()], &Device::Cpu).unwrap();
+    let loss = lagrange_loss(log_alpha.as_tensor(), [3.0, 5.0]).unwrap();
+    assert!((loss.to_scalar::<f32>().unwrap() + 8.0).abs() < 1e-5);
+    let g = vec1(loss.backward().unwrap().get(log_alpha.as_tensor()).unwrap());
+    assert!((g[0] + 8.0).abs() < 1e-5, "{g:?}");
+}
+
+fn fit(l: &mut dyn OfflineLearner, sampler: &UnionSampler, steps: usize) {
+    for _ in 0..steps {
+        let b = sampler.sample(l.batch_size(), l.rng()).unwrap();
+        l.update(&b).unwrap();
+    }
+}
+
+/// The deterministic actions in A and in B after training.
+fn actions(l: &mut dyn OfflineLearner) -> (f32, f32) {
+    let a = l.act(&[0.0, 1.0], true).unwrap();
+    (a[0], a[1])
+}
+
+fn mdp() -> Dataset {
+    two_state_mdp(4000)
+}
+
+#[test]
+fn td3bc_recovers_the_optimal_action() {
+    let ds = mdp();
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let cfg = Td3BcConfig {
+        hidden: vec![64, 64],
+        actor_lr: 1e-3,
+        critic_lr: 1e-3,
+        state_norm: Some(sampler.state_norm()),
+        ..Default::default()
+    };
+    let mut l = Td3Bc::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
+    fit(&mut l, &sampler, 3000);
+    let (a, b) = actions(&mut l);
+    println!(
+        "TD3+BC: A {a:.3}, B {b:.3}; Q1(A, ±0.5) {:?}",
+        l.q1(&[0.0, 0.0], &[0.5, -0.5])
+    );
+    assert!(a > 0.2, "TD3+BC in A took {a}: the optimum is a > 0");
+    assert!(b.abs() < 0.25, "TD3+BC in B took {b}: the optimum is 0");
+    let q = l.q1(&[0.0, 0.0], &[0.5, -0.5]).unwrap();
+    assert!(
+        (q[0] - 0.99).abs() < 0.15 && (q[1] - 0.3).abs() < 0.15,
+        "{q:?}"
+    );
+}
+
+#[test]
+fn iql_recovers_the_optimal_action() {
+    let ds = mdp();
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    for policy in [IqlPolicy::Deterministic, IqlPolicy::Gaussian] {
+        let cfg = IqlConfig {
+            policy,
+            hidden: vec![64, 64],
+            actor_lr: 1e-3,
+            critic_lr: 1e-3,
+            value_lr: 1e-3,
+            actor_lr_decay_steps: Some(3000),
+            state_norm: Some(sampler.state_norm()),
+            ..Default::default()
+        };
+        let mut l = Iql::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
+        fit(&mut l, &sampler, 3000);
+        let (a, b) = actions(&mut l);
+        let v = l.values(&[0.0, 1.0]).unwrap();
+        println!("IQL {policy:?}: A {a:.3}, B {b:.3}; V {v:?}");
+        assert!(
+            a > 0.2,
+            "IQL ({policy:?}) in A took {a}: the optimum is a > 0"
+        );
+        assert!(
+            b.abs() < 0.25,
+            "IQL ({policy:?}) in B took {b}: the optimum is 0"
+        );
+        // The 0.7-expectile of Q in A lies between the two choices' values (0.3, 0.99);
+        // V(B) between the mean reward 2/3 and the best, 1.
+        assert!(v[0] > 0.45 && v[0] < 0.99, "V(A) {}", v[0]);
+        assert!(v[1] > 0.67 && v[1] < 1.0, "V(B) {}", v[1]);
+        // Sampled actions stay in the bounds.
+        assert!(
+            l.act(&[0.0; 8], false)
+                .unwrap()
+                .iter()
+                .all(|a| a.abs() <= 1.0)
+        );
+    }
+}
+
+#[test]
+fn normalised_learners_need_a_standardisation_of_the_right_width() {
+    let err = Td3Bc::new(3, 1, &Td3BcConfig::default(), 0, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("state_norm"), "{err}");
+    let ds = mdp();
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let cfg = IqlConfig {
+        state_norm: Some(sampler.state_norm()),
+        ..Default::default()
+    };
+    let err = Iql::new(2, 1, &cfg, 0, &Device::Cpu)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("state_norm") && err.contains("dimensions"),
+        "{err}"
+    );
+    // The fitted standardisation: mean ½ (half the rows in each state), std ½ + 1e-3.
+    let n = sampler.state_norm();
+    assert!(
+        (n.mean[0] - 0.5).abs() < 1e-6 && (n.std[0] - 0.501).abs() < 1e-6,
+        "{n:?}"
+    );
+    // Switched off, none is needed.
+    let cfg = Td3BcConfig {
+        normalize_states: false,
+        ..Default::default()
+    };
+    assert!(Td3Bc::new(3, 1, &cfg, 0, &Device::Cpu).is_ok());
+}
