@@ -742,6 +742,14 @@ fn every_learner_runs_on_the_same_components() {
             ][..],
         ),
         ("bc", &["learner.bc.policy=gaussian"][..]),
+        ("td3bc", &["learner.td3bc.hidden=[32,32]"][..]),
+        (
+            "iql",
+            &[
+                "learner.iql.hidden=[32,32]",
+                "learner.iql.policy=deterministic",
+            ][..],
+        ),
     ] {
         let mut args = vec!["--store", s, "run", &config];
         let algo_set = format!("learner.algo={algo}");
@@ -792,7 +800,7 @@ fn a_sweep_shares_components_records_results_and_reports() {
     std::fs::write(
         &sweep,
         format!(
-            "base = {:?}\n[set]\n\"learner.eval_every\" = 20\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"bimo\"]\n",
+            "base = {:?}\n[set]\n\"learner.eval_every\" = 20\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"bimo\", \"none\"]\n[[also]]\nseed = [0, 1]\nvariant = [\"cobimo\"]\n\"learner.real_ratio\" = [0.5]\n",
             smoke_config()
         ),
     )
@@ -813,7 +821,8 @@ fn a_sweep_shares_components_records_results_and_reports() {
     let o = run(args(&["--jobs", "2"]));
     assert!(o.status.success(), "{}", stderr(&o));
 
-    // Each seed's four components were made exactly once, by one of its two runs.
+    // Each seed's four components were made exactly once, by one of its runs; the second
+    // grid adds one run per seed and no buffer.
     let logs: String = std::fs::read_dir(out.join("logs"))
         .unwrap()
         .map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap())
@@ -823,14 +832,14 @@ fn a_sweep_shares_components_records_results_and_reports() {
         ("dynamics", 4),
         ("cvae", 4),
         ("buffer", 4),
-        ("policy", 4),
+        ("policy", 8),
     ] {
         let made = logs.matches(&format!("{stage}: made")).count();
         assert_eq!(made, want, "{stage} made {made} times:\n{logs}");
     }
     let st = Store::open(&store).unwrap();
     let kinds: Vec<String> = st.list().unwrap().into_iter().map(|m| m.kind).collect();
-    for (kind, want) in [("dynamics", 4), ("cvae", 4), ("buffer", 4), ("policy", 4)] {
+    for (kind, want) in [("dynamics", 4), ("cvae", 4), ("buffer", 4), ("policy", 8)] {
         assert_eq!(
             kinds.iter().filter(|k| *k == kind).count(),
             want,
@@ -838,14 +847,14 @@ fn a_sweep_shares_components_records_results_and_reports() {
         );
     }
 
-    // The results table: four rows, every axis, scores and keys.
+    // The results table: eight rows, every axis, scores and keys.
     let file = std::fs::File::open(out.join("results.parquet")).unwrap();
     let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
         .unwrap()
         .build()
         .unwrap();
     let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
-    assert_eq!(batches.iter().map(|b| b.num_rows()).sum::<usize>(), 4);
+    assert_eq!(batches.iter().map(|b| b.num_rows()).sum::<usize>(), 8);
     let schema = batches[0].schema();
     for col in [
         "run_id",
@@ -875,7 +884,7 @@ fn a_sweep_shares_components_records_results_and_reports() {
     let again = run(args(&[]));
     assert!(again.status.success(), "{}", stderr(&again));
     assert!(
-        stderr(&again).contains("4 already complete, 0 to run"),
+        stderr(&again).contains("8 already complete, 0 to run"),
         "{}",
         stderr(&again)
     );
@@ -897,6 +906,18 @@ fn a_sweep_shares_components_records_results_and_reports() {
     );
     assert!(md.contains("| pointmaze-umaze |"), "{md}");
     assert!(md.contains("(2) |"), "two seeds per cell: {md}");
+    // The study's statistics: intervals, paired comparisons (each variant against D alone,
+    // COBiMO against the others, the real-ratio column among them), the IQM.
+    for needle in [
+        "## Intervals",
+        "## Paired comparisons",
+        "| pointmaze-umaze | COBiMO | D alone | 2 |",
+        "| pointmaze-umaze | COBiMO | BiMO (no selection) | 2 |",
+        "| pointmaze-umaze | cobimo, real 0.5 | D alone | 2 |",
+        "## Across tasks",
+    ] {
+        assert!(md.contains(needle), "no {needle:?} in {md}");
+    }
     let svg = std::fs::read_to_string(out.join("curves-pointmaze-umaze.svg")).unwrap();
     assert!(svg.contains("<polyline") && svg.contains("COBiMO"), "{svg}");
 
@@ -927,13 +948,30 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
         "40",
         "--horizon",
         "3",
+        "--max-horizon",
+        "3",
         "--out",
         out.to_str().unwrap(),
     ];
     let o = cobimo(&args);
     assert!(o.status.success(), "{}", stderr(&o));
-    let rows: Vec<Value> =
+    let all: Vec<Value> =
         serde_json::from_str(&std::fs::read_to_string(out.join("fidelity.json")).unwrap()).unwrap();
+    let (rows, by_k): (Vec<Value>, Vec<Value>) =
+        all.into_iter().partition(|r| r.get("rollout").is_some());
+    // Against k = 1, 2, 3: up to four single-direction kinds at every k and two
+    // bidirectional ones from k = 2 (a step each way); a kind the smoke run's tiny models
+    // cannot extend at all is left out, not a failure.
+    assert!(by_k.len() <= 4 + 6 + 6, "{by_k:?}");
+    let has = |k: u64, kind: &str| by_k.iter().any(|r| r["k"] == k && r["kind"] == kind);
+    for k in 1..=3 {
+        assert!(has(k, "forward-only, C=3"), "{by_k:?}");
+        assert_eq!(has(k, "COBiMO, C=3"), k >= 2, "{by_k:?}");
+    }
+    assert!(
+        by_k.iter()
+            .all(|r| r["mean_reward_error"].as_f64().unwrap() >= 0.0)
+    );
     assert_eq!(
         rows.len(),
         6,
@@ -948,10 +986,15 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
                 .all(|e| e.as_f64().unwrap().is_finite() && e.as_f64().unwrap() >= 0.0)
         );
         assert!(r["trajectories"].as_u64().unwrap() > 0, "{r}");
+        assert_eq!(r["mean_reward_error_per_step"].as_array().unwrap().len(), 3);
     }
     let md = std::fs::read_to_string(out.join("fidelity.md")).unwrap();
     assert!(
         md.contains("COBiMO k1=2 + k2=1, C=3") && md.contains("step 3"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| COBiMO, C=3 | – |") && md.contains("reward error over the joined"),
         "{md}"
     );
     assert!(

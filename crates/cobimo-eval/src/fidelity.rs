@@ -2,7 +2,8 @@
 //! drift from the true dynamics driven by the same actions. Each joined trajectory of a
 //! model buffer is replayed in the simulator from its earliest state (s0 for a forward
 //! rollout, the generated s₋ₖ₂ for one with a backward part), and after each transition
-//! the simulator's observation is compared with the model's: ‖s_sim − s_model‖₂.
+//! the simulator's observation is compared with the model's, ‖s_sim − s_model‖₂, and the
+//! simulator's reward with the model's, |r_sim − r_model|.
 
 use std::collections::BTreeMap;
 
@@ -14,19 +15,39 @@ use cobimo_env::{Env, EnvError};
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Fidelity {
     pub per_step: Vec<Vec<f64>>,
+    /// The reward errors, laid out as `per_step`.
+    pub reward_per_step: Vec<Vec<f64>>,
     /// Trajectories replayed, and those whose earliest state the simulator cannot take.
     pub trajectories: usize,
     pub skipped: usize,
 }
 
 impl Fidelity {
-    /// Mean error after each step.
+    /// Mean state error after each step.
     pub fn mean_per_step(&self) -> Vec<f64> {
-        self.per_step
-            .iter()
-            .map(|e| e.iter().sum::<f64>() / e.len().max(1) as f64)
-            .collect()
+        means(&self.per_step)
     }
+
+    /// Mean reward error of each step.
+    pub fn mean_reward_per_step(&self) -> Vec<f64> {
+        means(&self.reward_per_step)
+    }
+
+    /// (state, reward) error over every transition of every trajectory.
+    pub fn mean_errors(&self) -> (f64, f64) {
+        let all = |v: &[Vec<f64>]| {
+            let n: usize = v.iter().map(Vec::len).sum();
+            v.iter().flatten().sum::<f64>() / n.max(1) as f64
+        };
+        (all(&self.per_step), all(&self.reward_per_step))
+    }
+}
+
+fn means(per_step: &[Vec<f64>]) -> Vec<f64> {
+    per_step
+        .iter()
+        .map(|e| e.iter().sum::<f64>() / e.len().max(1) as f64)
+        .collect()
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -66,8 +87,10 @@ pub fn replay(env: &mut dyn Env, buffer: &Dataset) -> Result<Fidelity, FidelityE
         env.set_state(&state)?;
         out.trajectories += 1;
         for (j, &(_, i)) in steps.iter().enumerate() {
-            let sim = env.step(buffer.action(i))?.observation;
+            let step = env.step(buffer.action(i))?;
+            let sim = step.observation;
             let model = buffer.next_observation(i);
+            let reward_err = (step.reward as f64 - buffer.rewards[i] as f64).abs();
             let err = sim
                 .iter()
                 .zip(model)
@@ -76,8 +99,10 @@ pub fn replay(env: &mut dyn Env, buffer: &Dataset) -> Result<Fidelity, FidelityE
                 .sqrt();
             if out.per_step.len() <= j {
                 out.per_step.push(Vec::new());
+                out.reward_per_step.push(Vec::new());
             }
             out.per_step[j].push(err);
+            out.reward_per_step[j].push(reward_err);
         }
     }
     Ok(out)

@@ -56,8 +56,9 @@ fn fidelity_is_zero_for_the_true_dynamics_and_measures_a_known_drift() {
         let mut s = env.reset(Some(t as u64));
         for k in 0..4i64 {
             let a = [0.3 * (k as f32 - 1.5), 0.5 - 0.2 * t as f32];
-            let s2 = env.step(&a).unwrap().observation;
-            buf.push(&s, &a, 0.0, &s2, false, false);
+            let step = env.step(&a).unwrap();
+            let s2 = step.observation;
+            buf.push(&s, &a, step.reward, &s2, false, false);
             traj.push(t);
             // Offsets as a joined trajectory has them: −2, −1, 0, 1.
             offset.push(k - 2);
@@ -74,6 +75,20 @@ fn fidelity_is_zero_for_the_true_dynamics_and_measures_a_known_drift() {
         "{:?}",
         f.mean_per_step()
     );
+    assert!(f.mean_reward_per_step().iter().all(|e| *e < 1e-6));
+    // Every model reward off by 0.25 (up or down): a reward error of exactly 0.25.
+    let mut off = buf.clone();
+    for (i, r) in off.rewards.iter_mut().enumerate() {
+        *r += if i % 2 == 0 { 0.25 } else { -0.25 };
+    }
+    let f = cobimo_eval::replay(env.as_mut(), &off).unwrap();
+    assert_eq!(f.reward_per_step.len(), 4);
+    assert!(
+        (f.mean_errors().1 - 0.25).abs() < 1e-6,
+        "{:?}",
+        f.mean_errors()
+    );
+    assert!(f.mean_errors().0 < 1e-5);
 
     // Shift every model state by (0.03, 0.04): an error of exactly 0.05 at every step once
     // the shift is in the states (the replay starts from the first row's true state).

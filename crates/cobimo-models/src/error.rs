@@ -12,6 +12,12 @@ pub enum ModelError {
     Dims(String),
     #[error("config field '{field}': {what}")]
     Config { field: String, what: String },
+    /// Every candidate of a whole batch of rollouts was rejected (non-finite, out of
+    /// range): the models cannot extend these start states at all.
+    #[error(
+        "rollouts produced no valid transition in a whole batch (check the models and the range margin)"
+    )]
+    NoValidTransition,
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

@@ -423,9 +423,7 @@ pub fn rollout(
         }
         stats.starts += b;
         if out.r.len() == before {
-            return Err(cobimo_models::ModelError::Dims(
-                "rollouts produced no valid transition in a whole batch (check the models and the range margin)".into(),
-            ));
+            return Err(cobimo_models::ModelError::NoValidTransition);
         }
     }
     let n = target;

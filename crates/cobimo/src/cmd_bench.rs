@@ -46,15 +46,23 @@ fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// `rows` transitions of hopper's shape, states and actions uniform in [−1, 1], s' = s,
+/// rewards uniform in [0, 1) or zero.
+fn bench_data(rng: &mut ChaCha8Rng, rows: usize, random_rewards: bool) -> Dataset {
+    let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
+    for _ in 0..rows {
+        let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let r = if random_rewards { rng.random() } else { 0.0 };
+        ds.push(&s, &a, r, &s, false, false);
+    }
+    ds
+}
+
 /// The peers' memory workload: CQL (3 × 256, batch 256) on 100k transitions, 200 updates.
 fn cql_memory_workload() -> anyhow::Result<()> {
     let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
-    for _ in 0..100_000 {
-        let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
-        let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
-        ds.push(&s, &a, rng.random(), &s, false, false);
-    }
+    let ds = bench_data(&mut rng, 100_000, true);
     let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, &Device::Cpu)?;
     let cfg = cobimo_cql::CqlConfig::default();
     let mut cql = cobimo_cql::Cql::new(OBS, ACT, &cfg, 0, &Device::Cpu)?;
@@ -209,12 +217,7 @@ impl BenchCmd {
         }
         if want("cvae_train_steps_per_s") {
             // BCQ's VAE (750-750) on hopper dimensions, batch 100.
-            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
-            for _ in 0..10_000 {
-                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
-                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
-                ds.push(&s, &a, 0.0, &s, false, false);
-            }
+            let ds = bench_data(&mut rng, 10_000, false);
             let iterations = 50;
             let cfg = CvaeConfig {
                 iterations,
@@ -235,12 +238,7 @@ impl BenchCmd {
         if want("rollout_transitions_per_s") {
             // Algorithm 4 at B = 10 000 starts, C = 5, k1 = k2 = 5, hopper dimensions, with
             // untrained paper-size ensembles and CVAEs (the cost does not depend on training).
-            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
-            for _ in 0..10_000 {
-                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
-                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
-                ds.push(&s, &a, 0.0, &s, false, false);
-            }
+            let ds = bench_data(&mut rng, 10_000, false);
             let fm = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 1, dev)?;
             let bm = Ensemble::new(OBS, ACT, Direction::Backward, &paper, 2, dev)?;
             let cfg = CvaeConfig {
@@ -285,12 +283,7 @@ impl BenchCmd {
             }
             // One CQL update at batch 256 on hopper dimensions (CORL's and OfflineRL-Kit's
             // benchmark shape is 3 × 256).
-            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
-            for _ in 0..10_000 {
-                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
-                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
-                ds.push(&s, &a, rng.random(), &s, false, false);
-            }
+            let ds = bench_data(&mut rng, 10_000, true);
             let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, dev)?;
             let cfg = cobimo_cql::CqlConfig {
                 hidden,
@@ -316,12 +309,7 @@ impl BenchCmd {
                 continue;
             }
             // Each learner at its defaults (the authors' sizes) on hopper dimensions.
-            let mut ds = Dataset::empty(DatasetMeta::new("bench", OBS, ACT, "bench"));
-            for _ in 0..10_000 {
-                let s: Vec<f32> = (0..OBS).map(|_| rng.random_range(-1.0..1.0)).collect();
-                let a: Vec<f32> = (0..ACT).map(|_| rng.random_range(-1.0..1.0)).collect();
-                ds.push(&s, &a, rng.random(), &s, false, false);
-            }
+            let ds = bench_data(&mut rng, 10_000, true);
             let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, dev)?;
             let mut config = match algo {
                 cobimo_cql::Algo::Td3Bc => {

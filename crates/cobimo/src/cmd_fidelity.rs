@@ -3,8 +3,10 @@
 //! measures). For start states drawn from the dataset it makes rollouts of total length k —
 //! forward-only k, backward-only k, bidirectional ⌈k/2⌉ + ⌊k/2⌋ — each with conservative
 //! selection (C candidates) and without (one), replays every joined trajectory in the
-//! simulator from its earliest state with the same actions, and reports the error after
-//! each step: a Markdown table, JSON, and an SVG plot.
+//! simulator from its earliest state with the same actions, and reports the state and reward
+//! error after each step: a Markdown table, JSON, and an SVG plot. `--max-horizon N` does
+//! this for every k from 1 to N, from the same start states, and adds the mean errors
+//! against k.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;
@@ -35,9 +37,29 @@ pub struct FidelityCmd {
     /// Total rollout length k.
     #[arg(long, default_value_t = 4)]
     horizon: usize,
+    /// Also measure every total length from 1 to this (the per-step table stays at
+    /// `--horizon`).
+    #[arg(long)]
+    max_horizon: Option<usize>,
     /// Output folder (default: fidelity/<config name>/ beside the store).
     #[arg(long)]
     out: Option<PathBuf>,
+}
+
+/// (kind, mean (state, reward) error) of each setting that replayed a trajectory.
+fn kind_errors(table: &[(String, cobimo_eval::Fidelity)]) -> Vec<(String, (f64, f64))> {
+    table
+        .iter()
+        .filter(|(_, f)| f.trajectories > 0)
+        .map(|(l, f)| (kind_of(l), f.mean_errors()))
+        .collect()
+}
+
+/// The kind of a rollout setting without its lengths: the row of the table against k.
+fn kind_of(label: &str) -> String {
+    let (name, rest) = label.split_once(' ').unwrap_or((label, ""));
+    let selection = rest.rsplit(", ").next().unwrap_or("");
+    format!("{name}, {selection}")
 }
 
 /// (label, variant, k1, k2, candidates).
@@ -132,21 +154,49 @@ impl FidelityCmd {
         }
 
         let c = cfg.rollout.candidates.max(1);
-        let mut table = Vec::new();
-        for (label, variant, k1, k2, cands) in settings(self.horizon, c) {
-            let rcfg = RolloutConfig {
-                variant,
-                k1: k1.max(1),
-                k2: k2.max(1),
-                candidates: cands,
-                size: Some(self.starts * (k1 + k2)),
-                batch_starts: self.starts,
-                ..cfg.rollout.clone()
+        let mut measure = |k: usize| -> anyhow::Result<Vec<(String, cobimo_eval::Fidelity)>> {
+            let mut table = Vec::new();
+            for (label, variant, k1, k2, cands) in settings(k, c) {
+                // A bidirectional rollout needs a step each way.
+                if matches!(variant, Variant::Cobimo | Variant::Bimo) && k2 == 0 {
+                    continue;
+                }
+                let rcfg = RolloutConfig {
+                    variant,
+                    k1: k1.max(1),
+                    k2: k2.max(1),
+                    candidates: cands,
+                    size: Some(self.starts * (k1 + k2)),
+                    batch_starts: self.starts,
+                    ..cfg.rollout.clone()
+                };
+                // A kind the models cannot extend from these starts has no trajectory to
+                // replay: a row without errors, not the end of the measurement.
+                let buffer = match cobimo_rollout::rollout(&starts, &comps, &rcfg, seed) {
+                    Ok((buffer, _)) => buffer,
+                    Err(cobimo_models::ModelError::NoValidTransition) => {
+                        tracing::warn!("{label}: no valid transition from these start states");
+                        table.push((label, cobimo_eval::Fidelity::default()));
+                        continue;
+                    }
+                    Err(e) => return Err(e.into()),
+                };
+                let f = cobimo_eval::replay(env.as_mut(), &buffer)?;
+                tracing::info!("{label}: {} trajectories replayed", f.trajectories);
+                table.push((label, f));
+            }
+            Ok(table)
+        };
+        let table = measure(self.horizon)?;
+        // Mean (state, reward) error over the joined trajectory, per kind and k.
+        let mut by_k: Vec<(usize, Vec<(String, (f64, f64))>)> = Vec::new();
+        for k in 1..=self.max_horizon.unwrap_or(0) {
+            let rows = if k == self.horizon {
+                kind_errors(&table)
+            } else {
+                kind_errors(&measure(k)?)
             };
-            let (buffer, _) = cobimo_rollout::rollout(&starts, &comps, &rcfg, seed)?;
-            let f = cobimo_eval::replay(env.as_mut(), &buffer)?;
-            tracing::info!("{label}: {} trajectories replayed", f.trajectories);
-            table.push((label, f));
+            by_k.push((k, rows));
         }
 
         let dir = self.out.clone().unwrap_or_else(|| {
@@ -175,13 +225,15 @@ impl FidelityCmd {
             write!(md, " step {j} |")?;
             rule.push_str(" --- |");
         }
-        writeln!(md, " mean | trajectories |\n{rule} --- | --- |")?;
+        writeln!(
+            md,
+            " mean | mean reward error | trajectories |\n{rule} --- | --- | --- |"
+        )?;
         let mut series = Vec::new();
         let mut json_rows = Vec::new();
         for (label, f) in &table {
             let m = f.mean_per_step();
-            let all: Vec<f64> = f.per_step.iter().flatten().copied().collect();
-            let mean = all.iter().sum::<f64>() / all.len().max(1) as f64;
+            let (mean, reward_mean) = f.mean_errors();
             let mut line = format!("| {label} |");
             for j in 0..k {
                 match m.get(j) {
@@ -189,7 +241,15 @@ impl FidelityCmd {
                     None => line.push_str(" – |"),
                 }
             }
-            writeln!(md, "{line} {mean:.4} | {} |", f.trajectories)?;
+            if f.trajectories > 0 {
+                writeln!(
+                    md,
+                    "{line} {mean:.4} | {reward_mean:.4} | {} |",
+                    f.trajectories
+                )?;
+            } else {
+                writeln!(md, "{line} – | – | 0 |")?;
+            }
             series.push((
                 label.clone(),
                 m.iter()
@@ -201,6 +261,8 @@ impl FidelityCmd {
                 "rollout": label,
                 "mean_error_per_step": m,
                 "mean_error": mean,
+                "mean_reward_error_per_step": f.mean_reward_per_step(),
+                "mean_reward_error": reward_mean,
                 "trajectories": f.trajectories,
             }));
         }
@@ -210,12 +272,75 @@ impl FidelityCmd {
             "mean state error",
             &series,
         );
-        writeln!(md, "\n![rollout error against horizon](fidelity.svg)")?;
-        for (name, bytes) in [
-            ("fidelity.md", md.clone().into_bytes()),
-            ("fidelity.json", serde_json::to_vec_pretty(&json_rows)?),
-            ("fidelity.svg", svg.into_bytes()),
-        ] {
+        writeln!(md, "\n![rollout error along the trajectory](fidelity.svg)")?;
+        let mut files = vec![("fidelity.svg", svg.into_bytes())];
+        if !by_k.is_empty() {
+            let mut kinds: Vec<String> = Vec::new();
+            for (kind, _) in by_k.iter().flat_map(|(_, rows)| rows) {
+                if !kinds.contains(kind) {
+                    kinds.push(kind.clone());
+                }
+            }
+            let at = |rows: &[(String, (f64, f64))], kind: &str| {
+                rows.iter().find(|(k, _)| k == kind).map(|r| r.1)
+            };
+            for (what, pick) in [("state error", 0), ("reward error", 1)] {
+                write!(
+                    md,
+                    "\n## Mean {what} over the joined trajectory against total length k\n\n| rollout |"
+                )?;
+                let mut rule = String::from("| --- |");
+                for (k, _) in &by_k {
+                    write!(md, " k={k} |")?;
+                    rule.push_str(" --- |");
+                }
+                writeln!(md, "\n{rule}")?;
+                for kind in &kinds {
+                    let mut line = format!("| {kind} |");
+                    for (_, rows) in &by_k {
+                        match at(rows, kind) {
+                            Some(e) => write!(line, " {:.4} |", if pick == 0 { e.0 } else { e.1 })?,
+                            None => line.push_str(" – |"),
+                        }
+                    }
+                    writeln!(md, "{line}")?;
+                }
+            }
+            let series: Vec<(String, Vec<(f64, f64)>)> = kinds
+                .iter()
+                .map(|kind| {
+                    let pts = by_k
+                        .iter()
+                        .filter_map(|(k, rows)| at(rows, kind).map(|e| (*k as f64, e.0)))
+                        .collect();
+                    (kind.clone(), pts)
+                })
+                .collect();
+            files.push((
+                "fidelity-by-k.svg",
+                crate::cmd_report::line_chart(
+                    &format!("Mean state error against rollout length ({})", ds.meta.env),
+                    "total rollout length k",
+                    "mean state error",
+                    &series,
+                )
+                .into_bytes(),
+            ));
+            writeln!(md, "\n![state error against k](fidelity-by-k.svg)")?;
+            for (k, rows) in &by_k {
+                for (kind, (state, reward)) in rows {
+                    json_rows.push(json!({
+                        "kind": kind,
+                        "k": k,
+                        "mean_error": state,
+                        "mean_reward_error": reward,
+                    }));
+                }
+            }
+        }
+        files.push(("fidelity.md", md.clone().into_bytes()));
+        files.push(("fidelity.json", serde_json::to_vec_pretty(&json_rows)?));
+        for (name, bytes) in files {
             let path = dir.join(name);
             cobimo_store::write_atomic(&path, |f| std::io::Write::write_all(f, &bytes))?;
         }

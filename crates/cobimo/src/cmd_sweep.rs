@@ -107,6 +107,37 @@ pub fn read_sweep(path: &Path) -> anyhow::Result<(SweepFile, PathBuf)> {
     Ok((sweep, base))
 }
 
+/// The points that share their upstream artifacts (dataset, ensembles, CVAEs: every axis
+/// but the variant's, the rollout's and the learner's) form a group; the order takes one
+/// point of each group in turn, so that concurrent jobs make different groups' components
+/// instead of waiting on one another's locks. Order within a group is kept.
+fn interleave_upstream(points: Vec<RunPoint>) -> VecDeque<RunPoint> {
+    let mut groups: Vec<(BTreeMap<String, Value>, VecDeque<RunPoint>)> = Vec::new();
+    for p in points {
+        let key: BTreeMap<String, Value> = p
+            .axes
+            .iter()
+            .filter(|(k, _)| {
+                !(k.as_str() == "variant" || k.starts_with("rollout.") || k.starts_with("learner."))
+            })
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        match groups.iter_mut().find(|(g, _)| *g == key) {
+            Some((_, q)) => q.push_back(p),
+            None => groups.push((key, VecDeque::from([p]))),
+        }
+    }
+    let mut out = VecDeque::new();
+    while groups.iter().any(|(_, q)| !q.is_empty()) {
+        for (_, q) in groups.iter_mut() {
+            if let Some(p) = q.pop_front() {
+                out.push_back(p);
+            }
+        }
+    }
+    out
+}
+
 /// Whether a point trains on D alone (then its `rollout.*` and `learner.real_ratio` values
 /// do not apply).
 fn without_buffer(axes: &BTreeMap<String, Value>) -> bool {
@@ -313,11 +344,13 @@ impl SweepCmd {
             .filter(|r| r.status == "ok")
             .map(|r| r.run_id)
             .collect();
-        let todo: VecDeque<RunPoint> = points
-            .iter()
-            .filter(|p| !done.contains(&p.run_id))
-            .cloned()
-            .collect();
+        let todo: VecDeque<RunPoint> = interleave_upstream(
+            points
+                .iter()
+                .filter(|p| !done.contains(&p.run_id))
+                .cloned()
+                .collect(),
+        );
         let how = match self.backend {
             Backend::Local => format!("{} at a time", self.jobs.max(1)),
             Backend::Slurm => "as a Slurm job array".to_string(),
