@@ -46,8 +46,11 @@ pub struct FidelityCmd {
     out: Option<PathBuf>,
 }
 
-/// (kind, mean (state, reward) error) of each setting that replayed a trajectory.
-fn kind_errors(table: &[(String, cobimo_eval::Fidelity)]) -> Vec<(String, (f64, f64))> {
+/// A rollout kind and its mean (state, reward) error over the joined trajectory.
+type KindErrors = (String, (f64, f64));
+
+/// [`KindErrors`] of each setting that replayed a trajectory.
+fn kind_errors(table: &[(String, cobimo_eval::Fidelity)]) -> Vec<KindErrors> {
     table
         .iter()
         .filter(|(_, f)| f.trajectories > 0)
@@ -189,7 +192,7 @@ impl FidelityCmd {
         };
         let table = measure(self.horizon)?;
         // Mean (state, reward) error over the joined trajectory, per kind and k.
-        let mut by_k: Vec<(usize, Vec<(String, (f64, f64))>)> = Vec::new();
+        let mut by_k: Vec<(usize, Vec<KindErrors>)> = Vec::new();
         for k in 1..=self.max_horizon.unwrap_or(0) {
             let rows = if k == self.horizon {
                 kind_errors(&table)
@@ -281,9 +284,8 @@ impl FidelityCmd {
                     kinds.push(kind.clone());
                 }
             }
-            let at = |rows: &[(String, (f64, f64))], kind: &str| {
-                rows.iter().find(|(k, _)| k == kind).map(|r| r.1)
-            };
+            let at =
+                |rows: &[KindErrors], kind: &str| rows.iter().find(|(k, _)| k == kind).map(|r| r.1);
             for (what, pick) in [("state error", 0), ("reward error", 1)] {
                 write!(
                     md,

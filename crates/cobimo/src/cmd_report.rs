@@ -417,13 +417,16 @@ impl ReportCmd {
     }
 }
 
+/// (seed, final score) of one cell.
+type SeedScores = Vec<(u64, f64)>;
+
 /// The study's statistics: a 95 % bootstrap interval per cell, COBiMO against every other
 /// variant paired by seed, and the IQM of each variant across the rows (tasks).
 fn statistics(
     md: &mut String,
     rows: &BTreeSet<&String>,
     columns: &[(&str, &str)],
-    seeds_of: &dyn Fn(&str, &str) -> Vec<(u64, f64)>,
+    seeds_of: &dyn Fn(&str, &str) -> SeedScores,
 ) -> anyhow::Result<()> {
     let fmt_ci = |ci: Option<(f64, f64)>| {
         ci.map_or("–".to_string(), |(lo, hi)| format!("[{lo:.1}, {hi:.1}]"))
