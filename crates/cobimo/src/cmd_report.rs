@@ -346,7 +346,8 @@ impl ReportCmd {
             ));
         }
 
-        // Learning curves: the evaluation score logged during training, mean over seeds.
+        // Learning curves: the evaluation score logged during training, mean over seeds with a
+        // 95 % bootstrap band.
         for row in &rows {
             let mut series = Vec::new();
             for (v, name) in &columns {
@@ -361,7 +362,11 @@ impl ReportCmd {
                 if !by_step.is_empty() {
                     let pts = by_step
                         .into_iter()
-                        .map(|(s, xs)| (s as f64, mean_std(&xs).0))
+                        .map(|(s, xs)| {
+                            let m = mean_std(&xs).0;
+                            let (lo, hi) = stats::mean_ci(&xs).unwrap_or((m, m));
+                            (s as f64, m, lo, hi)
+                        })
                         .collect();
                     series.push((name.to_string(), pts));
                 }
@@ -373,8 +378,8 @@ impl ReportCmd {
                     .collect();
                 plots.push((
                     format!("curves-{slug}.svg"),
-                    line_chart(
-                        &format!("{row}: evaluation during training"),
+                    band_chart(
+                        &format!("{row}: evaluation during training (mean, 95 % interval)"),
                         "step",
                         "normalised score",
                         &series,
@@ -605,11 +610,26 @@ pub fn line_chart(
     ylabel: &str,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> String {
+    let banded: Vec<(String, Vec<(f64, f64, f64, f64)>)> = series
+        .iter()
+        .map(|(n, p)| (n.clone(), p.iter().map(|(x, y)| (*x, *y, *y, *y)).collect()))
+        .collect();
+    band_chart(title, xlabel, ylabel, &banded)
+}
+
+/// [`line_chart`] with a shaded band around each line: points (x, y, low, high).
+pub fn band_chart(
+    title: &str,
+    xlabel: &str,
+    ylabel: &str,
+    series: &[(String, Vec<(f64, f64, f64, f64)>)],
+) -> String {
     let (w, h, l, r, t, b) = (780.0, 420.0, 70.0, 250.0, 40.0, 50.0);
     let pts = series.iter().flat_map(|(_, p)| p.iter());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
-    for (x, y) in pts {
-        (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(*y), y1.max(*y));
+    for (x, y, lo, hi) in pts {
+        let (lo, hi) = (lo.min(*y), hi.max(*y));
+        (x0, x1, y0, y1) = (x0.min(*x), x1.max(*x), y0.min(lo), y1.max(hi));
     }
     if x1 <= x0 {
         x1 = x0 + 1.0;
@@ -660,11 +680,32 @@ pub fn line_chart(
         (t + h - b) / 2.0,
         esc(ylabel)
     );
+    // Every band first, so that no band hides another series' line.
+    for (i, (_, p)) in series.iter().enumerate() {
+        let c = PALETTE[i % PALETTE.len()];
+        if p.iter().any(|(_, _, lo, hi)| lo < hi) {
+            let band: Vec<String> = p
+                .iter()
+                .map(|(x, _, _, hi)| format!("{:.1},{:.1}", sx(*x), sy(*hi)))
+                .chain(
+                    p.iter()
+                        .rev()
+                        .map(|(x, _, lo, _)| format!("{:.1},{:.1}", sx(*x), sy(*lo))),
+                )
+                .collect();
+            let _ = writeln!(
+                s,
+                "<polygon fill=\"{}\" stroke=\"none\" points=\"{}\"/>",
+                tint(c, 0.2),
+                band.join(" ")
+            );
+        }
+    }
     for (i, (name, p)) in series.iter().enumerate() {
         let c = PALETTE[i % PALETTE.len()];
         let path: Vec<String> = p
             .iter()
-            .map(|(x, y)| format!("{:.1},{:.1}", sx(*x), sy(*y)))
+            .map(|(x, y, _, _)| format!("{:.1},{:.1}", sx(*x), sy(*y)))
             .collect();
         let _ = writeln!(
             s,
@@ -672,7 +713,7 @@ pub fn line_chart(
             path.join(" ")
         );
         // Markers, so that a series of one point shows too.
-        for (x, y) in p {
+        for (x, y, _, _) in p {
             let _ = writeln!(
                 s,
                 "<circle cx=\"{:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"{c}\"/>",
@@ -694,6 +735,19 @@ pub fn line_chart(
     }
     s.push_str("</svg>\n");
     s
+}
+
+/// `#rrggbb` mixed with white, `share` of the colour kept: an opaque pale shade (some
+/// SVG renderers ignore opacity).
+fn tint(hex: &str, share: f64) -> String {
+    let channel = |i: usize| u8::from_str_radix(&hex[1 + 2 * i..3 + 2 * i], 16).unwrap_or(0);
+    let mix = |v: u8| (255.0 - (255.0 - v as f64) * share).round() as u8;
+    format!(
+        "#{:02x}{:02x}{:02x}",
+        mix(channel(0)),
+        mix(channel(1)),
+        mix(channel(2))
+    )
 }
 
 /// A heat map of `values[row][col]` with the value written in each cell.
