@@ -1015,8 +1015,15 @@ fn every_shipped_experiment_and_sweep_is_valid() {
     let store = dir.path().join("store");
     let s = store.to_str().unwrap();
     let mut sweeps = 0;
-    for e in std::fs::read_dir(root.join("sweeps")).unwrap() {
-        let path = e.unwrap().path();
+    // Every sweep file: the ablations, the study and its paper-scale twin (their run
+    // configs are named base.toml).
+    let files: Vec<PathBuf> = ["sweeps", "study", "study/paper-scale"]
+        .iter()
+        .flat_map(|d| std::fs::read_dir(root.join(d)).unwrap())
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.extension().is_some_and(|x| x == "toml") && !p.ends_with("base.toml"))
+        .collect();
+    for path in files {
         let out = dir.path().join(path.file_stem().unwrap());
         // --dry-run loads every point's config (so the paper's base configs too).
         let o = cobimo(&[
@@ -1032,7 +1039,7 @@ fn every_shipped_experiment_and_sweep_is_valid() {
         assert!(stdout(&o).lines().count() > 1, "{}", path.display());
         sweeps += 1;
     }
-    assert!(sweeps >= 4);
+    assert!(sweeps >= 10, "{sweeps} sweep files");
     for name in ["quickstart.toml", "smoke.toml"] {
         let o = cobimo(&[
             "--store",
