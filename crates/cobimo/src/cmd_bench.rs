@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::Instant;
 
+use anyhow::Context;
 use candle_core::{Device, Tensor};
 use cobimo_cql::OfflineLearner;
 use cobimo_cvae::{Cvae, CvaeConfig};
@@ -145,6 +146,51 @@ fn measure(
         fig.name, fig.median, fig.min, fig.max
     );
     Ok(fig)
+}
+
+/// Set in a bench child: its `--only STAGE` also matches the concurrent figures' names,
+/// which it must not run again.
+const BENCH_CHILD: &str = "COBIMO_BENCH_CHILD";
+
+/// The median of figure `stage` from `cobimo bench --only STAGE` in a child process with
+/// `threads` rayon threads (its own warm-up and repeats).
+fn child_figure(stage: &str, threads: usize, repeats: usize, tag: &str) -> anyhow::Result<f64> {
+    let json = std::env::temp_dir().join(format!("cobimo-bench-{}-{tag}.json", std::process::id()));
+    let out = std::process::Command::new(std::env::current_exe()?)
+        .args(["--log-level", "warn", "bench", "--only", stage, "--repeats"])
+        .arg(repeats.to_string())
+        .arg("--json")
+        .arg(&json)
+        .env("RAYON_NUM_THREADS", threads.to_string())
+        .env(BENCH_CHILD, "1")
+        .stdout(std::process::Stdio::null())
+        .output()?;
+    anyhow::ensure!(out.status.success(), "bench child for {stage} failed");
+    let figs: Vec<serde_json::Value> = serde_json::from_slice(&std::fs::read(&json)?)?;
+    let _ = std::fs::remove_file(&json);
+    figs.iter()
+        .find(|f| f["name"] == stage)
+        .and_then(|f| f["median"].as_f64())
+        .with_context(|| format!("no figure {stage} from the bench child"))
+}
+
+/// Two runs of `stage` side by side against one alone on every core: their summed
+/// throughput over the single run's. `shared`: each of the two gets half the cores (what
+/// `cobimo sweep --jobs 2` gives its runs); else each takes every core (two users).
+fn concurrent_efficiency(stage: &str, repeats: usize, shared: bool) -> anyhow::Result<f64> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let alone = child_figure(stage, cores, repeats, "alone")?;
+    let each = if shared { (cores / 2).max(1) } else { cores };
+    let pair: Vec<f64> = std::thread::scope(|scope| {
+        let runs: Vec<_> = ["a", "b"]
+            .iter()
+            .map(|tag| scope.spawn(move || child_figure(stage, each, repeats, tag)))
+            .collect();
+        runs.into_iter()
+            .map(|h| h.join().expect("bench child thread"))
+            .collect::<anyhow::Result<Vec<f64>>>()
+    })?;
+    Ok(pair.iter().sum::<f64>() / alone)
 }
 
 fn random_tensor(rng: &mut ChaCha8Rng, shape: &[usize], dev: &Device) -> anyhow::Result<Tensor> {
@@ -331,6 +377,28 @@ impl BenchCmd {
                 }
                 Ok(())
             })?)?;
+        }
+        for stage in ["td3bc_updates_per_s", "ensemble_train_steps_per_s"] {
+            for (suffix, shared) in [("", true), ("/oversubscribed", false)] {
+                let name = format!("concurrent_efficiency/{stage}{suffix}");
+                if !want(&name) || std::env::var_os(BENCH_CHILD).is_some() {
+                    continue;
+                }
+                let eff = concurrent_efficiency(stage, r.min(3), shared)?;
+                println!(
+                    "{name:<36} {eff:>12.3} {:<16} (two runs side by side / one alone)",
+                    "ratio"
+                );
+                figures.push(Figure {
+                    name,
+                    value: eff,
+                    unit: "ratio",
+                    median: eff,
+                    min: eff,
+                    max: eff,
+                    repeats: 1,
+                })?;
+            }
         }
         if want("cql_peak_rss_mb") {
             // In a fresh process, so that nothing else this benchmark did counts.

@@ -1,0 +1,119 @@
+#!/usr/bin/env python3
+"""Why a study's scores are what they are: per task, the components every run shared and
+what they put into the buffer, read from a sweep's results.parquet and the store's
+manifests (nothing is recomputed).
+
+    python3 experiments/study/diagnostics.py STORE RESULTS_DIR [RESULTS_DIR ...]
+
+Prints a Markdown table per question: the dynamics ensembles (epochs to early stopping,
+held-out MSE of the elites), the buffers against the data (mean reward, reconstruction
+error of the kept candidates against all candidates), and the final score by variant.
+Needs pyarrow (`cargo xtask setup` installs it).
+"""
+
+import json
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+
+def manifest(store, kind, key):
+    path = Path(store) / kind / key / "manifest.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def mean(xs):
+    xs = [x for x in xs if x is not None]
+    return statistics.fmean(xs) if xs else float("nan")
+
+
+def main():
+    if len(sys.argv) < 3:
+        sys.exit(__doc__)
+    store, dirs = sys.argv[1], sys.argv[2:]
+    rows = []
+    for d in dirs:
+        rows.extend(pq.read_table(Path(d) / "results.parquet").to_pylist())
+    rows = [r for r in rows if r["status"] == "ok"]
+    task = lambda r: r.get("axis.data.collect.env") or "base"
+
+    # Dynamics: one forward and one backward ensemble per (task, seed).
+    dyn = defaultdict(lambda: defaultdict(list))
+    seen = set()
+    for r in rows:
+        for direction in ("forward", "backward"):
+            key = r.get(f"key.dynamics_{direction}")
+            if not key or key in seen:
+                continue
+            seen.add(key)
+            m = manifest(store, "dynamics", key)
+            if m is None:
+                continue
+            met = m["metrics"]
+            elite_mse = [met["best_holdout_mse"][i] for i in met["elites"]]
+            dyn[task(r)][direction].append((met["epochs"], mean(elite_mse)))
+    print("## Dynamics ensembles (per seed: epochs to early stopping, elites' held-out MSE)\n")
+    print("| task | direction | ensembles | epochs (mean, range) | elites' held-out MSE (mean) |")
+    print("| --- | --- | --- | --- | --- |")
+    for t in sorted(dyn):
+        for direction in ("forward", "backward"):
+            v = dyn[t][direction]
+            if v:
+                ep = [e for e, _ in v]
+                print(f"| {t} | {direction} | {len(v)} | {mean(ep):.0f} ({min(ep)}–{max(ep)}) "
+                      f"| {mean([x for _, x in v]):.5f} |")
+
+    # Buffers against their data: rewards and the selection's effect on reconstruction.
+    buf = defaultdict(lambda: defaultdict(list))
+    data_reward = defaultdict(dict)
+    seen = set()
+    for r in rows:
+        key = r.get("key.buffer")
+        variant = r.get("axis.variant")
+        if not key or key in seen:
+            continue
+        seen.add(key)
+        m = manifest(store, "buffer", key)
+        if m is None:
+            continue
+        st = m["metrics"]["stats"]
+        for direction in ("forward", "backward"):
+            s = st.get(direction, {})
+            if s.get("transitions", 0) > 0:
+                buf[(task(r), variant)][direction].append(
+                    (s["reward_mean"], s["recon_error_chosen"], s["recon_error_all"]))
+        dkey = r.get("key.dataset")
+        data = Path(store) / "dataset" / str(dkey) / "data.parquet"
+        if dkey and r["seed"] not in data_reward[task(r)] and data.exists():
+            rewards = pq.read_table(data, columns=["rewards"]).column("rewards").to_pylist()
+            data_reward[task(r)][r["seed"]] = mean(rewards)
+    print("\n## Buffers against the data (means over seeds)\n")
+    print("| task | variant | data's mean reward | direction | buffer's mean reward "
+          "| recon. error kept | recon. error all candidates |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for (t, variant) in sorted(buf):
+        dr = mean(list(data_reward[t].values()))
+        for direction, v in sorted(buf[(t, variant)].items()):
+            print(f"| {t} | {variant} | {dr:.4f} | {direction} | {mean([x[0] for x in v]):.4f} "
+                  f"| {mean([x[1] for x in v]):.4f} | {mean([x[2] for x in v]):.4f} |")
+
+    # Scores and wall time by task and variant (learner settings as columns of the label).
+    scores = defaultdict(list)
+    for r in rows:
+        label = r.get("axis.variant") or "?"
+        if r.get("axis.learner.real_ratio") not in (None, "-"):
+            label += f", real {r['axis.learner.real_ratio']}"
+        scores[(task(r), label)].append((r["score"], r["wall_s"], r.get("seconds.policy")))
+    print("\n## Final score and compute per run\n")
+    print("| task | variant | runs | mean score | mean wall (s) | mean learner stage (s) |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for (t, label), v in sorted(scores.items()):
+        print(f"| {t} | {label} | {len(v)} | {mean([x[0] for x in v]):.1f} "
+              f"| {mean([x[1] for x in v]):.0f} | {mean([x[2] for x in v]):.0f} |")
+
+
+if __name__ == "__main__":
+    main()
