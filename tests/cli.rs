@@ -998,6 +998,11 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
         "{md}"
     );
     assert!(
+        md.contains("## Intervals over start states at k = 3")
+            && md.contains("| COBiMO, C=3 − BiMO, no selection |"),
+        "{md}"
+    );
+    assert!(
         std::fs::read_to_string(out.join("fidelity.svg"))
             .unwrap()
             .contains("<polyline")

@@ -17,6 +17,9 @@ pub struct Fidelity {
     pub per_step: Vec<Vec<f64>>,
     /// The reward errors, laid out as `per_step`.
     pub reward_per_step: Vec<Vec<f64>>,
+    /// Each replayed trajectory's mean state error over its transitions (for intervals
+    /// over start states).
+    pub per_trajectory: Vec<f64>,
     /// Trajectories replayed, and those whose earliest state the simulator cannot take.
     pub trajectories: usize,
     pub skipped: usize,
@@ -86,6 +89,7 @@ pub fn replay(env: &mut dyn Env, buffer: &Dataset) -> Result<Fidelity, FidelityE
         env.reset(Some(0));
         env.set_state(&state)?;
         out.trajectories += 1;
+        let mut sum = 0.0;
         for (j, &(_, i)) in steps.iter().enumerate() {
             let step = env.step(buffer.action(i))?;
             let sim = step.observation;
@@ -103,7 +107,9 @@ pub fn replay(env: &mut dyn Env, buffer: &Dataset) -> Result<Fidelity, FidelityE
             }
             out.per_step[j].push(err);
             out.reward_per_step[j].push(reward_err);
+            sum += err;
         }
+        out.per_trajectory.push(sum / steps.len() as f64);
     }
     Ok(out)
 }

@@ -83,6 +83,7 @@ fn fidelity_is_zero_for_the_true_dynamics_and_measures_a_known_drift() {
     }
     let f = cobimo_eval::replay(env.as_mut(), &off).unwrap();
     assert_eq!(f.reward_per_step.len(), 4);
+    assert_eq!(f.per_trajectory.len(), f.trajectories);
     assert!(
         (f.mean_errors().1 - 0.25).abs() < 1e-6,
         "{:?}",
@@ -104,6 +105,8 @@ fn fidelity_is_zero_for_the_true_dynamics_and_measures_a_known_drift() {
     for e in f.mean_per_step() {
         assert!((e - 0.05).abs() < 1e-5, "{e}");
     }
+    // Each trajectory's mean over its four steps: the error is 0.05 after every step.
+    assert!(f.per_trajectory.iter().all(|e| (e - 0.05).abs() < 1e-5));
     // Not a buffer: a clear error.
     let plain = Dataset::empty(DatasetMeta::new("pointmaze-umaze", 4, 2, "test"));
     assert!(

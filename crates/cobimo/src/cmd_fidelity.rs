@@ -46,6 +46,80 @@ pub struct FidelityCmd {
     out: Option<PathBuf>,
 }
 
+/// Intervals over start states at total length `k`: each kind's mean state error over the
+/// joined trajectory with its 95 % bootstrap interval, and the differences the paper's
+/// claims are about (bidirectional against each single direction, with selection against
+/// without), each with the interval of the difference of means.
+fn intervals(
+    md: &mut String,
+    table: &[(String, cobimo_eval::Fidelity)],
+    k: usize,
+) -> anyhow::Result<()> {
+    use crate::stats::{diff_ci, mean_ci};
+    let of = |kind: &str| {
+        table
+            .iter()
+            .find(|(l, f)| kind_of(l) == kind && f.trajectories > 0)
+            .map(|(_, f)| f.per_trajectory.as_slice())
+    };
+    let ci =
+        |c: Option<(f64, f64)>| c.map_or("–".into(), |(lo, hi)| format!("[{lo:.4}, {hi:.4}]"));
+    writeln!(
+        md,
+        "\n## Intervals over start states at k = {k}\n\nMean state error over each joined \
+         trajectory; mean over trajectories with a 95 % bootstrap interval.\n\n| rollout | \
+         trajectories | mean | 95 % CI |\n| --- | --- | --- | --- |"
+    )?;
+    for (label, f) in table.iter().filter(|(_, f)| f.trajectories > 0) {
+        let xs = &f.per_trajectory;
+        let m = xs.iter().sum::<f64>() / xs.len() as f64;
+        writeln!(
+            md,
+            "| {} | {} | {m:.4} | {} |",
+            kind_of(label),
+            xs.len(),
+            ci(mean_ci(xs))
+        )?;
+    }
+    let c = table
+        .iter()
+        .find_map(|(l, _)| l.rsplit(", ").next().filter(|s| s.starts_with("C=")))
+        .unwrap_or("C=1")
+        .to_string();
+    let pairs = [
+        (format!("COBiMO, {c}"), format!("forward-only, {c}")),
+        (format!("COBiMO, {c}"), format!("backward-only, {c}")),
+        (format!("COBiMO, {c}"), "BiMO, no selection".to_string()),
+        (
+            format!("forward-only, {c}"),
+            "forward-only, no selection".to_string(),
+        ),
+        (
+            format!("backward-only, {c}"),
+            "backward-only, no selection".to_string(),
+        ),
+    ];
+    writeln!(
+        md,
+        "\n| A − B (mean state error) | difference | 95 % CI | interval |\n| --- | --- | --- | --- |"
+    )?;
+    for (a, b) in &pairs {
+        let (Some(x), Some(y)) = (of(a), of(b)) else {
+            continue;
+        };
+        let d = x.iter().sum::<f64>() / x.len() as f64 - y.iter().sum::<f64>() / y.len() as f64;
+        let interval = diff_ci(x, y);
+        let side = match interval {
+            Some((lo, _)) if lo > 0.0 => "above 0",
+            Some((_, hi)) if hi < 0.0 => "below 0",
+            Some(_) => "includes 0",
+            None => "–",
+        };
+        writeln!(md, "| {a} − {b} | {d:+.4} | {} | {side} |", ci(interval))?;
+    }
+    Ok(())
+}
+
 /// A rollout kind and its mean (state, reward) error over the joined trajectory.
 type KindErrors = (String, (f64, f64));
 
@@ -276,6 +350,7 @@ impl FidelityCmd {
             &series,
         );
         writeln!(md, "\n![rollout error along the trajectory](fidelity.svg)")?;
+        intervals(&mut md, &table, k)?;
         let mut files = vec![("fidelity.svg", svg.into_bytes())];
         if !by_k.is_empty() {
             let mut kinds: Vec<String> = Vec::new();

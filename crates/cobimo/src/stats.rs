@@ -49,6 +49,13 @@ pub fn mean_ci(xs: &[f64]) -> Option<(f64, f64)> {
     (xs.len() >= 2).then(|| interval(|rng| mean(&resample(xs, rng))))
 }
 
+/// 95 % percentile bootstrap interval of mean(x) − mean(y) for independent samples
+/// (each resampled on its own); None unless both have two values or more.
+pub fn diff_ci(x: &[f64], y: &[f64]) -> Option<(f64, f64)> {
+    (x.len() >= 2 && y.len() >= 2)
+        .then(|| interval(|rng| mean(&resample(x, rng)) - mean(&resample(y, rng))))
+}
+
 /// P(X > Y) for independent draws, as the Mann–Whitney statistic over all pairs (ties
 /// count one half): rliable's probability of improvement on one task.
 pub fn prob_improvement(x: &[f64], y: &[f64]) -> f64 {
@@ -164,6 +171,20 @@ mod tests {
         // A constant sample has a zero-width interval; one value has none.
         assert_eq!(mean_ci(&[3.0, 3.0, 3.0]), Some((3.0, 3.0)));
         assert_eq!(mean_ci(&[3.0]), None);
+    }
+
+    #[test]
+    fn difference_interval_separates_distinct_samples() {
+        let x: Vec<f64> = (0..50).map(|i| 10.0 + (i % 5) as f64).collect();
+        let y: Vec<f64> = (0..50).map(|i| (i % 5) as f64).collect();
+        let (lo, hi) = diff_ci(&x, &y).unwrap();
+        assert!(
+            lo > 9.0 && hi < 11.0 && lo <= 10.0 && 10.0 <= hi,
+            "{lo} {hi}"
+        );
+        let (lo, hi) = diff_ci(&y, &y).unwrap();
+        assert!(lo < 0.0 && hi > 0.0, "{lo} {hi}");
+        assert!(diff_ci(&[1.0], &y).is_none());
     }
 
     #[test]
