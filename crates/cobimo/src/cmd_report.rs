@@ -610,20 +610,18 @@ pub fn line_chart(
     ylabel: &str,
     series: &[(String, Vec<(f64, f64)>)],
 ) -> String {
-    let banded: Vec<(String, Vec<(f64, f64, f64, f64)>)> = series
+    let banded: Vec<BandSeries> = series
         .iter()
         .map(|(n, p)| (n.clone(), p.iter().map(|(x, y)| (*x, *y, *y, *y)).collect()))
         .collect();
     band_chart(title, xlabel, ylabel, &banded)
 }
 
+/// A named series of points (x, y, low, high).
+pub type BandSeries = (String, Vec<(f64, f64, f64, f64)>);
+
 /// [`line_chart`] with a shaded band around each line: points (x, y, low, high).
-pub fn band_chart(
-    title: &str,
-    xlabel: &str,
-    ylabel: &str,
-    series: &[(String, Vec<(f64, f64, f64, f64)>)],
-) -> String {
+pub fn band_chart(title: &str, xlabel: &str, ylabel: &str, series: &[BandSeries]) -> String {
     let (w, h, l, r, t, b) = (780.0, 420.0, 70.0, 250.0, 40.0, 50.0);
     let pts = series.iter().flat_map(|(_, p)| p.iter());
     let (mut x0, mut x1, mut y0, mut y1) = (f64::MAX, f64::MIN, f64::MAX, f64::MIN);
