@@ -82,7 +82,7 @@ impl Bc {
         Ok(Bc {
             opt: Adam::new(net.vars(), config.lr)?,
             config: config.clone(),
-            core: LearnerCore::new(obs_dim, act_dim, rng, device),
+            core: LearnerCore::new(Algo::Bc, obs_dim, act_dim, config.batch_size, rng, device),
             max_action,
             net,
         })
@@ -121,18 +121,10 @@ impl OfflineLearner for Bc {
         &mut self.core
     }
 
-    fn algo(&self) -> Algo {
-        Algo::Bc
-    }
-
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();
         c.max_action = Some(self.max_action.clone());
         serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn batch_size(&self) -> usize {
-        self.config.batch_size
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {

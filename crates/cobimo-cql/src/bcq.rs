@@ -130,7 +130,7 @@ impl Bcq {
             critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
             vae_opt: Adam::new(vae.vars(), config.vae_lr)?,
             config: config.clone(),
-            core: LearnerCore::new(obs_dim, act_dim, rng, device),
+            core: LearnerCore::new(Algo::Bcq, obs_dim, act_dim, config.batch_size, rng, device),
             max_action,
             actor,
             critic,
@@ -176,18 +176,10 @@ impl OfflineLearner for Bcq {
         &mut self.core
     }
 
-    fn algo(&self) -> Algo {
-        Algo::Bcq
-    }
-
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();
         c.max_action = Some(self.max_action.clone());
         serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn batch_size(&self) -> usize {
-        self.config.batch_size
     }
 
     /// BCQ's `train` step: VAE, critics, actor, then both targets.

@@ -186,7 +186,7 @@ impl Bear {
             temperature_opt: Adam::new(vec![log_temperature.clone()], config.temperature_lr)?,
             multiplier_opt: Adam::new(vec![log_multiplier.clone()], config.multiplier_lr)?,
             config: config.clone(),
-            core: LearnerCore::new(obs_dim, act_dim, rng, device),
+            core: LearnerCore::new(Algo::Bear, obs_dim, act_dim, config.batch_size, rng, device),
             actor,
             critic,
             vae,
@@ -217,18 +217,10 @@ impl OfflineLearner for Bear {
         &mut self.core
     }
 
-    fn algo(&self) -> Algo {
-        Algo::Bear
-    }
-
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();
         c.max_action = Some(self.actor.max_action.clone());
         serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn batch_size(&self) -> usize {
-        self.config.batch_size
     }
 
     /// d3rlpy's BEAR step: imitator, critics, actor (constraint only during warm-up),

@@ -198,7 +198,7 @@ impl Cql {
             alpha_opt: Adam::new(vec![log_alpha.clone()], config.alpha_lr)?,
             cql_alpha_opt: Adam::new(vec![log_cql_alpha.clone()], config.critic_lr)?,
             config: config.clone(),
-            core: LearnerCore::new(obs_dim, act_dim, rng, device),
+            core: LearnerCore::new(Algo::Cql, obs_dim, act_dim, config.batch_size, rng, device),
             actor,
             critic,
             log_alpha,
@@ -771,18 +771,10 @@ impl OfflineLearner for Cql {
         &mut self.core
     }
 
-    fn algo(&self) -> Algo {
-        Algo::Cql
-    }
-
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();
         c.max_action = Some(self.actor.max_action.clone());
         serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn batch_size(&self) -> usize {
-        self.config.batch_size
     }
 
     /// One gradient step of actor, temperature and critics, then the target update (on a

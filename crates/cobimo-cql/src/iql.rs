@@ -164,7 +164,7 @@ impl Iql {
             critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
             value_opt: Adam::new(value.vars(), config.value_lr)?,
             config: config.clone(),
-            core: LearnerCore::new(obs_dim, act_dim, rng, device),
+            core: LearnerCore::new(Algo::Iql, obs_dim, act_dim, config.batch_size, rng, device),
             max_action,
             norm,
             actor,
@@ -222,19 +222,11 @@ impl OfflineLearner for Iql {
         &mut self.core
     }
 
-    fn algo(&self) -> Algo {
-        Algo::Iql
-    }
-
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();
         c.max_action = Some(self.max_action.clone());
         c.state_norm = self.norm.clone();
         serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn batch_size(&self) -> usize {
-        self.config.batch_size
     }
 
     fn update(&mut self, batch: &Batch) -> Result<Metrics> {

@@ -86,22 +86,33 @@ pub struct LearnerState<'a> {
     pub steps: &'a mut u64,
 }
 
-/// What every learner holds besides its networks: dimensions, the generator every random
-/// draw comes from, the step count and the device.
+/// What every learner holds besides its networks: its algorithm, dimensions and batch size,
+/// the generator every random draw comes from, the step count and the device.
 #[derive(Debug, Clone)]
 pub struct LearnerCore {
+    pub algo: Algo,
     pub obs_dim: usize,
     pub act_dim: usize,
+    pub batch_size: usize,
     pub rng: ChaCha8Rng,
     pub steps: u64,
     pub device: Device,
 }
 
 impl LearnerCore {
-    pub fn new(obs_dim: usize, act_dim: usize, rng: ChaCha8Rng, device: &Device) -> Self {
+    pub fn new(
+        algo: Algo,
+        obs_dim: usize,
+        act_dim: usize,
+        batch_size: usize,
+        rng: ChaCha8Rng,
+        device: &Device,
+    ) -> Self {
         LearnerCore {
+            algo,
             obs_dim,
             act_dim,
+            batch_size,
             rng,
             steps: 0,
             device: device.clone(),
@@ -113,9 +124,11 @@ impl LearnerCore {
 /// The training loop, sampling, checkpoints and evaluation are written once, outside it
 /// ([`crate::train`]).
 pub trait OfflineLearner {
-    fn algo(&self) -> Algo;
     fn core(&self) -> &LearnerCore;
     fn core_mut(&mut self) -> &mut LearnerCore;
+    fn algo(&self) -> Algo {
+        self.core().algo
+    }
     /// (observation, action) dimensions.
     fn dims(&self) -> (usize, usize) {
         (self.core().obs_dim, self.core().act_dim)
@@ -123,7 +136,9 @@ pub trait OfflineLearner {
     /// The algorithm's config, as JSON (what [`build`] takes back).
     fn config_value(&self) -> Value;
     /// Rows per minibatch.
-    fn batch_size(&self) -> usize;
+    fn batch_size(&self) -> usize {
+        self.core().batch_size
+    }
     /// One gradient step (of every network the algorithm trains) on `batch`.
     fn update(&mut self, batch: &Batch) -> Result<Metrics>;
     /// Actions for observation rows: the policy's mode or best candidate when

@@ -145,7 +145,14 @@ impl Td3Bc {
             actor_opt: Adam::new(actor.net.vars(), config.actor_lr)?,
             critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
             config: config.clone(),
-            core: LearnerCore::new(obs_dim, act_dim, rng, device),
+            core: LearnerCore::new(
+                Algo::Td3Bc,
+                obs_dim,
+                act_dim,
+                config.batch_size,
+                rng,
+                device,
+            ),
             max_action,
             norm,
             actor,
@@ -188,19 +195,11 @@ impl OfflineLearner for Td3Bc {
         &mut self.core
     }
 
-    fn algo(&self) -> Algo {
-        Algo::Td3Bc
-    }
-
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();
         c.max_action = Some(self.max_action.clone());
         c.state_norm = self.norm.clone();
         serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn batch_size(&self) -> usize {
-        self.config.batch_size
     }
 
     /// TD3+BC's `train` step: the critics every update; the actor and all targets every

@@ -109,12 +109,7 @@ fn intervals(
         };
         let d = x.iter().sum::<f64>() / x.len() as f64 - y.iter().sum::<f64>() / y.len() as f64;
         let interval = diff_ci(x, y);
-        let side = match interval {
-            Some((lo, _)) if lo > 0.0 => "above 0",
-            Some((_, hi)) if hi < 0.0 => "below 0",
-            Some(_) => "includes 0",
-            None => "–",
-        };
+        let side = crate::stats::side(interval);
         writeln!(md, "| {a} − {b} | {d:+.4} | {} | {side} |", ci(interval))?;
     }
     Ok(())

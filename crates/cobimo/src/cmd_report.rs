@@ -509,12 +509,7 @@ fn statistics(
                 .entry((a_name, b_name))
                 .or_default()
                 .push(p.prob_improvement);
-            let side = match p.ci {
-                Some((lo, _)) if lo > 0.0 => "above 0",
-                Some((_, hi)) if hi < 0.0 => "below 0",
-                Some(_) => "includes 0",
-                None => "–",
-            };
+            let side = stats::side(p.ci);
             writeln!(
                 md,
                 "| {row} | {a_name} | {b_name} | {} | {:+.1} | {} | {side} | {:.0} % | {:.2} |",

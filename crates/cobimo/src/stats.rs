@@ -56,6 +56,17 @@ pub fn diff_ci(x: &[f64], y: &[f64]) -> Option<(f64, f64)> {
         .then(|| interval(|rng| mean(&resample(x, rng)) - mean(&resample(y, rng))))
 }
 
+/// Where a 95 % interval of a difference lies: "above 0", "below 0", "includes 0", or "–"
+/// where there is none (the study's verdict rule).
+pub fn side(ci: Option<(f64, f64)>) -> &'static str {
+    match ci {
+        Some((lo, _)) if lo > 0.0 => "above 0",
+        Some((_, hi)) if hi < 0.0 => "below 0",
+        Some(_) => "includes 0",
+        None => "–",
+    }
+}
+
 /// P(X > Y) for independent draws, as the Mann–Whitney statistic over all pairs (ties
 /// count one half): rliable's probability of improvement on one task.
 pub fn prob_improvement(x: &[f64], y: &[f64]) -> f64 {
