@@ -36,7 +36,9 @@ def main():
     store, dirs = sys.argv[1], sys.argv[2:]
     rows = []
     for d in dirs:
-        rows.extend(pq.read_table(Path(d) / "results.parquet").to_pylist())
+        for r in pq.read_table(Path(d) / "results.parquet").to_pylist():
+            r["sweep"] = Path(d).name
+            rows.append(r)
     rows = [r for r in rows if r["status"] == "ok"]
     task = lambda r: r.get("axis.data.collect.env") or "base"
 
@@ -106,12 +108,13 @@ def main():
         label = r.get("axis.variant") or "?"
         if r.get("axis.learner.real_ratio") not in (None, "-"):
             label += f", real {r['axis.learner.real_ratio']}"
-        scores[(task(r), label)].append((r["score"], r["wall_s"], r.get("seconds.policy")))
+        scores[(r["sweep"], task(r), label)].append(
+            (r["score"], r["wall_s"], r.get("seconds.policy")))
     print("\n## Final score and compute per run\n")
-    print("| task | variant | runs | mean score | mean wall (s) | mean learner stage (s) |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for (t, label), v in sorted(scores.items()):
-        print(f"| {t} | {label} | {len(v)} | {mean([x[0] for x in v]):.1f} "
+    print("| sweep | task | variant | runs | mean score | mean wall (s) | mean learner stage (s) |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for (sweep, t, label), v in sorted(scores.items()):
+        print(f"| {sweep} | {t} | {label} | {len(v)} | {mean([x[0] for x in v]):.1f} "
               f"| {mean([x[1] for x in v]):.0f} | {mean([x[2] for x in v]):.0f} |")
 
 
