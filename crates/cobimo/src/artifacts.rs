@@ -11,7 +11,7 @@ use serde_json::Value;
 
 /// Schema versions of the artifacts the binary makes; bump one when its files change.
 pub const DATASET_SCHEMA: u32 = 1;
-/// 2: trained by the host pass (session 4), which rounds differently from autograd.
+/// 2: trained by the host pass, which rounds differently from autograd.
 pub const DYNAMICS_SCHEMA: u32 = 2;
 pub const CVAE_SCHEMA: u32 = 1;
 /// 2: swish's polynomial exp uses fused multiply-adds.
