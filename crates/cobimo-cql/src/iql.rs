@@ -19,7 +19,7 @@ use crate::error::Result;
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
-use crate::nets::{TwinCritic, noise, resolve_state_norm, scalar, sizes};
+use crate::nets::{TwinCritic, noise, resolve_state_norm, scalar, sizes, standardise};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -175,10 +175,7 @@ impl Iql {
     }
 
     fn normalise(&self, s: &Tensor) -> Result<Tensor> {
-        Ok(match &self.norm {
-            Some(n) => n.apply(s)?,
-            None => s.clone(),
-        })
+        standardise(&self.norm, s)
     }
 
     fn mean_action(&self, s: &Tensor) -> Result<Tensor> {

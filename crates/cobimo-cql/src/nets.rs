@@ -313,3 +313,11 @@ pub(crate) fn resolve_state_norm(
     }
     Ok(Some(n.clone()))
 }
+
+/// States standardised by `norm`, or as they are without one.
+pub(crate) fn standardise(norm: &Option<Normalizer>, s: &Tensor) -> Result<Tensor> {
+    Ok(match norm {
+        Some(n) => n.apply(s)?,
+        None => s.clone(),
+    })
+}

@@ -15,7 +15,7 @@ use crate::error::Result;
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
-use crate::nets::{TwinCritic, noise, resolve_state_norm, scalar, sizes};
+use crate::nets::{TwinCritic, noise, resolve_state_norm, scalar, sizes, standardise};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -162,10 +162,7 @@ impl Td3Bc {
     }
 
     fn normalise(&self, s: &Tensor) -> Result<Tensor> {
-        Ok(match &self.norm {
-            Some(n) => n.apply(s)?,
-            None => s.clone(),
-        })
+        standardise(&self.norm, s)
     }
 
     /// Q1(s, a) of the current critic for raw (unstandardised) states, one value per

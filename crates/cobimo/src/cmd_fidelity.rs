@@ -338,7 +338,7 @@ impl FidelityCmd {
                 "trajectories": f.trajectories,
             }));
         }
-        let svg = crate::cmd_report::line_chart(
+        let svg = crate::charts::line_chart(
             &format!("Rollout error against the simulator ({})", ds.meta.env),
             "step along the joined trajectory",
             "mean state error",
@@ -390,7 +390,7 @@ impl FidelityCmd {
                 .collect();
             files.push((
                 "fidelity-by-k.svg",
-                crate::cmd_report::line_chart(
+                crate::charts::line_chart(
                     &format!("Mean state error against rollout length ({})", ds.meta.env),
                     "total rollout length k",
                     "mean state error",

@@ -13,11 +13,13 @@
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
 //! - `cobimo bench` — throughput of each stage (cmd_bench.rs; `cargo xtask bench`)
 //!
-//! artifacts.rs says how stages become store artifacts.
+//! artifacts.rs says how stages become store artifacts; stats.rs holds the report's
+//! statistics (bootstrap intervals, paired comparisons, IQM), charts.rs its SVG charts.
 //!
 //! Every failure is one line on stderr (`error: …` with its causes) and a non-zero exit.
 
 mod artifacts;
+mod charts;
 mod cmd_behaviour;
 mod cmd_bench;
 mod cmd_data;
