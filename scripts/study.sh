@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The whole study of docs/results.md on one machine: the three sweeps in their fixed order,
-# rollout fidelity on both mazes, the reports and the diagnostics, into
+# The whole study of docs/results.md on one machine: the five sweeps in their fixed order,
+# rollout fidelity on the three mazes, the reports and the diagnostics, into
 # experiments/results/study/ (about 2.5 hours on 2 CPU cores).
 #
 #   bash scripts/study.sh [STORE]      # STORE defaults to artifacts/
@@ -10,13 +10,14 @@ store="${1:-artifacts}"
 out=experiments/results/study
 cargo build --release -q -p cobimo
 bin=target/release/cobimo
-for s in variants real-ratio iql; do
+for s in variants real-ratio iql large large-iql; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --out "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --out "$out/$s"
 done
-for task in pointmaze-umaze pointmaze-medium; do
+for task in pointmaze-umaze pointmaze-medium pointmaze-large; do
   "$bin" --store "$store" fidelity experiments/study/base.toml --set "data.collect.env=$task" \
     --seed 0 --starts 500 --horizon 10 --max-horizon 10 --out "$out/fidelity-$task"
 done
 python3 experiments/study/diagnostics.py "$store" "$out/variants" "$out/real-ratio" "$out/iql" \
+  "$out/large" "$out/large-iql" \
   > "$out/diagnostics.md"
