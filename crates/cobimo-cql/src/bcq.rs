@@ -3,19 +3,29 @@
 //! twin critics pick among them. Defaults are the authors' code (`BCQ.py`): VAE 750-750 with
 //! latent 2·|A|, actor and critics 400-300, all learning rates 1e-3, batch 100, γ = 0.99,
 //! τ = 0.005, λ = 0.75, Φ = 0.05, 10 proposals for the target, 100 for acting.
+//!
+//! On the CPU an update runs as host passes ([`crate::host`], [`CvaeNet::host_step`]):
+//! the VAE's step, the target's proposals without gradients, both critics as one pass and
+//! the actor's loss through the frozen critic differentiated by hand; elsewhere through
+//! candle's autograd.
 
 use candle_core::{D, Device, Tensor};
 use cobimo_cvae::CvaeNet;
+use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
 use cobimo_nn::{Activation, Adam, Mlp};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
+use crate::host::{
+    HostBatch, cat_rows, critic_step, host_path, host_values, member_grads, not_host, outputs,
+    repeat_host_rows, soft_clipped,
+};
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
-use crate::nets::{TwinCritic, noise, repeat_rows, scalar, sizes};
+use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar, sizes};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -51,6 +61,10 @@ pub struct BcqConfig {
     pub latent_clip: f32,
     /// Action bounds m (actions in [−m, m]); none means 1 per dimension.
     pub max_action: Option<Vec<f32>>,
+    /// Tests only: update through candle's autograd on the CPU too, to check the host
+    /// passes against it. Never serialised, so never in a key.
+    #[serde(skip)]
+    pub autograd: bool,
 }
 
 impl Default for BcqConfig {
@@ -72,6 +86,7 @@ impl Default for BcqConfig {
             act_samples: 100,
             latent_clip: 0.5,
             max_action: None,
+            autograd: false,
         }
     }
 }
@@ -93,6 +108,10 @@ pub struct Bcq {
     actor_opt: Adam,
     critic_opt: Adam,
     vae_opt: Adam,
+    /// The host passes' buffers, kept between updates: the VAE's encoder and decoder,
+    /// then the target's, the critics' and the actor's passes.
+    vae_tapes: [Tape; 2],
+    tapes: [Tape; 3],
 }
 
 impl Bcq {
@@ -135,6 +154,8 @@ impl Bcq {
             actor,
             critic,
             vae,
+            vae_tapes: Default::default(),
+            tapes: Default::default(),
         })
     }
 
@@ -167,23 +188,146 @@ impl Bcq {
     }
 }
 
-impl OfflineLearner for Bcq {
-    fn core(&self) -> &LearnerCore {
-        &self.core
+impl Bcq {
+    /// The update of [`OfflineLearner::update`] on host buffers: the same arithmetic in
+    /// the same order, drawing the same noise.
+    fn update_host(&mut self, batch: &Batch) -> Result<Metrics> {
+        let cfg = self.config.clone();
+        let (b, od, ad) = (batch.rewards.dims1()?, self.core.obs_dim, self.core.act_dim);
+        let (ld, n) = (self.vae.latent_dim, cfg.target_samples);
+        let hb = HostBatch::new(batch, &batch.obs, &batch.next_obs)?;
+        let (s, s2, a) = (&hb.s, &hb.s2, &hb.a);
+        let mut tapes = std::mem::take(&mut self.tapes);
+        let [t_target, t_critic, t_actor] = &mut tapes;
+        let mut metrics = Metrics::new();
+
+        let eps = host_values(&noise(&mut self.core.rng, b, ld, &self.core.device)?)?;
+        let vae = self
+            .vae
+            .host_step(s, a, &eps, cfg.kl_weight as f32, &mut self.vae_tapes)
+            .ok_or_else(not_host)?;
+        let none = vec![0.0; vae.grads.len()];
+        self.vae_opt.apply_host_grads(vae.grads, &none)?;
+        metrics.insert("vae_reconstruction".into(), vae.reconstruction);
+        metrics.insert("vae_kl".into(), vae.kl);
+
+        // y = r + γ(1 − done)·max over n proposals of λ·min Q̄ + (1 − λ)·max Q̄.
+        let s2_rep = repeat_host_rows(s2, od, n);
+        let z = host_values(&self.vae.clipped_latent(
+            &mut self.core.rng,
+            b * n,
+            cfg.latent_clip,
+        )?)?;
+        let proposal = self
+            .vae
+            .host_decode(&s2_rep, &z, t_target)
+            .ok_or_else(not_host)?;
+        let pre = outputs(
+            &[&self.actor.target],
+            &cat_rows(&s2_rep, od, &proposal, ad),
+            b * n,
+            t_target,
+        )?;
+        let a2 = self.perturbed(&proposal, &pre);
+        let q = outputs(
+            &[&self.critic.target[0], &self.critic.target[1]],
+            &cat_rows(&s2_rep, od, &a2, ad),
+            b * n,
+            t_target,
+        )?;
+        let lambda = cfg.lambda as f32;
+        let best: Vec<f32> = (0..b)
+            .map(|i| {
+                (0..n)
+                    .map(|j| soft_clipped(q[i * n + j], q[b * n + i * n + j], lambda))
+                    .fold(f32::NEG_INFINITY, f32::max)
+            })
+            .collect();
+        let y = hb.td_targets(&best, cfg.gamma);
+        let step = critic_step(&self.critic, &cat_rows(s, od, a, ad), &y, 1.0, t_critic)?;
+        let none = vec![0.0; step.grads.len()];
+        self.critic_opt.apply_host_grads(step.grads, &none)?;
+        metrics.insert("q1".into(), step.q_mean[0]);
+        metrics.insert("q2".into(), step.q_mean[1]);
+        metrics.insert("critic_loss".into(), step.loss);
+
+        // Actor: maximise Q1 of the perturbed proposal; the VAE is not trained by it.
+        let z = host_values(
+            &self
+                .vae
+                .clipped_latent(&mut self.core.rng, b, cfg.latent_clip)?,
+        )?;
+        let proposal = self.vae.host_decode(s, &z, t_target).ok_or_else(not_host)?;
+        let (actor_loss, grads) = self.host_actor_step(s, &proposal, [t_actor, t_critic])?;
+        let none = vec![0.0; grads.len()];
+        self.actor_opt.apply_host_grads(grads, &none)?;
+        metrics.insert("actor_loss".into(), actor_loss);
+
+        self.critic.soft_update(cfg.tau)?;
+        self.actor.target.soft_update(&self.actor.net, cfg.tau)?;
+        metrics.insert("model_fraction".into(), batch.model_fraction);
+        self.core.steps += 1;
+        self.tapes = tapes;
+        Ok(metrics)
     }
 
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
+    /// clamp(a + Φ·m·tanh(f), ±m) of proposals `a` and the perturbation net's outputs `f`.
+    fn perturbed(&self, a: &[f32], f: &[f32]) -> Vec<f32> {
+        let (ad, phi) = (self.core.act_dim, self.config.phi as f32);
+        a.iter()
+            .zip(f)
+            .enumerate()
+            .map(|(k, (x, f))| {
+                let m = self.max_action[k % ad];
+                (x + f.tanh() * (m * phi)).max(-m).min(m)
+            })
+            .collect()
     }
 
-    fn config_value(&self) -> serde_json::Value {
-        let mut c = self.config.clone();
-        c.max_action = Some(self.max_action.clone());
-        serde_json::to_value(c).expect("serialisable")
+    /// The actor's loss −mean Q1(s, ξ(s, a)) for proposals `a` and its gradients: Q1's
+    /// input gradient (its weights held constant), through the clamp (zero where it
+    /// binds) and the perturbation's Φ·m·(1 − tanh²).
+    fn host_actor_step(
+        &self,
+        s: &[f32],
+        proposal: &[f32],
+        [t_actor, t_critic]: [&mut Tape; 2],
+    ) -> Result<(f64, Vec<Vec<f32>>)> {
+        let (od, ad, phi) = (self.core.obs_dim, self.core.act_dim, self.config.phi as f32);
+        let b = s.len() / od;
+        let nets = [&self.actor.net, &self.critic.q[0]];
+        let (a_sizes, c_sizes) = (mlp_sizes(nets[0], od + ad), mlp_sizes(nets[1], od + ad));
+        let a_params = 2 * (a_sizes.len() - 1);
+        with_host_slices(&mlp_params(&nets), |sl| {
+            let actor = host_net(&nets[..1], &a_sizes, &sl[..a_params]);
+            let critic = host_net(&nets[1..], &c_sizes, &sl[a_params..]);
+            actor.forward(&cat_rows(s, od, proposal, ad), b, false, t_actor);
+            let f = t_actor.output().to_vec();
+            let act = self.perturbed(proposal, &f);
+            critic.forward(&cat_rows(s, od, &act, ad), b, false, t_critic);
+            let loss = -(t_critic.output().iter().sum::<f32>() / b as f32) as f64;
+            let dx = critic.input_gradient(t_critic, vec![-1.0 / b as f32; b]);
+            let d_out: Vec<f32> = (0..b * ad)
+                .map(|k| {
+                    let (i, j) = (k / ad, k % ad);
+                    let m = self.max_action[j];
+                    let unclamped = proposal[k] + f[k].tanh() * (m * phi);
+                    if unclamped > -m && unclamped < m {
+                        let t = f[k].tanh();
+                        dx[i * (od + ad) + od + j] * m * phi * (1.0 - t * t)
+                    } else {
+                        0.0
+                    }
+                })
+                .collect();
+            let g = actor.backward(t_actor, d_out, false);
+            (loss, member_grads(&g, &a_sizes, 0))
+        })
+        .ok_or_else(not_host)
     }
 
-    /// BCQ's `train` step: VAE, critics, actor, then both targets.
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+    /// The update through candle's autograd (devices other than the CPU).
+    fn update_tensors(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let b = batch.rewards.dims1()?;
         let (s, a) = (&batch.obs, &batch.actions);
@@ -240,6 +384,31 @@ impl OfflineLearner for Bcq {
         metrics.insert("model_fraction".into(), batch.model_fraction);
         self.core.steps += 1;
         Ok(metrics)
+    }
+}
+
+impl OfflineLearner for Bcq {
+    fn core(&self) -> &LearnerCore {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn config_value(&self) -> serde_json::Value {
+        let mut c = self.config.clone();
+        c.max_action = Some(self.max_action.clone());
+        serde_json::to_value(c).expect("serialisable")
+    }
+
+    /// BCQ's `train` step: VAE, critics, actor, then both targets.
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        if host_path(&self.core.device) && !self.config.autograd {
+            on_pool(|| self.update_host(batch))
+        } else {
+            self.update_tensors(batch)
+        }
     }
 
     /// BCQ's `select_action`: `act_samples` perturbed proposals per state, the one of

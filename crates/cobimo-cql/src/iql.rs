@@ -8,18 +8,29 @@
 //! state-independent log σ, states standardised (CORL's `normalize`). [`IqlConfig::maze`]
 //! is the authors' AntMaze setting (τ = 0.9, β = 10). The update runs in CORL's order:
 //! V, then the critics, then the actor.
+//!
+//! On the CPU an update runs as host passes ([`crate::host`]): the value network, the two
+//! critics and the actor each as one pass with its loss head differentiated by hand;
+//! elsewhere through candle's autograd.
 
 use candle_core::{D, Device, Tensor, Var};
+use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
 use cobimo_nn::{Activation, Adam, Mlp, Normalizer};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
+use crate::host::{
+    HostBatch, cat_rows, critic_step, host_path, member_grads, not_host, outputs, target_min,
+};
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
-use crate::nets::{TwinCritic, noise, resolve_state_norm, scalar, sizes, standardise};
+use crate::nets::{
+    TwinCritic, host_net, mlp_params, mlp_sizes, noise, resolve_state_norm, scalar, sizes,
+    standardise,
+};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -66,6 +77,10 @@ pub struct IqlConfig {
     pub state_norm: Option<Normalizer>,
     /// Action bounds m; none means 1 per dimension.
     pub max_action: Option<Vec<f32>>,
+    /// Tests only: update through candle's autograd on the CPU too, to check the host
+    /// passes against it. Never serialised, so never in a key.
+    #[serde(skip)]
+    pub autograd: bool,
 }
 
 impl Default for IqlConfig {
@@ -86,6 +101,7 @@ impl Default for IqlConfig {
             normalize_states: true,
             state_norm: None,
             max_action: None,
+            autograd: false,
         }
     }
 }
@@ -127,6 +143,8 @@ pub struct Iql {
     actor_opt: Adam,
     critic_opt: Adam,
     value_opt: Adam,
+    /// The host passes' buffers, kept between updates.
+    tapes: [Tape; 3],
 }
 
 impl Iql {
@@ -171,6 +189,7 @@ impl Iql {
             log_std,
             critic,
             value,
+            tapes: Default::default(),
         })
     }
 
@@ -210,23 +229,159 @@ impl Iql {
     }
 }
 
-impl OfflineLearner for Iql {
-    fn core(&self) -> &LearnerCore {
-        &self.core
+/// The value step's block results: Σ weighted u², Σ V, and u = Q̄ − V per row.
+type ValueBlock = (f64, f64, Vec<f32>);
+
+impl Iql {
+    /// The update of [`OfflineLearner::update`] on host buffers, in the same order.
+    fn update_host(&mut self, batch: &Batch) -> Result<Metrics> {
+        let cfg = self.config.clone();
+        let (b, od, ad) = (batch.rewards.dims1()?, self.core.obs_dim, self.core.act_dim);
+        let hb = HostBatch::new(
+            batch,
+            &self.normalise(&batch.obs)?,
+            &self.normalise(&batch.next_obs)?,
+        )?;
+        let (s, s2, a) = (&hb.s, &hb.s2, &hb.a);
+        // Taken for the update (an error leaves fresh ones behind).
+        let mut tapes = std::mem::take(&mut self.tapes);
+        let [t_value, t_critic, t_actor] = &mut tapes;
+        let mut metrics = Metrics::new();
+
+        // V towards the expectile of min Q̄(s, a): ∂/∂V = −2|τ − 1(u < 0)|·u / B.
+        let next_v = outputs(&[&self.value], s2, b, t_value)?;
+        let x = cat_rows(s, od, a, ad);
+        let q_target = target_min(&self.critic, &x, b, t_critic)?;
+        let sizes = mlp_sizes(&self.value, od);
+        let tau = cfg.expectile as f32;
+        let (value_grads, value_loss, v_mean, adv) =
+            with_host_slices(&mlp_params(&[&self.value]), |sl| {
+                let net = host_net(&[&self.value], &sizes, sl);
+                let (g, blocks) = net.train_pass(s, b, false, t_value, 64, |blk| -> ValueBlock {
+                    let (mut loss, mut v_sum) = (0f64, 0f64);
+                    let mut u_blk = Vec::with_capacity(blk.output.len());
+                    for (i, (v, d)) in blk.output.iter().zip(blk.grad.iter_mut()).enumerate() {
+                        let u = q_target[blk.first_row + i] - v;
+                        let w = if u < 0.0 { 1.0 - tau } else { tau };
+                        loss += (w * u * u) as f64;
+                        v_sum += *v as f64;
+                        *d = -2.0 * w * u / b as f32;
+                        u_blk.push(u);
+                    }
+                    (loss, v_sum, u_blk)
+                });
+                let (mut loss, mut v_sum, mut adv) = (0f64, 0f64, Vec::with_capacity(b));
+                for (l, v, u) in blocks {
+                    loss += l;
+                    v_sum += v;
+                    adv.extend(u);
+                }
+                (
+                    member_grads(&g, &sizes, 0),
+                    loss / b as f64,
+                    v_sum / b as f64,
+                    adv,
+                )
+            })
+            .ok_or_else(not_host)?;
+        let none = vec![0.0; value_grads.len()];
+        self.value_opt.apply_host_grads(value_grads, &none)?;
+        metrics.insert("value_loss".into(), value_loss);
+        metrics.insert("v".into(), v_mean);
+
+        // Critics towards r + γ(1 − done)·V(s'), the loss averaged over the two.
+        let y = hb.td_targets(&next_v, cfg.gamma);
+        let step = critic_step(&self.critic, &x, &y, 0.5, t_critic)?;
+        let none = vec![0.0; step.grads.len()];
+        self.critic_opt.apply_host_grads(step.grads, &none)?;
+        self.critic.soft_update(cfg.tau)?;
+        metrics.insert("q1".into(), step.q_mean[0]);
+        metrics.insert("q2".into(), step.q_mean[1]);
+        metrics.insert("critic_loss".into(), step.loss);
+
+        // Advantage-weighted regression of the policy on the data's actions.
+        let (beta, max_w) = (cfg.beta as f32, cfg.max_weight as f32);
+        let w: Vec<f32> = adv
+            .iter()
+            .map(|u| (u * beta).exp().clamp(0.0, max_w))
+            .collect();
+        let (actor_loss, grads) = self.host_actor_step(s, a, &w, t_actor)?;
+        self.actor_opt.lr = self.actor_lr_at(self.core.steps);
+        let none = vec![0.0; grads.len()];
+        self.actor_opt.apply_host_grads(grads, &none)?;
+        metrics.insert("actor_loss".into(), actor_loss);
+        metrics.insert("actor_lr".into(), self.actor_opt.lr);
+        metrics.insert("model_fraction".into(), batch.model_fraction);
+        self.core.steps += 1;
+        self.tapes = tapes;
+        Ok(metrics)
     }
 
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
+    /// The weighted regression loss mean_i w_i·ℓ_i of the mean action μ = m·tanh(f(s))
+    /// and its gradients (the actor's, then log σ's for the Gaussian policy):
+    /// deterministic ℓ = Σ_j (μ − a)², ∂ℓ/∂μ = 2(μ − a); Gaussian
+    /// ℓ = Σ_j ½((μ − a)/σ)² + log σ + ½ log 2π, ∂ℓ/∂μ = (μ − a)/σ², ∂ℓ/∂log σ =
+    /// 1 − ((μ − a)/σ)² (zero where log σ sits outside its clamp [−20, 2]).
+    fn host_actor_step(
+        &self,
+        s: &[f32],
+        a: &[f32],
+        w: &[f32],
+        tape: &mut Tape,
+    ) -> Result<(f64, Vec<Vec<f32>>)> {
+        let (b, od, ad) = (w.len(), self.core.obs_dim, self.core.act_dim);
+        let sizes = mlp_sizes(&self.actor, od);
+        let gaussian = self.config.policy == IqlPolicy::Gaussian;
+        let mut tensors = mlp_params(&[&self.actor]);
+        tensors.push(self.log_std.as_tensor());
+        let m = &self.max_action;
+        with_host_slices(&tensors, |sl| {
+            let net = host_net(&[&self.actor], &sizes, &sl[..sl.len() - 1]);
+            let raw_ls = sl[sl.len() - 1];
+            let ls: Vec<f32> = raw_ls.iter().map(|v| v.clamp(-20.0, 2.0)).collect();
+            let inv_var: Vec<f32> = ls.iter().map(|l| (-2.0 * l).exp()).collect();
+            let half_log_2pi = 0.5 * (2.0 * std::f32::consts::PI).ln();
+            net.forward(s, b, false, tape);
+            let f = tape.output();
+            let mut d_out = vec![0f32; b * ad];
+            let mut d_ls = vec![0f32; ad];
+            let mut loss = 0f64;
+            for (i, &wi) in w.iter().enumerate() {
+                let mut row = 0f32;
+                for j in 0..ad {
+                    let k = i * ad + j;
+                    let t = f[k].tanh();
+                    let err = t * m[j] - a[k];
+                    let d_mu = if gaussian {
+                        let z2 = err * err * inv_var[j];
+                        row += 0.5 * z2 + ls[j] + half_log_2pi;
+                        d_ls[j] += wi * (1.0 - z2) / b as f32;
+                        wi * err * inv_var[j] / b as f32
+                    } else {
+                        row += err * err;
+                        2.0 * wi * err / b as f32
+                    };
+                    d_out[k] = d_mu * m[j] * (1.0 - t * t);
+                }
+                loss += (wi * row) as f64;
+            }
+            let g = net.backward(tape, d_out, false);
+            let mut grads = member_grads(&g, &sizes, 0);
+            if gaussian {
+                for (d, raw) in d_ls.iter_mut().zip(raw_ls) {
+                    if !(*raw > -20.0 && *raw < 2.0) {
+                        *d = 0.0;
+                    }
+                }
+                grads.push(d_ls);
+            }
+            (loss / b as f64, grads)
+        })
+        .ok_or_else(not_host)
     }
 
-    fn config_value(&self) -> serde_json::Value {
-        let mut c = self.config.clone();
-        c.max_action = Some(self.max_action.clone());
-        c.state_norm = self.norm.clone();
-        serde_json::to_value(c).expect("serialisable")
-    }
-
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+    /// The update through candle's autograd (devices other than the CPU).
+    fn update_tensors(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let (s, s2) = (
             self.normalise(&batch.obs)?,
@@ -280,6 +435,32 @@ impl OfflineLearner for Iql {
         metrics.insert("model_fraction".into(), batch.model_fraction);
         self.core.steps += 1;
         Ok(metrics)
+    }
+}
+
+impl OfflineLearner for Iql {
+    fn core(&self) -> &LearnerCore {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn config_value(&self) -> serde_json::Value {
+        let mut c = self.config.clone();
+        c.max_action = Some(self.max_action.clone());
+        c.state_norm = self.norm.clone();
+        serde_json::to_value(c).expect("serialisable")
+    }
+
+    /// One update of V, the critics (and their targets) and the actor, in CORL's order.
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        if host_path(&self.core.device) && !self.config.autograd {
+            on_pool(|| self.update_host(batch))
+        } else {
+            self.update_tensors(batch)
+        }
     }
 
     /// The mean action, or (Gaussian) a sample clipped to the action bounds.

@@ -37,6 +37,7 @@ pub mod bcq;
 pub mod bear;
 pub mod cql;
 pub mod error;
+mod host;
 pub mod iql;
 pub mod learner;
 pub mod nets;

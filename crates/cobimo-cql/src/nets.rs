@@ -2,7 +2,8 @@
 //! and twin critics with Polyak targets (CQL, BCQ, BEAR).
 
 use candle_core::{D, Device, Tensor, Var};
-use cobimo_nn::host_mlp::{HostLayer, HostNet, Tape, with_host_slices};
+use cobimo_nn::host_mlp::{Tape, with_host_slices};
+pub(crate) use cobimo_nn::host_nets::{host_net, mlp_params, mlp_sizes};
 use cobimo_nn::{Activation, Mlp, Normalizer, init, softplus};
 use rand::Rng;
 
@@ -217,39 +218,6 @@ impl TwinCritic {
         v.extend(self.target[0].named_vars("q1_target"));
         v.extend(self.target[1].named_vars("q2_target"));
         v
-    }
-}
-
-/// `[input, out of each layer…]` of an MLP taking `input` values.
-pub(crate) fn mlp_sizes(net: &Mlp, input: usize) -> Vec<usize> {
-    std::iter::once(input)
-        .chain(net.layers.iter().map(|l| l.weight.as_tensor().dims()[1]))
-        .collect()
-}
-
-/// Every layer's weight and bias, net after net: the order [`host_net`] reads them in.
-pub(crate) fn mlp_params<'a>(nets: &[&'a Mlp]) -> Vec<&'a Tensor> {
-    nets.iter()
-        .flat_map(|n| n.layers.iter())
-        .flat_map(|l| [l.weight.as_tensor(), l.bias.as_tensor()])
-        .collect()
-}
-
-/// The nets (one shape, one member each) as a host MLP over their parameters' host values
-/// `params`, laid out as [`mlp_params`] lists them.
-pub(crate) fn host_net<'a>(nets: &[&Mlp], sizes: &[usize], params: &[&'a [f32]]) -> HostNet<'a> {
-    let depth = sizes.len() - 1;
-    let at = |m: usize, l: usize| 2 * (m * depth + l);
-    HostNet {
-        sizes: sizes.to_vec(),
-        members: nets.len(),
-        act: nets[0].activation,
-        layers: (0..depth)
-            .map(|l| HostLayer {
-                weight: (0..nets.len()).map(|m| params[at(m, l)]).collect(),
-                bias: (0..nets.len()).map(|m| params[at(m, l) + 1]).collect(),
-            })
-            .collect(),
     }
 }
 

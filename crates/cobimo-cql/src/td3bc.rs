@@ -4,18 +4,30 @@
 //! code (`TD3_BC.py` and `main.py`): α = 2.5, policy noise 0.2·m clipped at 0.5·m, actor
 //! and targets every 2 updates, τ = 0.005, γ = 0.99, 256-256 ReLU networks, lr 3e-4,
 //! batch 256, states standardised with the training data's mean and std + 1e-3.
+//!
+//! On the CPU an update runs as host passes ([`crate::host`]): the targets without
+//! gradients, both critics as one training pass, and the actor's loss through the frozen
+//! critic differentiated by hand; elsewhere through candle's autograd.
 
 use candle_core::{Device, Tensor};
+use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
 use cobimo_nn::{Activation, Adam, Mlp, Normalizer};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
+use crate::host::{
+    HostBatch, cat_rows, critic_step, host_path, host_values, member_grads, not_host, outputs,
+    target_min,
+};
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
-use crate::nets::{TwinCritic, noise, resolve_state_norm, scalar, sizes, standardise};
+use crate::nets::{
+    TwinCritic, host_net, mlp_params, mlp_sizes, noise, resolve_state_norm, scalar, sizes,
+    standardise,
+};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -49,6 +61,10 @@ pub struct Td3BcConfig {
     pub state_norm: Option<Normalizer>,
     /// Action bounds m (actions in [−m, m]); none means 1 per dimension.
     pub max_action: Option<Vec<f32>>,
+    /// Tests only: update through candle's autograd on the CPU too, to check the host
+    /// passes against it. Never serialised, so never in a key.
+    #[serde(skip)]
+    pub autograd: bool,
 }
 
 impl Default for Td3BcConfig {
@@ -67,6 +83,7 @@ impl Default for Td3BcConfig {
             normalize_states: true,
             state_norm: None,
             max_action: None,
+            autograd: false,
         }
     }
 }
@@ -117,6 +134,15 @@ pub struct Td3Bc {
     critic: TwinCritic,
     actor_opt: Adam,
     critic_opt: Adam,
+    /// The host passes' buffers, kept between updates.
+    tapes: Tapes,
+}
+
+#[derive(Default)]
+struct Tapes {
+    target: Tape,
+    critic: Tape,
+    actor: Tape,
 }
 
 impl Td3Bc {
@@ -158,6 +184,7 @@ impl Td3Bc {
             actor,
             actor_target,
             critic,
+            tapes: Tapes::default(),
         })
     }
 
@@ -183,25 +210,126 @@ pub fn td3bc_actor_loss(q: &Tensor, pi: &Tensor, a: &Tensor, alpha: f64) -> Resu
     Ok((((q.mean_all()? * -lambda)? + bc)?, lambda))
 }
 
-impl OfflineLearner for Td3Bc {
-    fn core(&self) -> &LearnerCore {
-        &self.core
+impl Td3Bc {
+    /// The update of [`OfflineLearner::update`] on host buffers: the same arithmetic as the
+    /// tensor path, in the same order, drawing the same noise.
+    fn update_host(&mut self, batch: &Batch) -> Result<Metrics> {
+        let cfg = self.config.clone();
+        let (b, od, ad) = (batch.rewards.dims1()?, self.core.obs_dim, self.core.act_dim);
+        let hb = HostBatch::new(
+            batch,
+            &self.normalise(&batch.obs)?,
+            &self.normalise(&batch.next_obs)?,
+        )?;
+        let (s, s2, a) = (&hb.s, &hb.s2, &hb.a);
+        let eps = host_values(&noise(&mut self.core.rng, b, ad, &self.core.device)?)?;
+        let m = &self.max_action;
+        let mut metrics = Metrics::new();
+
+        // y = r + γ(1 − done)·min Q̄(s', clip(π̄(s') + clip(ε, ±c·m), ±m)), ε ~ N(0, (σm)²).
+        let mut a2 = outputs(&[&self.actor_target], s2, b, &mut self.tapes.target)?;
+        for (k, v) in a2.iter_mut().enumerate() {
+            let mj = m[k % ad];
+            let (sigma, clip) = (mj * cfg.policy_noise as f32, mj * cfg.noise_clip as f32);
+            let smooth = (eps[k] * sigma).max(-clip).min(clip);
+            *v = (v.tanh() * mj + smooth).max(-mj).min(mj);
+        }
+        let q2 = target_min(
+            &self.critic,
+            &cat_rows(s2, od, &a2, ad),
+            b,
+            &mut self.tapes.target,
+        )?;
+        let y = hb.td_targets(&q2, cfg.gamma);
+        let step = critic_step(
+            &self.critic,
+            &cat_rows(s, od, a, ad),
+            &y,
+            1.0,
+            &mut self.tapes.critic,
+        )?;
+        let none = vec![0.0; step.grads.len()];
+        self.critic_opt.apply_host_grads(step.grads, &none)?;
+        metrics.insert("q1".into(), step.q_mean[0]);
+        metrics.insert("q2".into(), step.q_mean[1]);
+        metrics.insert("critic_loss".into(), step.loss);
+
+        self.core.steps += 1;
+        if self.core.steps.is_multiple_of(cfg.policy_freq.max(1)) {
+            let (loss, lambda, grads) = self.host_actor_step(s, a, b)?;
+            let none = vec![0.0; grads.len()];
+            self.actor_opt.apply_host_grads(grads, &none)?;
+            self.critic.soft_update(cfg.tau)?;
+            self.actor_target.soft_update(&self.actor.net, cfg.tau)?;
+            metrics.insert("actor_loss".into(), loss);
+            metrics.insert("lambda".into(), lambda);
+        }
+        metrics.insert("model_fraction".into(), batch.model_fraction);
+        Ok(metrics)
     }
 
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
+    /// [`td3bc_actor_loss`] of π(s) = m·tanh(f(s)) through Q1 held constant, and the
+    /// actor's gradients: ∂/∂Q1 = −λ/B per row, ∂/∂π = ∂Q1/∂a·(−λ/B) + 2(π − a)/(B·ad),
+    /// then through the squash, m(1 − tanh²). Returns (loss, λ, gradients).
+    fn host_actor_step(
+        &mut self,
+        s: &[f32],
+        a: &[f32],
+        b: usize,
+    ) -> Result<(f64, f64, Vec<Vec<f32>>)> {
+        let (od, ad) = (self.core.obs_dim, self.core.act_dim);
+        let nets = [&self.actor.net, &self.critic.q[0]];
+        let (a_sizes, c_sizes) = (mlp_sizes(nets[0], od), mlp_sizes(nets[1], od + ad));
+        let a_params = 2 * (a_sizes.len() - 1);
+        let params = mlp_params(&nets);
+        let (alpha, m) = (self.config.alpha, &self.max_action);
+        let Tapes {
+            actor: tape_a,
+            critic: tape_c,
+            ..
+        } = &mut self.tapes;
+        with_host_slices(&params, |sl| {
+            let actor = host_net(&nets[..1], &a_sizes, &sl[..a_params]);
+            let critic = host_net(&nets[1..], &c_sizes, &sl[a_params..]);
+            actor.forward(s, b, false, tape_a);
+            let (tanh, pi): (Vec<f32>, Vec<f32>) = tape_a
+                .output()
+                .iter()
+                .enumerate()
+                .map(|(k, f)| {
+                    let t = f.tanh();
+                    (t, t * m[k % ad])
+                })
+                .unzip();
+            critic.forward(&cat_rows(s, od, &pi, ad), b, false, tape_c);
+            let q = tape_c.output();
+            let abs_mean = q.iter().map(|v| v.abs()).sum::<f32>() / b as f32;
+            let lambda = alpha / abs_mean as f64;
+            let q_mean = q.iter().sum::<f32>() / b as f32;
+            let bc = pi
+                .iter()
+                .zip(a)
+                .map(|(p, x)| (p - x) * (p - x))
+                .sum::<f32>()
+                / (b * ad) as f32;
+            let loss = -lambda * q_mean as f64 + bc as f64;
+            let dx = critic.input_gradient(tape_c, vec![(-lambda / b as f64) as f32; b]);
+            let k_bc = 2.0 / (b * ad) as f32;
+            let d_out: Vec<f32> = (0..b * ad)
+                .map(|k| {
+                    let (i, j) = (k / ad, k % ad);
+                    let d_pi = dx[i * (od + ad) + od + j] + k_bc * (pi[k] - a[k]);
+                    d_pi * m[j] * (1.0 - tanh[k] * tanh[k])
+                })
+                .collect();
+            let g = actor.backward(tape_a, d_out, false);
+            (loss, lambda, member_grads(&g, &a_sizes, 0))
+        })
+        .ok_or_else(not_host)
     }
 
-    fn config_value(&self) -> serde_json::Value {
-        let mut c = self.config.clone();
-        c.max_action = Some(self.max_action.clone());
-        c.state_norm = self.norm.clone();
-        serde_json::to_value(c).expect("serialisable")
-    }
-
-    /// TD3+BC's `train` step: the critics every update; the actor and all targets every
-    /// `policy_freq`-th (the authors count updates from 1).
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+    /// The update through candle's autograd (devices other than the CPU).
+    fn update_tensors(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = &self.config;
         let b = batch.rewards.dims1()?;
         let ad = self.core.act_dim;
@@ -245,6 +373,33 @@ impl OfflineLearner for Td3Bc {
         }
         metrics.insert("model_fraction".into(), batch.model_fraction);
         Ok(metrics)
+    }
+}
+
+impl OfflineLearner for Td3Bc {
+    fn core(&self) -> &LearnerCore {
+        &self.core
+    }
+
+    fn core_mut(&mut self) -> &mut LearnerCore {
+        &mut self.core
+    }
+
+    fn config_value(&self) -> serde_json::Value {
+        let mut c = self.config.clone();
+        c.max_action = Some(self.max_action.clone());
+        c.state_norm = self.norm.clone();
+        serde_json::to_value(c).expect("serialisable")
+    }
+
+    /// TD3+BC's `train` step: the critics every update; the actor and all targets every
+    /// `policy_freq`-th (the authors count updates from 1).
+    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
+        if host_path(&self.core.device) && !self.config.autograd {
+            on_pool(|| self.update_host(batch))
+        } else {
+            self.update_tensors(batch)
+        }
     }
 
     /// π(s); TD3+BC evaluates without exploration noise, so a sample is the same action.

@@ -20,4 +20,4 @@ pub mod net;
 
 pub use cobimo_models::{Direction, ModelError as CvaeError, Result};
 pub use cvae::{Cvae, CvaeConfig, CvaeReport};
-pub use net::CvaeNet;
+pub use net::{CvaeNet, CvaeStep};

@@ -3,8 +3,20 @@
 
 use candle_core::{D, Device, Tensor, Var};
 use cobimo_models::Result;
+use cobimo_nn::host_mlp::{Tape, with_host_slices};
+use cobimo_nn::host_nets::{cat_rows, host_net, mlp_params, mlp_sizes};
 use cobimo_nn::{Activation, Mlp, init};
 use rand::Rng;
+
+/// One training step's values and gradients from [`CvaeNet::host_step`].
+pub struct CvaeStep {
+    /// The reconstruction loss, as [`CvaeNet::losses`].
+    pub reconstruction: f64,
+    /// The KL term, as [`CvaeNet::losses`].
+    pub kl: f64,
+    /// ∂(reconstruction + kl_weight·kl)/∂θ in [`CvaeNet::vars`]' order.
+    pub grads: Vec<Vec<f32>>,
+}
 
 /// Encoder E(s, a) → (μ, log σ) of z and decoder D(s, z) → a squashed into `[low, high]`.
 #[derive(Debug, Clone)]
@@ -109,6 +121,122 @@ impl CvaeNet {
         let rec = (self.decode(s, &z)? - a)?.sqr()?.mean_all()?;
         let kl = (((((log_std * 2.0)? + 1.0)? - mean.sqr()?)? - std.sqr()?)?.mean_all()? * -0.5)?;
         Ok((rec, kl))
+    }
+
+    /// [`CvaeNet::losses`] and the gradients of reconstruction + `kl_weight`·KL on host
+    /// buffers, for states `s` `[B, od]`, actions `a` `[B, ad]` and standard normal `noise`
+    /// `[B, latent]` (host values), differentiated by hand: the squash's
+    /// ∂out/∂raw = span/2·(1 − tanh²), the decoder's input gradient gives ∂/∂z, and
+    /// z = μ + σε with the KL's own terms gives ∂/∂μ = ∂/∂z + w·μ/(B·L) and
+    /// ∂/∂log σ = ∂/∂z·σε − w·(1 − σ²)/(B·L) (zero where log σ sits outside its clamp).
+    /// `None` where the parameters are not CPU f32.
+    pub fn host_step(
+        &self,
+        s: &[f32],
+        a: &[f32],
+        noise: &[f32],
+        kl_weight: f32,
+        tapes: &mut [Tape; 2],
+    ) -> Option<CvaeStep> {
+        let (ad, ld) = (self.act_dim, self.latent_dim);
+        let b = a.len() / ad;
+        let od = s.len() / b;
+        let (e_sizes, d_sizes) = (
+            mlp_sizes(&self.encoder, od + ad),
+            mlp_sizes(&self.decoder, od + ld),
+        );
+        let e_params = 2 * (e_sizes.len() - 1);
+        let [t_enc, t_dec] = tapes;
+        with_host_slices(&mlp_params(&[&self.encoder, &self.decoder]), |sl| {
+            let enc = host_net(&[&self.encoder], &e_sizes, &sl[..e_params]);
+            let dec = host_net(&[&self.decoder], &d_sizes, &sl[e_params..]);
+            enc.forward(&cat_rows(s, od, a, ad), b, false, t_enc);
+            let h = t_enc.output();
+            let (mut z, mut sigma) = (vec![0f32; b * ld], vec![0f32; b * ld]);
+            let mut kl = 0f64;
+            for i in 0..b {
+                for j in 0..ld {
+                    let (mu, raw) = (h[i * 2 * ld + j], h[i * 2 * ld + ld + j]);
+                    let ls = raw.clamp(self.log_std_min, self.log_std_max);
+                    let sd = ls.exp();
+                    sigma[i * ld + j] = sd;
+                    z[i * ld + j] = mu + sd * noise[i * ld + j];
+                    kl += (1.0 + 2.0 * ls - mu * mu - sd * sd) as f64;
+                }
+            }
+            let kl = -0.5 * kl / (b * ld) as f64;
+            dec.forward(&cat_rows(s, od, &z, ld), b, false, t_dec);
+            let raw = t_dec.output();
+            let k_rec = 2.0 / (b * ad) as f32;
+            let mut rec = 0f64;
+            let d_raw: Vec<f32> = (0..b * ad)
+                .map(|k| {
+                    let j = k % ad;
+                    let t = raw[k].tanh();
+                    let err = (t + 1.0) * 0.5 * self.span[j] + self.low[j] - a[k];
+                    rec += (err * err) as f64;
+                    k_rec * err * 0.5 * self.span[j] * (1.0 - t * t)
+                })
+                .collect();
+            let dg = dec.backward(t_dec, d_raw, true);
+            let dx = dg.input.as_ref().expect("asked for");
+            let w = kl_weight / (b * ld) as f32;
+            let h = t_enc.output();
+            let mut d_h = vec![0f32; b * 2 * ld];
+            for i in 0..b {
+                for j in 0..ld {
+                    let (k, dz) = (i * ld + j, dx[i * (od + ld) + od + j]);
+                    let (mu, raw) = (h[i * 2 * ld + j], h[i * 2 * ld + ld + j]);
+                    let sd = sigma[k];
+                    d_h[i * 2 * ld + j] = dz + w * mu;
+                    d_h[i * 2 * ld + ld + j] = if raw > self.log_std_min && raw < self.log_std_max {
+                        dz * sd * noise[k] - w * (1.0 - sd * sd)
+                    } else {
+                        0.0
+                    };
+                }
+            }
+            let eg = enc.backward(t_enc, d_h, false);
+            let mut grads = Vec::with_capacity(sl.len());
+            for g in [&eg, &dg] {
+                for (dw, db) in g.weight.iter().zip(&g.bias) {
+                    grads.push(dw.clone());
+                    grads.push(db.clone());
+                }
+            }
+            CvaeStep {
+                reconstruction: rec / (b * ad) as f64,
+                kl,
+                grads,
+            }
+        })
+    }
+
+    /// The decoder's outputs before the squash on host buffers ([`CvaeNet::decode_raw`]):
+    /// `s` `[n, od]`, `z` `[n, latent]`, `n·ad` values. `None` where the parameters are
+    /// not CPU f32.
+    pub fn host_decode_raw(&self, s: &[f32], z: &[f32], tape: &mut Tape) -> Option<Vec<f32>> {
+        let ld = self.latent_dim;
+        let n = z.len() / ld;
+        let od = s.len() / n;
+        let sizes = mlp_sizes(&self.decoder, od + ld);
+        with_host_slices(&mlp_params(&[&self.decoder]), |sl| {
+            host_net(&[&self.decoder], &sizes, sl).forward(&cat_rows(s, od, z, ld), n, false, tape);
+            tape.output().to_vec()
+        })
+    }
+
+    /// The decoder's actions D(s, z) in the action bounds on host buffers
+    /// ([`CvaeNet::decode`]).
+    pub fn host_decode(&self, s: &[f32], z: &[f32], tape: &mut Tape) -> Option<Vec<f32>> {
+        let ad = self.act_dim;
+        let raw = self.host_decode_raw(s, z, tape)?;
+        Some(
+            raw.iter()
+                .enumerate()
+                .map(|(k, r)| (r.tanh() + 1.0) * 0.5 * self.span[k % ad] + self.low[k % ad])
+                .collect(),
+        )
     }
 
     pub fn vars(&self) -> Vec<Var> {

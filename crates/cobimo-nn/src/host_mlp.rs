@@ -871,6 +871,12 @@ pub fn on_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
     }
 }
 
+/// Whether learners run their steps as host passes for tensors on `device`: on the CPU,
+/// unless `COBIMO_UNFUSED` asks for stock candle ops (what other devices run).
+pub fn host_path(device: &candle_core::Device) -> bool {
+    device.is_cpu() && !crate::ops::unfused()
+}
+
 /// Runs `f` on the host values of `tensors` when all are contiguous f32 on the CPU (and
 /// the fused path is not switched off), else returns `None`.
 pub fn with_host_slices<R>(tensors: &[&Tensor], f: impl FnOnce(&[&[f32]]) -> R) -> Option<R> {

@@ -11,7 +11,8 @@
 //!   gemm-shaped backward), with the stock-candle composition elsewhere.
 //! - [`host_mlp`]: a whole MLP's forward and backward on host buffers, for the hot
 //!   training steps (the ensembles, CQL's critics and actor), beside autograd; its
-//!   [`host_mlp::on_pool`] runs a step on a worker thread.
+//!   [`host_mlp::on_pool`] runs a step on a worker thread; [`host_nets`] builds host nets
+//!   from [`Mlp`]s.
 //! - [`Adam`]: the optimiser (one in-place pass per parameter on the CPU), with
 //!   inspectable moments; [`Progress`]: a terminal progress bar.
 //! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
@@ -29,6 +30,7 @@
 pub mod device;
 pub mod error;
 pub mod host_mlp;
+pub mod host_nets;
 pub mod init;
 pub mod io;
 pub mod layers;

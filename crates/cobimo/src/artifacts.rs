@@ -16,9 +16,10 @@ pub const DYNAMICS_SCHEMA: u32 = 2;
 pub const CVAE_SCHEMA: u32 = 1;
 /// 2: swish's polynomial exp uses fused multiply-adds.
 pub const BUFFER_SCHEMA: u32 = 2;
-/// 5: CQL's Lagrange multiplier steps on −½ α′ Σ(penalty − threshold) (its gradient had an
-/// extra factor α′); 4: CQL's update by host passes.
-pub const POLICY_SCHEMA: u32 = 5;
+/// 6: TD3+BC's, IQL's and BCQ's updates by host passes; 5: CQL's Lagrange multiplier steps
+/// on −½ α′ Σ(penalty − threshold) (its gradient had an extra factor α′); 4: CQL's update
+/// by host passes.
+pub const POLICY_SCHEMA: u32 = 6;
 pub const COLLECT_SCHEMA: u32 = 1;
 
 /// The file name of a model buffer inside its artifact.

@@ -363,7 +363,11 @@ impl BenchCmd {
                 }
                 cobimo_cql::Algo::Iql => serde_json::to_value(cobimo_cql::IqlConfig::default())?,
                 cobimo_cql::Algo::Bcq => serde_json::to_value(cobimo_cql::BcqConfig::default())?,
-                _ => serde_json::to_value(cobimo_cql::BearConfig::default())?,
+                // Past its warm-up, as the reference: the actor's full loss, critics and all.
+                _ => serde_json::to_value(cobimo_cql::BearConfig {
+                    warmup_steps: 0,
+                    ..Default::default()
+                })?,
             };
             if config.get("state_norm").is_some() {
                 config["state_norm"] = serde_json::to_value(sampler.state_norm())?;

@@ -68,3 +68,24 @@ pub fn two_state_mdp(rows: usize) -> Dataset {
     }
     ds
 }
+
+/// `rows` random transitions with `od`-dimensional states and `ad`-dimensional actions:
+/// states and next states uniform in [−2, 2], action j uniform in ±`max_action[j]`,
+/// rewards uniform in [−1, 1], one in ten terminal — data with no structure, for checks
+/// that two ways of computing an update agree.
+pub fn random_transitions(rows: usize, od: usize, max_action: &[f32]) -> Dataset {
+    let ad = max_action.len();
+    let mut rng = ChaCha8Rng::seed_from_u64(17);
+    let mut ds = Dataset::empty(DatasetMeta::new("random", od, ad, "test"));
+    for _ in 0..rows {
+        let s: Vec<f32> = (0..od).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let s2: Vec<f32> = (0..od).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let a: Vec<f32> = max_action
+            .iter()
+            .map(|m| rng.random_range(-*m..*m))
+            .collect();
+        let r = rng.random_range(-1.0..1.0);
+        ds.push(&s, &a, r, &s2, rng.random_bool(0.1), false);
+    }
+    ds
+}
