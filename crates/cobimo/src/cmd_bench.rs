@@ -16,6 +16,8 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::machine::Machine;
+
 /// Hopper's dimensions, the peers' benchmark shape.
 const OBS: usize = 11;
 const ACT: usize = 3;
@@ -79,10 +81,12 @@ fn cql_memory_workload() -> anyhow::Result<()> {
 struct Figures {
     list: Vec<Figure>,
     json: Option<PathBuf>,
+    machine: Machine,
 }
 
 impl Figures {
-    fn push(&mut self, fig: Figure) -> anyhow::Result<()> {
+    fn push(&mut self, mut fig: Figure) -> anyhow::Result<()> {
+        fig.machine = Some(self.machine.clone());
         self.list.push(fig);
         self.write()
     }
@@ -104,6 +108,24 @@ struct Figure {
     min: f64,
     max: f64,
     repeats: usize,
+    /// Where it was measured (set as the figure is kept).
+    machine: Option<Machine>,
+}
+
+impl Figure {
+    /// A figure measured once.
+    fn single(name: String, value: f64, unit: &'static str) -> Figure {
+        Figure {
+            name,
+            value,
+            unit,
+            median: value,
+            min: value,
+            max: value,
+            repeats: 1,
+            machine: None,
+        }
+    }
 }
 
 /// Runs `work` (which does `units` units of work) twice to warm up, then `repeats` times;
@@ -140,6 +162,7 @@ fn measure(
         min: rates[0],
         max: *rates.last().unwrap(),
         repeats,
+        machine: None,
     };
     println!(
         "{:<36} {:>12.1} {unit:<16} (min {:.1}, max {:.1}, {repeats} repeats)",
@@ -209,9 +232,12 @@ impl BenchCmd {
         let want = |name: &str| self.only.as_deref().is_none_or(|o| name.contains(o));
         let r = self.repeats.max(1);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let machine = Machine::detect();
+        println!("{machine}");
         let mut figures = Figures {
             list: Vec::new(),
             json: self.json.clone(),
+            machine,
         };
         figures.write()?;
         let paper = EnsembleConfig::default();
@@ -393,15 +419,7 @@ impl BenchCmd {
                     "{name:<36} {eff:>12.3} {:<16} (two runs side by side / one alone)",
                     "ratio"
                 );
-                figures.push(Figure {
-                    name,
-                    value: eff,
-                    unit: "ratio",
-                    median: eff,
-                    min: eff,
-                    max: eff,
-                    repeats: 1,
-                })?;
+                figures.push(Figure::single(name, eff, "ratio"))?;
             }
         }
         if want("cql_peak_rss_mb") {
@@ -417,15 +435,7 @@ impl BenchCmd {
                     "{:<36} {mb:>12.1} {:<16} (CQL 3 × 256 on 100k transitions, 200 updates)",
                     "cql_peak_rss_mb", "MB"
                 );
-                figures.push(Figure {
-                    name: "cql_peak_rss_mb".into(),
-                    value: mb,
-                    unit: "MB",
-                    median: mb,
-                    min: mb,
-                    max: mb,
-                    repeats: 1,
-                })?;
+                figures.push(Figure::single("cql_peak_rss_mb".into(), mb, "MB"))?;
             }
         }
         for id in cobimo_env::known_ids() {

@@ -31,6 +31,7 @@ mod cmd_run;
 mod cmd_store;
 mod cmd_sweep;
 mod cmd_train;
+mod machine;
 mod recipe;
 mod stats;
 
