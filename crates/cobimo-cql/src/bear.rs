@@ -27,20 +27,14 @@ use crate::host::{
 use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
 };
+use crate::mmd::host_mmd;
+pub use crate::mmd::{MmdKernel, mmd};
 use crate::nets::{
     TanhGaussian, TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar,
 };
 use crate::sampler::Batch;
 
 /// The MMD kernel (BEAR's code offers both; Laplacian is its default for Gym tasks).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum MmdKernel {
-    /// k(x, y) = exp(−‖x − y‖₁ / (2σ)).
-    Laplacian,
-    /// k(x, y) = exp(−‖x − y‖₂² / (2σ)).
-    Gaussian,
-}
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -116,23 +110,6 @@ impl Default for BearConfig {
             autograd: false,
         }
     }
-}
-
-/// The MMD estimate between sample sets `x` `[B, n, d]` and `y` `[B, m, d]` per state:
-/// √(E k(x, x') + E k(y, y') − 2 E k(x, y) + 1e-6), the V-statistic BEAR's code computes
-/// (all pairs, including each sample with itself). Returns `[B]`.
-pub fn mmd(x: &Tensor, y: &Tensor, kernel: MmdKernel, sigma: f64) -> Result<Tensor> {
-    let k = |a: &Tensor, b: &Tensor| -> Result<Tensor> {
-        // [B, n, 1, d] − [B, 1, m, d] → [B, n, m]
-        let diff = a.unsqueeze(2)?.broadcast_sub(&b.unsqueeze(1)?)?;
-        let dist = match kernel {
-            MmdKernel::Laplacian => diff.abs()?.sum(D::Minus1)?,
-            MmdKernel::Gaussian => diff.sqr()?.sum(D::Minus1)?,
-        };
-        Ok((dist / (-2.0 * sigma))?.exp()?.mean((1, 2))?)
-    };
-    let sq = ((k(x, x)? + k(y, y)?)? - (k(x, y)? * 2.0)?)?;
-    Ok((sq + 1e-6)?.sqrt()?)
 }
 
 pub struct Bear {
@@ -466,8 +443,8 @@ impl Bear {
         let sizes = mlp_sizes(&self.actor.net, od);
         let m = self.actor.max_action.clone();
         let multiplier = host_values(&self.log_multiplier.as_tensor().exp()?)?[0];
-        let (sigma2, threshold) = (2.0 * cfg.mmd_sigma as f32, cfg.mmd_threshold as f32);
-        let laplacian = cfg.mmd_kernel == MmdKernel::Laplacian;
+        let (kernel, sigma) = (cfg.mmd_kernel, cfg.mmd_sigma as f32);
+        let threshold = cfg.mmd_threshold as f32;
         let result = with_host_slices(&mlp_params(&[&self.actor.net]), |sl| {
             let net = host_net(&[&self.actor.net], &sizes, sl);
             net.forward(&rows_in, n_rows, false, t_actor);
@@ -480,62 +457,21 @@ impl Bear {
                 })
                 .unzip();
             let mut d_u = vec![0f32; n_rows * ad];
-            // The MMD per state and its gradient in the samples u.
-            let kappa = |x: &[f32], y: &[f32]| -> f32 {
-                let d: f32 = x
-                    .iter()
-                    .zip(y)
-                    .map(|(a, b)| {
-                        if laplacian {
-                            (a - b).abs()
-                        } else {
-                            (a - b) * (a - b)
-                        }
-                    })
-                    .sum();
-                (d / -sigma2).exp()
-            };
-            let kk = (k * k) as f32;
-            let mut dist = vec![0f32; b];
-            let mut constraint = 0f64;
-            for i in 0..b {
-                let x = |p: usize| &u_all[(i * k + p) * ad..(i * k + p + 1) * ad];
-                let y = |q: usize| &behaviour[(i * k + q) * ad..(i * k + q + 1) * ad];
-                let (mut kxx, mut kyy, mut kxy) = (0f32, 0f32, 0f32);
-                for p in 0..k {
-                    for q in 0..k {
-                        kxx += kappa(x(p), x(q));
-                        kyy += kappa(y(p), y(q));
-                        kxy += kappa(x(p), y(q));
-                    }
-                }
-                let sq = kxx / kk + kyy / kk - 2.0 * (kxy / kk) + 1e-6;
-                let d = sq.sqrt();
-                dist[i] = d;
-                constraint += ((d - threshold) * multiplier) as f64;
-                // ∂loss/∂MMD_i = multiplier / B.
-                let w = multiplier / b as f32 / (2.0 * d) / kk;
-                for p in 0..k {
-                    for q in 0..k {
-                        let pairs = [(x(q), 2.0 * (p != q) as u8 as f32), (y(q), -2.0)];
-                        for (other, coef) in pairs {
-                            if coef == 0.0 {
-                                continue;
-                            }
-                            let kv = kappa(x(p), other);
-                            for j in 0..ad {
-                                let diff = x(p)[j] - other[j];
-                                let dd = if laplacian {
-                                    if diff >= 0.0 { 1.0 } else { -1.0 }
-                                } else {
-                                    2.0 * diff
-                                };
-                                d_u[(i * k + p) * ad + j] += w * coef * (-kv / sigma2) * dd;
-                            }
-                        }
-                    }
-                }
-            }
+            // The MMD per state and its gradient in the samples u (∂loss/∂MMD_i = multiplier / B).
+            let mmd_rows = b * k * ad;
+            let (dist, d_mmd) = host_mmd(
+                &u_all[..mmd_rows],
+                &behaviour,
+                (k, ad),
+                kernel,
+                sigma,
+                multiplier / b as f32,
+            );
+            d_u[..mmd_rows].copy_from_slice(&d_mmd);
+            let constraint: f64 = dist
+                .iter()
+                .map(|d| ((d - threshold) * multiplier) as f64)
+                .sum();
             // The SAC term on the last B rows: α log π − min(Q1, Q2)(s, m·tanh u).
             let last = b * k * ad;
             let (acts, logp) = tanh_gaussian(&out[b * k * 2 * ad..], &eps[last..], &m);

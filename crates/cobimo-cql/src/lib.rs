@@ -40,6 +40,7 @@ pub mod error;
 mod host;
 pub mod iql;
 pub mod learner;
+mod mmd;
 pub mod nets;
 pub mod online;
 pub mod sampler;
