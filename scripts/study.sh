@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The whole study of docs/results.md on one machine: the five sweeps in their fixed order,
 # rollout fidelity on the three mazes, the reports and the diagnostics, into
-# experiments/results/study/ (about 2.5 hours on 2 CPU cores).
+# experiments/results/study/ (about 2 h 50 min on 2 CPU cores: 1 h 57 min for the first grid,
+# 51 min for the large maze).
 #
 #   bash scripts/study.sh [STORE]      # STORE defaults to artifacts/
 set -euo pipefail
