@@ -11,7 +11,7 @@ store="${1:-artifacts}"
 out=experiments/results/study
 cargo build --release -q -p cobimo
 bin=target/release/cobimo
-for s in variants real-ratio iql large large-iql; do
+for s in variants real-ratio iql large large-iql bcq; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --out "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --out "$out/$s"
 done
@@ -20,5 +20,5 @@ for task in pointmaze-umaze pointmaze-medium pointmaze-large; do
     --seed 0 --starts 500 --horizon 10 --max-horizon 10 --out "$out/fidelity-$task"
 done
 python3 experiments/study/diagnostics.py "$store" "$out/variants" "$out/real-ratio" "$out/iql" \
-  "$out/large" "$out/large-iql" \
+  "$out/large" "$out/large-iql" "$out/bcq" \
   > "$out/diagnostics.md"
