@@ -678,6 +678,21 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
     );
     let result: Value = serde_json::from_str(stdout(&first).lines().last().unwrap()).unwrap();
     assert!(result["score"].is_number());
+    // The keys are pinned: a change that moves one needs a schema bump, and a refactor
+    // must leave them as they are.
+    assert_eq!(
+        result["keys"],
+        serde_json::json!({
+            "dataset": "0936748591cd8e8f2072d6dd4c160e22059c54c285e8a06df9a751711dd695bf",
+            "dynamics (forward)": "7edf4507ab2b46b7ab93e7b9ba117fe557de07c19dcf10b9acaf01245d397bbd",
+            "dynamics (backward)": "3920a41a73cdc3dfd8268600516e4fdbaab3e008bfa1045a5b8e7a44efbc0b6d",
+            "cvae (forward)": "5e396fbbc16d7c461a03ce599cd0c7cd62e36f75cfe08feaf69398d864e281c8",
+            "cvae (backward)": "822cf42e91c2eeed45e4cfcf034bd4a41b7d1b272872ac0941af7496d6be2308",
+            "buffer": "2f08a9e4c298d4f5297c1d612247231fa9c27863b88072dcf284cbd37ab01f1a",
+            "policy": "0a900acb4a2667bdbed217f168a5dc1eeccf56090f83f59c90325d0ab8c3f473",
+        }),
+        "the smoke run's artifact keys moved"
+    );
     let second = cobimo(&["--store", s, "run", &config, "--metrics", m]);
     assert!(second.status.success());
     stage_lines(false);
@@ -1021,12 +1036,15 @@ fn every_shipped_experiment_and_sweep_is_valid() {
     let s = store.to_str().unwrap();
     let mut sweeps = 0;
     // Every sweep file: the ablations, the study and its paper-scale twin (their run
-    // configs are named base.toml).
+    // configs are named base.toml or <task>-base.toml).
     let files: Vec<PathBuf> = ["sweeps", "study", "study/paper-scale"]
         .iter()
         .flat_map(|d| std::fs::read_dir(root.join(d)).unwrap())
         .map(|e| e.unwrap().path())
-        .filter(|p| p.extension().is_some_and(|x| x == "toml") && !p.ends_with("base.toml"))
+        .filter(|p| {
+            p.extension().is_some_and(|x| x == "toml")
+                && !p.to_string_lossy().ends_with("base.toml")
+        })
         .collect();
     for path in files {
         let out = dir.path().join(path.file_stem().unwrap());

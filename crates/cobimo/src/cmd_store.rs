@@ -6,6 +6,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context, bail};
 use clap::Subcommand;
+use cobimo_pipeline::artifacts::resolve;
 use cobimo_store::{Key, Store};
 
 #[derive(Subcommand)]
@@ -117,30 +118,6 @@ impl StoreCmd {
             }
         }
         Ok(ExitCode::SUCCESS)
-    }
-}
-
-/// A full key, or a prefix that names exactly one artifact.
-pub fn resolve(store: &Store, text: &str) -> anyhow::Result<Key> {
-    if let Ok(k) = text.parse::<Key>() {
-        return Ok(k);
-    }
-    if text.len() < 4 || !text.bytes().all(|b| b.is_ascii_hexdigit()) {
-        bail!("'{text}' is not an artifact key or a key prefix of at least 4 hex digits");
-    }
-    let matches: Vec<Key> = store
-        .list()?
-        .into_iter()
-        .map(|m| m.key)
-        .filter(|k| k.to_string().starts_with(&text.to_ascii_lowercase()))
-        .collect();
-    match matches.as_slice() {
-        [k] => Ok(*k),
-        [] => bail!("no artifact key starts with '{text}'"),
-        _ => bail!(
-            "'{text}' matches {} artifacts; give more digits",
-            matches.len()
-        ),
     }
 }
 

@@ -1,9 +1,9 @@
-//! `cobimo`: one subcommand per stage of the pipeline.
+//! `cobimo`: the command line of the pipeline (`cobimo-pipeline` does the work; each
+//! module here parses its flags, calls the library and prints).
 //!
 //! - `cobimo run CONFIG.toml` — the whole pipeline (cmd_run.rs)
-//! - `cobimo data import | collect | synth | info` — datasets (cmd_data.rs);
-//!   `data train-behaviour` and `collect --policy checkpoint:` — online SAC behaviour
-//!   policies (cmd_behaviour.rs); D4RL's dataset kinds as `[data.recipe]` (recipe.rs)
+//! - `cobimo data import | collect | train-behaviour | synth | info` — datasets and online
+//!   SAC behaviour policies (cmd_data/)
 //! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
 //! - `cobimo rollout` — the four components and a model buffer (cmd_rollout.rs)
 //! - `cobimo learn`, `cobimo eval` — the offline learner and its evaluation (cmd_learn.rs)
@@ -11,16 +11,13 @@
 //! - `cobimo sweep`, `cobimo report` — grids of runs on one store, and their tables and
 //!   plots (cmd_sweep.rs, cmd_report.rs; `cargo xtask sweep | report`)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
-//! - `cobimo bench` — throughput of each stage (cmd_bench.rs; `cargo xtask bench`)
+//! - `cobimo bench` — throughput of each stage (cmd_bench.rs, machine.rs; `cargo xtask
+//!   bench`)
 //!
-//! artifacts.rs says how stages become store artifacts; stats.rs holds the report's
-//! statistics (bootstrap intervals, paired comparisons, IQM), charts.rs its SVG charts.
-//!
-//! Every failure is one line on stderr (`error: …` with its causes) and a non-zero exit.
+//! args.rs holds the flags several commands share. Every failure is one line on stderr
+//! (`error: …` with its causes) and a non-zero exit.
 
-mod artifacts;
-mod charts;
-mod cmd_behaviour;
+mod args;
 mod cmd_bench;
 mod cmd_data;
 mod cmd_fidelity;
@@ -32,8 +29,6 @@ mod cmd_store;
 mod cmd_sweep;
 mod cmd_train;
 mod machine;
-mod recipe;
-mod stats;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

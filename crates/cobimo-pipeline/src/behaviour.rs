@@ -1,8 +1,8 @@
-//! `cobimo data train-behaviour` (online SAC in an environment, evaluated checkpoints, the
-//! replay buffer) and the learner-policy side of `cobimo data collect --policy
-//! checkpoint:DIR`: how D4RL-style medium, medium-replay and expert data are made.
+//! Behaviour policies: online SAC in an environment (evaluated checkpoints, the replay
+//! buffer) and data collected from a checkpoint's stochastic policy — how D4RL-style
+//! medium, medium-replay and expert data are made.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, bail};
 use cobimo_cql::{
@@ -12,8 +12,6 @@ use cobimo_cql::{
 use cobimo_data::write_parquet;
 use cobimo_env::Env;
 use serde::{Deserialize, Serialize};
-
-use crate::artifacts::with_overrides;
 
 /// SAC's hyper-parameters (Haarnoja et al. 2018, as SpinningUp and D4RL's behaviour
 /// policies use them): 256-256, lr 3e-4 for actor, critics and temperature, batch 256,
@@ -52,39 +50,6 @@ impl Interaction for EnvInteraction {
         let a = self.0.action_space();
         (a.low.clone(), a.high.clone())
     }
-}
-
-#[derive(clap::Args)]
-pub struct TrainBehaviourCmd {
-    /// Environment id.
-    #[arg(long)]
-    env: String,
-    /// Environment steps (D4RL's expert SAC policies: 1M).
-    #[arg(long, default_value_t = 1_000_000)]
-    steps: u64,
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
-    /// Evaluate and save the policy this often.
-    #[arg(long, default_value_t = 10_000)]
-    checkpoint_every: u64,
-    /// Uniform-random actions first (SpinningUp: 10 000).
-    #[arg(long, default_value_t = 10_000)]
-    start_steps: u64,
-    /// Stored steps before the first update (SpinningUp: 1000).
-    #[arg(long, default_value_t = 1000)]
-    update_after: u64,
-    /// Episodes per checkpoint evaluation.
-    #[arg(long, default_value_t = 10)]
-    eval_episodes: usize,
-    /// Override a SAC field: `--set hidden=[64,64]`.
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    sets: Vec<String>,
-    /// Output folder: `step-N/` checkpoints, `replay.parquet`, `behaviour.json`.
-    #[arg(long)]
-    out: PathBuf,
-    /// Where SAC's networks run: cpu or cuda:N.
-    #[arg(long, default_value = "cpu")]
-    device: String,
 }
 
 /// How a behaviour policy is trained: the online schedule, the evaluation, SAC's config
@@ -220,40 +185,6 @@ pub fn train_behaviour(
 pub const REPLAY_FILE: &str = "replay.parquet";
 /// The checkpoints with their returns, and the medium and expert picks.
 pub const SUMMARY_FILE: &str = "behaviour.json";
-
-impl TrainBehaviourCmd {
-    pub fn run(self) -> anyhow::Result<()> {
-        let cfg = BehaviourConfig {
-            online: OnlineConfig {
-                steps: self.steps,
-                start_steps: self.start_steps,
-                update_after: self.update_after,
-                checkpoint_every: self.checkpoint_every,
-            },
-            eval_episodes: self.eval_episodes,
-            sac: with_overrides(&sac_config(), &self.sets)?,
-        };
-        let summary = train_behaviour(&self.env, &cfg, self.seed, &self.out, &self.device)?;
-        for c in &summary.checkpoints {
-            let is = |pick: Option<u64>| pick == Some(c.step);
-            let tag = match (is(summary.medium), is(summary.expert)) {
-                (true, true) => "  ← medium, expert",
-                (true, false) => "  ← medium",
-                (false, true) => "  ← expert",
-                _ => "",
-            };
-            eprintln!(
-                "  step {:>9}  mean return {:>10.2}{tag}",
-                c.step, c.mean_return
-            );
-        }
-        eprintln!(
-            "checkpoints, {REPLAY_FILE} and {SUMMARY_FILE} in {}",
-            self.out.display()
-        );
-        Ok(())
-    }
-}
 
 /// `rows` transitions in `env` from the saved learner in `dir`, sampling its stochastic
 /// policy as D4RL's data were collected; the samples come from `seed` (not from the

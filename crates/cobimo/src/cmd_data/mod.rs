@@ -1,15 +1,17 @@
 //! `cobimo data import | collect | train-behaviour | synth | info`.
 
+mod train_behaviour;
+
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use crate::stats::mean_std;
 use anyhow::Context;
 use clap::{Subcommand, ValueEnum};
 use cobimo_data::{
     D4rlOptions, Dataset, DatasetMeta, MinariOptions, RefScores, normalize, read_parquet,
     write_parquet,
 };
+use cobimo_pipeline::stats::mean_std;
 use serde_json::json;
 
 #[derive(Subcommand)]
@@ -55,7 +57,7 @@ pub enum DataCmd {
     },
     /// Train a behaviour policy online with SAC: evaluated checkpoints (medium and expert
     /// picked as D4RL defines them) and the replay buffer (medium-replay).
-    TrainBehaviour(crate::cmd_behaviour::TrainBehaviourCmd),
+    TrainBehaviour(train_behaviour::TrainBehaviourCmd),
     /// A synthetic dataset of any dimensions from a seeded smooth system (benchmarks and
     /// paper-scale timing runs; its environment `synthetic` is never evaluated).
     Synth {
@@ -134,7 +136,7 @@ impl DataCmd {
                     anyhow::bail!("--steps must be at least 1");
                 }
                 let ds = if let Some(dir) = policy.strip_prefix("checkpoint:") {
-                    crate::cmd_behaviour::collect_with_checkpoint(
+                    cobimo_pipeline::behaviour::collect_with_checkpoint(
                         Path::new(dir),
                         &env,
                         &policy,

@@ -17,8 +17,8 @@ use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::artifacts::{DATASET_FILE, report};
-use crate::cmd_behaviour::{
+use crate::artifacts::{DATASET_FILE, log_outcome};
+use crate::behaviour::{
     BehaviourConfig, BehaviourSummary, REPLAY_FILE, SUMMARY_FILE, collect_with_checkpoint,
     train_behaviour,
 };
@@ -49,6 +49,11 @@ pub struct RecipeConfig {
     /// How the behaviour policy is trained (not used by `random`).
     #[serde(default)]
     pub behaviour: BehaviourConfig,
+    /// The behaviour run's seed; unset, the run's own. D4RL trains one behaviour policy per
+    /// environment: a grid over seeds that fixes this shares one behaviour run and collects
+    /// each seed's rows from it (the rows still differ per seed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub behaviour_seed: Option<u64>,
 }
 
 fn behaviour_spec(recipe: &RecipeConfig, seed: u64) -> anyhow::Result<Spec> {
@@ -56,7 +61,7 @@ fn behaviour_spec(recipe: &RecipeConfig, seed: u64) -> anyhow::Result<Spec> {
         "behaviour",
         BEHAVIOUR_SCHEMA,
         &json!({ "env": recipe.env, "behaviour": recipe.behaviour }),
-        derive_seed(seed, "behaviour"),
+        derive_seed(recipe.behaviour_seed.unwrap_or(seed), "behaviour"),
     )?)
 }
 
@@ -115,7 +120,7 @@ fn behaviour(
         let s = train_behaviour(&recipe.env, &recipe.behaviour, train_seed, dir, device)?;
         Ok(json!({ "expert": s.expert, "medium": s.medium, "checkpoints": s.checkpoints.len() }))
     })?;
-    report("behaviour", &a, outcome);
+    log_outcome("behaviour", &a, outcome);
     Ok(a)
 }
 
@@ -187,7 +192,7 @@ pub fn recipe_dataset(
         cobimo_data::write_parquet(&ds, &dir.join(DATASET_FILE))?;
         Ok(json!({ "rows": ds.len(), "episodes": ds.episodes().len() }))
     })?;
-    report("recipe", &a, outcome);
+    log_outcome("recipe", &a, outcome);
     Ok(a.path(DATASET_FILE))
 }
 

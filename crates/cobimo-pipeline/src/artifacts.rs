@@ -1,0 +1,101 @@
+//! How the pipeline's stages become store artifacts: schema versions, file names, datasets
+//! by content, key prefixes resolved, and what was cached or made logged.
+
+use std::path::Path;
+
+use anyhow::{Context, bail};
+use cobimo_store::{Artifact, Key, Outcome, Spec, Store};
+use serde_json::Value;
+
+/// Schema versions of the artifacts the pipeline makes; bump one when its files change.
+pub const DATASET_SCHEMA: u32 = 1;
+/// 2: trained by the host pass, which rounds differently from autograd.
+pub const DYNAMICS_SCHEMA: u32 = 2;
+pub const CVAE_SCHEMA: u32 = 1;
+/// 2: swish's polynomial exp uses fused multiply-adds.
+pub const BUFFER_SCHEMA: u32 = 2;
+/// 6: TD3+BC's, IQL's and BCQ's updates by host passes; 5: CQL's Lagrange multiplier steps
+/// on −½ α′ Σ(penalty − threshold) (its gradient had an extra factor α′); 4: CQL's update
+/// by host passes.
+pub const POLICY_SCHEMA: u32 = 6;
+pub const COLLECT_SCHEMA: u32 = 1;
+
+/// The file name of a model buffer inside its artifact.
+pub const BUFFER_FILE: &str = "buffer.parquet";
+
+/// The file name of a dataset inside its artifact.
+pub const DATASET_FILE: &str = "data.parquet";
+
+/// A dataset file's spec: its content hash, nothing else.
+pub fn dataset_spec(bytes: &[u8]) -> anyhow::Result<Spec> {
+    let hash = blake3::hash(bytes).to_hex().to_string();
+    Ok(Spec::new(
+        "dataset",
+        DATASET_SCHEMA,
+        &serde_json::json!({ "blake3": hash }),
+        0,
+    )?)
+}
+
+/// Puts a Parquet dataset into the store under the blake3 of its bytes (so two copies of
+/// one file are one artifact), after checking that it reads as a dataset.
+pub fn dataset_artifact(store: &Store, path: &Path) -> anyhow::Result<Artifact> {
+    let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
+    let spec = dataset_spec(&bytes)?;
+    let (artifact, _) = store.get_or_make(&spec, |dir| -> anyhow::Result<Value> {
+        let ds = cobimo_data::read_parquet(path)?;
+        std::fs::write(dir.join(DATASET_FILE), &bytes)?;
+        Ok(serde_json::json!({
+            "rows": ds.len(),
+            "env": ds.meta.env,
+            "obs_dim": ds.obs_dim(),
+            "act_dim": ds.act_dim(),
+            "source": path.display().to_string(),
+        }))
+    })?;
+    Ok(artifact)
+}
+
+/// Logs whether an artifact was found or made.
+pub fn log_outcome(kind: &str, artifact: &Artifact, outcome: Outcome) {
+    match outcome {
+        Outcome::Cached => tracing::info!("{kind}: cached {}", artifact.key()),
+        Outcome::Made => tracing::info!(
+            "{kind}: made {} in {:.1}s",
+            artifact.key(),
+            artifact.manifest.wall_time_s
+        ),
+    }
+}
+
+/// The Parquet table inside a dataset, collect or buffer artifact.
+pub fn table_file(artifact: &Artifact) -> std::path::PathBuf {
+    match artifact.manifest.kind.as_str() {
+        "buffer" => artifact.path(BUFFER_FILE),
+        _ => artifact.path(DATASET_FILE),
+    }
+}
+
+/// A full key, or a prefix that names exactly one artifact.
+pub fn resolve(store: &Store, text: &str) -> anyhow::Result<Key> {
+    if let Ok(k) = text.parse::<Key>() {
+        return Ok(k);
+    }
+    if text.len() < 4 || !text.bytes().all(|b| b.is_ascii_hexdigit()) {
+        bail!("'{text}' is not an artifact key or a key prefix of at least 4 hex digits");
+    }
+    let matches: Vec<Key> = store
+        .list()?
+        .into_iter()
+        .map(|m| m.key)
+        .filter(|k| k.to_string().starts_with(&text.to_ascii_lowercase()))
+        .collect();
+    match matches.as_slice() {
+        [k] => Ok(*k),
+        [] => bail!("no artifact key starts with '{text}'"),
+        _ => bail!(
+            "'{text}' matches {} artifacts; give more digits",
+            matches.len()
+        ),
+    }
+}

@@ -1,0 +1,180 @@
+//! A model buffer from the four components of a dataset (trained or fetched): Algorithm 4's
+//! conservative bidirectional rollouts, keyed by the rollout config and the five inputs.
+
+use anyhow::Context;
+use cobimo_cvae::{Cvae, CvaeConfig};
+use cobimo_env::{NeverTerminal, Termination};
+use cobimo_models::{Direction, Ensemble, EnsembleConfig};
+use cobimo_rollout::{Components, RolloutConfig};
+use cobimo_store::{Artifact, Spec, Store, derive_seed};
+use serde::{Deserialize, Serialize};
+use serde_json::json;
+
+use crate::artifacts::{BUFFER_FILE, BUFFER_SCHEMA, DATASET_FILE, log_outcome};
+use crate::components::{train_cvae, train_dynamics};
+
+/// Everything a buffer depends on besides the data and the seed; `--set` paths start with
+/// `dynamics.`, `cvae.` or `rollout.`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BufferJob {
+    pub dynamics: EnsembleConfig,
+    pub cvae: CvaeConfig,
+    pub rollout: RolloutConfig,
+}
+
+/// The termination rule of the dataset's environment, or none with a warning.
+fn termination_for(env: &str) -> Box<dyn Termination> {
+    match cobimo_env::termination_rule(env) {
+        Ok(t) => t,
+        Err(_) => {
+            tracing::warn!(
+                "no termination rule known for '{env}': model rollouts will not stop at terminal states"
+            );
+            Box::new(NeverTerminal)
+        }
+    }
+}
+
+/// The four components of a dataset and seed, trained or fetched: forward and backward
+/// ensembles, forward and backward CVAEs.
+pub struct ComponentArtifacts {
+    pub forward_model: Artifact,
+    pub backward_model: Artifact,
+    pub forward_policy: Artifact,
+    pub backward_policy: Artifact,
+}
+
+pub fn component_artifacts(
+    store: &Store,
+    data: &Artifact,
+    job: &BufferJob,
+    seed: u64,
+    device: &str,
+) -> anyhow::Result<ComponentArtifacts> {
+    Ok(ComponentArtifacts {
+        forward_model: train_dynamics(
+            store,
+            data,
+            Direction::Forward,
+            &job.dynamics,
+            seed,
+            device,
+        )?,
+        backward_model: train_dynamics(
+            store,
+            data,
+            Direction::Backward,
+            &job.dynamics,
+            seed,
+            device,
+        )?,
+        forward_policy: train_cvae(store, data, Direction::Forward, &job.cvae, seed, device)?,
+        backward_policy: train_cvae(store, data, Direction::Backward, &job.cvae, seed, device)?,
+    })
+}
+
+/// The loaded components, with the environment's termination rule.
+pub struct LoadedComponents {
+    pub forward_model: Ensemble,
+    pub backward_model: Ensemble,
+    pub forward_policy: Cvae,
+    pub backward_policy: Cvae,
+    pub termination: Box<dyn Termination>,
+}
+
+impl ComponentArtifacts {
+    pub fn load(
+        &self,
+        ds: &cobimo_data::Dataset,
+        dev: &candle_core::Device,
+    ) -> anyhow::Result<LoadedComponents> {
+        let forward_model = Ensemble::load(&self.forward_model.dir, dev)?;
+        forward_model.check_dataset(ds)?;
+        Ok(LoadedComponents {
+            forward_model,
+            backward_model: Ensemble::load(&self.backward_model.dir, dev)?,
+            forward_policy: Cvae::load(&self.forward_policy.dir, dev)?,
+            backward_policy: Cvae::load(&self.backward_policy.dir, dev)?,
+            termination: termination_for(&ds.meta.env),
+        })
+    }
+}
+
+impl LoadedComponents {
+    pub fn borrow(&self) -> Components<'_> {
+        Components {
+            forward_model: &self.forward_model,
+            backward_model: &self.backward_model,
+            forward_policy: &self.forward_policy,
+            backward_policy: &self.backward_policy,
+            termination: self.termination.as_ref(),
+        }
+    }
+}
+
+/// The buffer's spec: the rollout config, its derived seed, the dataset and the four
+/// components (forward model, backward model, forward policy, backward policy).
+pub fn buffer_spec(
+    rollout: &cobimo_rollout::RolloutConfig,
+    seed: u64,
+    dataset: cobimo_store::Key,
+    components: [cobimo_store::Key; 4],
+) -> anyhow::Result<Spec> {
+    let mut spec = Spec::new(
+        "buffer",
+        BUFFER_SCHEMA,
+        &json!({ "rollout": rollout }),
+        derive_seed(seed, "rollout"),
+    )?
+    .input(dataset);
+    for k in components {
+        spec = spec.input(k);
+    }
+    Ok(spec)
+}
+
+/// Trains or fetches the four components of `dataset` and makes (or fetches) the buffer.
+pub fn make_buffer(
+    store: &Store,
+    dataset: &Artifact,
+    job: &BufferJob,
+    seed: u64,
+    device: &str,
+) -> anyhow::Result<Artifact> {
+    let parts = component_artifacts(store, dataset, job, seed, device)?;
+    let (fdyn, bdyn, fpol, bpol) = (
+        &parts.forward_model,
+        &parts.backward_model,
+        &parts.forward_policy,
+        &parts.backward_policy,
+    );
+    let rseed = derive_seed(seed, "rollout");
+    let spec = buffer_spec(
+        &job.rollout,
+        seed,
+        dataset.key(),
+        [fdyn.key(), bdyn.key(), fpol.key(), bpol.key()],
+    )?;
+    let dev = cobimo_nn::device(device)?;
+    let (artifact, outcome) = store
+        .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
+            let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
+            let loaded = parts.load(&ds, &dev)?;
+            let comps = loaded.borrow();
+            let started = std::time::Instant::now();
+            let (buffer, stats) = cobimo_rollout::rollout(&ds, &comps, &job.rollout, rseed)?;
+            let secs = started.elapsed().as_secs_f64();
+            cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
+            tracing::info!(
+                "buffer: {} transitions from {} start states, {:.0} model transitions/s",
+                buffer.len(),
+                stats.starts,
+                stats.model_queries as f64 / secs
+            );
+            Ok(json!({ "stats": stats, "rows": buffer.len(), "model_transitions_per_s": stats.model_queries as f64 / secs }))
+        })
+        .context("making the model buffer")?;
+    log_outcome("buffer", &artifact, outcome);
+    Ok(artifact)
+}

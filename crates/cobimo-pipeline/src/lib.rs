@@ -1,0 +1,34 @@
+//! The cobimo pipeline as a library: everything `cobimo run`, `sweep`, `report` and
+//! `fidelity` do, for any front end (the `cobimo` command is one).
+//!
+//! Crate map, in the order a run goes through it:
+//!
+//! - [`config`] — the run config (`RunConfig`) read from TOML with `--set` overrides
+//!   ([`overrides`]).
+//! - [`artifacts`] — schema versions, file names, datasets put into the store by content,
+//!   key prefixes resolved.
+//! - [`recipe`], [`behaviour`] — D4RL's dataset kinds as store recipes, and the online SAC
+//!   behaviour runs they collect from.
+//! - [`components`] — forward and backward dynamics ensembles and CVAEs of a dataset.
+//! - [`buffer`] — the model buffer from the four components (Algorithm 4).
+//! - [`policy`] — the offline learner on D ∪ B and its evaluation.
+//! - [`run`] — the stages of a run, its plan, and the whole run with its `RunSummary`.
+//! - [`sweep`] — grids of runs: expansion, the local runner, Slurm, the results table.
+//! - [`report`] — a sweep's tables, statistics ([`stats`]) and SVG plots ([`charts`]).
+//! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,
+//!   measured).
+
+pub mod artifacts;
+pub mod behaviour;
+pub mod buffer;
+pub mod charts;
+pub mod components;
+pub mod config;
+pub mod fidelity;
+pub mod overrides;
+pub mod policy;
+pub mod recipe;
+pub mod report;
+pub mod run;
+pub mod stats;
+pub mod sweep;

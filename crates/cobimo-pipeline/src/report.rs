@@ -1,0 +1,590 @@
+//! A sweep's report: Markdown tables in the layout of the paper's Tables 1–3
+//! (rows: dataset and learner; columns: the variants; cells: mean ± std of the final
+//! normalised score over seeds — the paper reports no spread, we do), a k1 × k2 grid per
+//! variant, and SVG plots: learning curves per variant (from each policy's metrics) and the
+//! k1 × k2 score grid.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use cobimo_store::{Key, Store};
+use serde_json::Value;
+
+use crate::charts::{band_chart, heatmap, line_chart};
+use crate::config::load_config;
+use crate::stats::{self, mean_std};
+use crate::sweep::{RunResult, RunStatus, label, read_results, read_sweep, sweep_dir};
+
+/// The variants in the paper's column order, with the paper's names.
+const VARIANTS: [(&str, &str); 5] = [
+    ("cobimo", "COBiMO"),
+    ("bimo", "BiMO (no selection)"),
+    ("backward-only", "backward-only (COBiMO-fwd)"),
+    ("forward-only", "forward-only (COBiMO-bwd)"),
+    ("none", "learner on D alone"),
+];
+
+fn text(v: &Value) -> String {
+    v.as_str().map_or(v.to_string(), String::from)
+}
+
+/// The variant of a run: its `variant` axis, else the base config's; a `learner.real_ratio`
+/// axis makes its own column ("cobimo, real 0.5").
+fn variant_of(r: &RunResult, base_variant: &str) -> String {
+    let v = r
+        .axes
+        .get("variant")
+        .or_else(|| r.axes.get("rollout.variant"))
+        .map(text)
+        .unwrap_or_else(|| base_variant.to_string());
+    match r.axes.get("learner.real_ratio") {
+        Some(x) if x != "-" && !x.is_null() => format!("{v}, real {}", text(x)),
+        _ => v,
+    }
+}
+
+/// The row a run belongs to: dataset, then every other axis but seed, variant, k1 and k2.
+fn row_of(r: &RunResult, base_dataset: &str) -> String {
+    let mut parts = Vec::new();
+    // A dataset file is named by its stem (hopper-medium-v2), a recipe field by its value.
+    let data: Vec<String> = r
+        .axes
+        .iter()
+        .filter(|(k, _)| k.starts_with("data."))
+        .map(|(k, v)| match k.as_str() {
+            "data.path" => Path::new(&text(v))
+                .file_stem()
+                .map_or(text(v), |s| s.to_string_lossy().to_string()),
+            _ => text(v),
+        })
+        .collect();
+    parts.push(if data.is_empty() {
+        base_dataset.to_string()
+    } else {
+        data.join(" ")
+    });
+    for (k, v) in &r.axes {
+        if !(k.starts_with("data.")
+            || matches!(
+                k.as_str(),
+                "seed"
+                    | "variant"
+                    | "rollout.variant"
+                    | "rollout.k1"
+                    | "rollout.k2"
+                    | "learner.real_ratio"
+            ))
+        {
+            parts.push(format!("{}={}", k.trim_start_matches("learner."), text(v)));
+        }
+    }
+    parts.join(", ")
+}
+
+/// Writes `report.md` and its SVG plots into the sweep's results folder (`out`, else
+/// `sweeps/<name>/` beside the store) and returns the report's path.
+pub fn write_report(
+    store_root: &Path,
+    sweep_path: &Path,
+    out: Option<&Path>,
+) -> anyhow::Result<PathBuf> {
+    let (_sweep, base) = read_sweep(sweep_path)?;
+    let cfg = load_config(&base, &[], None)?;
+    let base_dataset = match (&cfg.data.collect, &cfg.data.path) {
+        (Some(c), _) => c.env.clone(),
+        (None, Some(p)) => p
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_string())
+            .unwrap_or_default(),
+        (None, None) => match &cfg.data.recipe {
+            Some(r) => format!(
+                "{}-{}",
+                r.env,
+                serde_json::to_value(r.kind)?.as_str().unwrap_or("")
+            ),
+            None => "dataset".into(),
+        },
+    };
+    let base_variant = if cfg.use_buffer {
+        cfg.rollout.variant.as_str().to_string()
+    } else {
+        "none".into()
+    };
+    let dir = sweep_dir(sweep_path, store_root, out);
+    let results = read_results(&dir)?;
+    if results.is_empty() {
+        anyhow::bail!("{}: no results yet (run the sweep first)", dir.display());
+    }
+    let ok: Vec<&RunResult> = results
+        .iter()
+        .filter(|r| r.status == RunStatus::Ok)
+        .collect();
+    let failed: Vec<&RunResult> = results
+        .iter()
+        .filter(|r| r.status != RunStatus::Ok)
+        .collect();
+    let store = Store::open(store_root)?;
+
+    // (row, variant) → final scores over seeds, and best scores.
+    let mut cells: BTreeMap<(String, String), (Vec<f64>, Vec<f64>)> = BTreeMap::new();
+    for r in &ok {
+        let e = cells
+            .entry((row_of(r, &base_dataset), variant_of(r, &base_variant)))
+            .or_default();
+        if let Some(s) = r.score {
+            e.0.push(s);
+        }
+        if let Some(b) = r.best_score {
+            e.1.push(b);
+        }
+    }
+    let rows: BTreeSet<&String> = cells.keys().map(|(r, _)| r).collect();
+    let present: BTreeSet<&String> = cells.keys().map(|(_, v)| v).collect();
+    // The paper's variants in its order, then any others (real-ratio columns) by name.
+    let mut columns: Vec<(&str, &str)> = VARIANTS
+        .iter()
+        .copied()
+        .filter(|(v, _)| present.iter().any(|p| p.as_str() == *v))
+        .collect();
+    for p in &present {
+        if !VARIANTS.iter().any(|(v, _)| v == p) {
+            let at = columns
+                .iter()
+                .position(|(v, _)| *v == "none")
+                .unwrap_or(columns.len());
+            columns.insert(at, (p.as_str(), p.as_str()));
+        }
+    }
+
+    let mut md = String::new();
+    writeln!(md, "# Sweep report: {}\n", sweep_path.display())?;
+    writeln!(
+        md,
+        "{} runs complete, {} failed. Final normalised score (D4RL formula, ×100), mean ± \
+             std over seeds (n); best score during training in the second table. The paper's \
+             names in the headers: forward-only is its COBiMO-bwd, backward-only its \
+             COBiMO-fwd.\n",
+        ok.len(),
+        failed.len()
+    )?;
+    for (title, pick) in [("Final score", 0), ("Best score during training", 1)] {
+        writeln!(md, "## {title}\n")?;
+        let mut header = String::from("| dataset / setting |");
+        let mut rule = String::from("| --- |");
+        for (_, name) in &columns {
+            write!(header, " {name} |")?;
+            rule.push_str(" --- |");
+        }
+        writeln!(md, "{header}\n{rule}")?;
+        for row in &rows {
+            let stats: Vec<Option<(f64, f64, usize)>> = columns
+                .iter()
+                .map(|(v, _)| {
+                    cells.get(&((*row).clone(), v.to_string())).and_then(|c| {
+                        let xs = if pick == 0 { &c.0 } else { &c.1 };
+                        (!xs.is_empty()).then(|| {
+                            let (m, s) = mean_std(xs);
+                            (m, s, xs.len())
+                        })
+                    })
+                })
+                .collect();
+            let best = stats
+                .iter()
+                .flatten()
+                .map(|s| s.0)
+                .fold(f64::NEG_INFINITY, f64::max);
+            let mut line = format!("| {row} |");
+            for s in &stats {
+                match s {
+                    Some((m, sd, n)) if *m == best => {
+                        write!(line, " **{m:.1} ± {sd:.1}** ({n}) |")?
+                    }
+                    Some((m, sd, n)) => write!(line, " {m:.1} ± {sd:.1} ({n}) |")?,
+                    None => line.push_str(" – |"),
+                }
+            }
+            writeln!(md, "{line}")?;
+        }
+        writeln!(md)?;
+    }
+
+    // Per (row, variant), the final score of each seed (averaged over a seed's runs
+    // where k1 or k2 vary): what the intervals and the paired comparisons use.
+    let mut by_seed: BTreeMap<(String, String), BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
+    for r in &ok {
+        if let Some(s) = r.score {
+            by_seed
+                .entry((row_of(r, &base_dataset), variant_of(r, &base_variant)))
+                .or_default()
+                .entry(r.seed)
+                .or_default()
+                .push(s);
+        }
+    }
+    let seeds_of = |row: &str, v: &str| -> Vec<(u64, f64)> {
+        by_seed
+            .get(&(row.to_string(), v.to_string()))
+            .map(|m| m.iter().map(|(s, xs)| (*s, mean_std(xs).0)).collect())
+            .unwrap_or_default()
+    };
+    statistics(&mut md, &rows, &columns, &seeds_of)?;
+
+    // k1 × k2 grids (mean final score), a table and a heat map per variant.
+    let k = |r: &RunResult, axis: &str, fallback: usize| -> Option<String> {
+        match r.axes.get(axis) {
+            Some(v) if v == "-" => None,
+            Some(v) => Some(text(v)),
+            None => Some(fallback.to_string()),
+        }
+    };
+    let mut plots = Vec::new();
+    let varies = |axis: &str| {
+        ok.iter()
+            .filter_map(|r| r.axes.get(axis).map(Value::to_string))
+            .collect::<BTreeSet<_>>()
+            .len()
+            > 1
+    };
+    if varies("rollout.k1") || varies("rollout.k2") {
+        writeln!(md, "## Final score over k1 × k2\n")?;
+        for (v, name) in columns.iter().filter(|(v, _)| *v != "none") {
+            let mut grid: BTreeMap<(usize, usize), Vec<f64>> = BTreeMap::new();
+            for r in ok.iter().filter(|r| variant_of(r, &base_variant) == *v) {
+                let (Some(a), Some(b), Some(s)) = (
+                    k(r, "rollout.k1", cfg.rollout.k1),
+                    k(r, "rollout.k2", cfg.rollout.k2),
+                    r.score,
+                ) else {
+                    continue;
+                };
+                if let (Ok(a), Ok(b)) = (a.parse(), b.parse()) {
+                    grid.entry((a, b)).or_default().push(s);
+                }
+            }
+            let k1s: BTreeSet<usize> = grid.keys().map(|(a, _)| *a).collect();
+            let k2s: BTreeSet<usize> = grid.keys().map(|(_, b)| *b).collect();
+            writeln!(md, "### {name}\n")?;
+            let mut header = String::from("| k1 \\ k2 |");
+            let mut rule = String::from("| --- |");
+            for b in &k2s {
+                write!(header, " {b} |")?;
+                rule.push_str(" --- |");
+            }
+            writeln!(md, "{header}\n{rule}")?;
+            let mut values = Vec::new();
+            for a in &k1s {
+                let mut line = format!("| {a} |");
+                let mut row = Vec::new();
+                for b in &k2s {
+                    let m = grid.get(&(*a, *b)).map(|xs| mean_std(xs).0);
+                    match m {
+                        Some(m) => write!(line, " {m:.1} |")?,
+                        None => line.push_str(" – |"),
+                    }
+                    row.push(m);
+                }
+                writeln!(md, "{line}")?;
+                values.push(row);
+            }
+            writeln!(md)?;
+            let file = format!("k-grid-{v}.svg");
+            let svg = heatmap(
+                &format!("{name}: final score over k1 × k2"),
+                &k1s.iter().map(|a| format!("k1={a}")).collect::<Vec<_>>(),
+                &k2s.iter().map(|b| format!("k2={b}")).collect::<Vec<_>>(),
+                &values,
+            );
+            plots.push((file, svg, format!("{name}, k1 × k2")));
+        }
+    }
+
+    // Rollout error against horizon: the mean reconstruction error of the kept
+    // candidates (the model-side error Algorithm 4 minimises, from each buffer's
+    // manifest) against k1 (forward) and k2 (backward), per variant. The error against
+    // the true simulator is `cobimo fidelity`'s.
+    let mut recon: BTreeMap<(String, usize), Vec<f64>> = BTreeMap::new();
+    for r in ok.iter() {
+        let v = variant_of(r, &base_variant);
+        let Some(stats) = buffer_stats(&store, r)? else {
+            continue;
+        };
+        for (dir, axis, fallback) in [
+            ("forward", "rollout.k1", cfg.rollout.k1),
+            ("backward", "rollout.k2", cfg.rollout.k2),
+        ] {
+            let e = stats[dir]["recon_error_chosen"].as_f64();
+            let k = k(r, axis, fallback).and_then(|k| k.parse::<usize>().ok());
+            if let (Some(e), Some(k)) = (e, k)
+                && stats[dir]["transitions"].as_u64().unwrap_or(0) > 0
+            {
+                recon
+                    .entry((format!("{v} ({dir})"), k))
+                    .or_default()
+                    .push(e);
+            }
+        }
+    }
+    let mut series: BTreeMap<String, Vec<(f64, f64)>> = BTreeMap::new();
+    for ((name, k), xs) in &recon {
+        series
+            .entry(name.clone())
+            .or_default()
+            .push((*k as f64, mean_std(xs).0));
+    }
+    if series.values().any(|p| p.len() > 1) {
+        let series: Vec<(String, Vec<(f64, f64)>)> = series.into_iter().collect();
+        plots.push((
+            "rollout-error.svg".to_string(),
+            line_chart(
+                "Reconstruction error of the kept candidates against rollout length",
+                "rollout length (k1 forward, k2 backward)",
+                "mean reconstruction error",
+                &series,
+            ),
+            "rollout error against horizon".to_string(),
+        ));
+    }
+
+    // Learning curves: the evaluation score logged during training, mean over seeds with a
+    // 95 % bootstrap band.
+    for row in &rows {
+        let mut series = Vec::new();
+        for (v, name) in &columns {
+            let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+            for r in ok
+                .iter()
+                .filter(|r| variant_of(r, &base_variant) == *v && row_of(r, &base_dataset) == **row)
+            {
+                for (step, s) in curve(&store, r)? {
+                    by_step.entry(step).or_default().push(s);
+                }
+            }
+            if !by_step.is_empty() {
+                let pts = by_step
+                    .into_iter()
+                    .map(|(s, xs)| {
+                        let m = mean_std(&xs).0;
+                        let (lo, hi) = stats::mean_ci(&xs).unwrap_or((m, m));
+                        (s as f64, m, lo, hi)
+                    })
+                    .collect();
+                series.push((name.to_string(), pts));
+            }
+        }
+        if !series.is_empty() {
+            let slug: String = row
+                .chars()
+                .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+                .collect();
+            plots.push((
+                format!("curves-{slug}.svg"),
+                band_chart(
+                    &format!("{row}: evaluation during training (mean, 95 % interval)"),
+                    "step",
+                    "normalised score",
+                    &series,
+                ),
+                format!("{row}, learning curves"),
+            ));
+        }
+    }
+    if !plots.is_empty() {
+        writeln!(md, "## Plots\n")?;
+        for (file, svg, caption) in &plots {
+            let path = dir.join(file);
+            std::fs::write(&path, svg).with_context(|| format!("{}", path.display()))?;
+            writeln!(md, "![{caption}]({file})\n")?;
+        }
+    }
+    writeln!(md, "## Runs\n")?;
+    writeln!(md, "| run | settings | status | score | best | wall (s) |")?;
+    writeln!(md, "| --- | --- | --- | --- | --- | --- |")?;
+    for r in &results {
+        let f = |x: Option<f64>| x.map_or("–".into(), |v| format!("{v:.2}"));
+        let status = match &r.error {
+            Some(e) => format!("failed: {}", e.replace('|', "/")),
+            None => r.status.as_str().to_string(),
+        };
+        writeln!(
+            md,
+            "| {} | {} | {status} | {} | {} | {:.0} |",
+            r.run_id,
+            label(&r.axes),
+            f(r.score),
+            f(r.best_score),
+            r.wall_s
+        )?;
+    }
+    let path = dir.join("report.md");
+    cobimo_store::write_atomic(&path, |f| std::io::Write::write_all(f, md.as_bytes()))?;
+    Ok(path)
+}
+
+/// (seed, final score) of one cell.
+type SeedScores = Vec<(u64, f64)>;
+
+/// The study's statistics: a 95 % bootstrap interval per cell, COBiMO against every other
+/// variant paired by seed, and the IQM of each variant across the rows (tasks).
+fn statistics(
+    md: &mut String,
+    rows: &BTreeSet<&String>,
+    columns: &[(&str, &str)],
+    seeds_of: &dyn Fn(&str, &str) -> SeedScores,
+) -> anyhow::Result<()> {
+    let fmt_ci = |ci: Option<(f64, f64)>| {
+        ci.map_or("–".to_string(), |(lo, hi)| format!("[{lo:.1}, {hi:.1}]"))
+    };
+    writeln!(
+        md,
+        "## Intervals\n\nFinal score per seed (the mean of a seed's runs where k1 or k2 \
+         vary): mean and 95 % percentile bootstrap interval over seeds ({} resamples).\n",
+        stats::RESAMPLES
+    )?;
+    let mut header = String::from("| dataset / setting |");
+    let mut rule = String::from("| --- |");
+    for (_, name) in columns {
+        write!(header, " {name} |")?;
+        rule.push_str(" --- |");
+    }
+    writeln!(md, "{header}\n{rule}")?;
+    for row in rows {
+        let mut line = format!("| {row} |");
+        for (v, _) in columns {
+            let xs: Vec<f64> = seeds_of(row, v).iter().map(|p| p.1).collect();
+            if xs.is_empty() {
+                line.push_str(" – |");
+            } else {
+                let m = mean_std(&xs).0;
+                write!(line, " {m:.1} {} |", fmt_ci(stats::mean_ci(&xs)))?;
+            }
+        }
+        writeln!(md, "{line}")?;
+    }
+    writeln!(md)?;
+
+    // Every variant with a buffer against D alone (H1), and COBiMO against every other
+    // variant with a buffer (H2).
+    let has = |v: &str| columns.iter().any(|(c, _)| *c == v);
+    let mut comparisons: Vec<(&str, &str, &str, &str)> = Vec::new();
+    if has("none") {
+        for (v, name) in columns.iter().filter(|(v, _)| *v != "none") {
+            comparisons.push((v, name, "none", "D alone"));
+        }
+    }
+    if has("cobimo") {
+        for (v, name) in columns
+            .iter()
+            .filter(|(v, _)| !matches!(*v, "cobimo" | "none"))
+        {
+            comparisons.push(("cobimo", "COBiMO", v, name));
+        }
+    }
+    if comparisons.is_empty() {
+        return Ok(());
+    }
+    writeln!(
+        md,
+        "## Paired comparisons\n\nA − B per seed (same dataset, components and evaluation \
+         episodes): the mean difference of final scores with its 95 % bootstrap interval \
+         (\"above 0\" or \"below 0\" where it excludes zero), the share of seeds A wins, \
+         and P(A > B) over all pairs of runs (the probability of improvement).\n"
+    )?;
+    writeln!(
+        md,
+        "| dataset / setting | A | B | pairs | mean A − B | 95 % CI | interval | seeds A wins | P(A > B) |"
+    )?;
+    writeln!(
+        md,
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"
+    )?;
+    let mut across: BTreeMap<(&str, &str), Vec<f64>> = BTreeMap::new();
+    for row in rows {
+        for (a, a_name, b, b_name) in &comparisons {
+            let Some(p) = stats::paired(&seeds_of(row, a), &seeds_of(row, b)) else {
+                continue;
+            };
+            across
+                .entry((a_name, b_name))
+                .or_default()
+                .push(p.prob_improvement);
+            let side = stats::side(p.ci);
+            writeln!(
+                md,
+                "| {row} | {a_name} | {b_name} | {} | {:+.1} | {} | {side} | {:.0} % | {:.2} |",
+                p.pairs,
+                p.mean_diff,
+                fmt_ci(p.ci),
+                100.0 * p.seed_wins,
+                p.prob_improvement
+            )?;
+        }
+    }
+    writeln!(md)?;
+    writeln!(md, "Mean over rows of P(A > B):\n")?;
+    writeln!(md, "| A | B | rows | mean P(A > B) |")?;
+    writeln!(md, "| --- | --- | --- | --- |")?;
+    for ((a, b), ps) in &across {
+        writeln!(md, "| {a} | {b} | {} | {:.2} |", ps.len(), mean_std(ps).0)?;
+    }
+    writeln!(md)?;
+
+    writeln!(
+        md,
+        "## Across tasks\n\nThe interquartile mean of every run's final score over the rows \
+         above, with a 95 % stratified bootstrap interval (runs resampled within each row).\n"
+    )?;
+    writeln!(md, "| variant | rows | runs | IQM | 95 % CI |")?;
+    writeln!(md, "| --- | --- | --- | --- | --- |")?;
+    for (v, name) in columns {
+        let tasks: Vec<Vec<f64>> = rows
+            .iter()
+            .map(|row| seeds_of(row, v).iter().map(|p| p.1).collect::<Vec<f64>>())
+            .filter(|t| !t.is_empty())
+            .collect();
+        if tasks.is_empty() {
+            continue;
+        }
+        let (point, ci) = stats::iqm_ci(&tasks);
+        writeln!(
+            md,
+            "| {name} | {} | {} | {point:.1} | {} |",
+            tasks.len(),
+            tasks.iter().map(Vec::len).sum::<usize>(),
+            fmt_ci(ci)
+        )?;
+    }
+    writeln!(md)?;
+    Ok(())
+}
+
+/// The rollout statistics of a run's buffer (its manifest's `stats`), if it has one.
+fn buffer_stats(store: &Store, r: &RunResult) -> anyhow::Result<Option<Value>> {
+    let Some(key) = r.keys.get("buffer").and_then(|k| k.parse::<Key>().ok()) else {
+        return Ok(None);
+    };
+    Ok(store
+        .get(&key)?
+        .map(|a| a.manifest.metrics["stats"].clone()))
+}
+
+/// (step, evaluation score) of a run's policy, from its metrics in the store.
+fn curve(store: &Store, r: &RunResult) -> anyhow::Result<Vec<(u64, f64)>> {
+    let Some(key) = r.keys.get("policy").and_then(|k| k.parse::<Key>().ok()) else {
+        return Ok(Vec::new());
+    };
+    let Some(a) = store.get(&key)? else {
+        return Ok(Vec::new());
+    };
+    let text = std::fs::read_to_string(a.path("metrics.jsonl")).unwrap_or_default();
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| {
+            let s = v["eval_score"].as_f64().or(v["eval_return"].as_f64())?;
+            Some((v["step"].as_u64()?, s))
+        })
+        .collect())
+}

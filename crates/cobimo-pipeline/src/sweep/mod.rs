@@ -1,0 +1,268 @@
+//! Sweeps: a grid of `cobimo run`s over seeds, variants, k1/k2, learners or datasets,
+//! sharing one store so every upstream artifact is made once for the whole grid
+//! (concurrent makers of one key wait on its lock). Runs go locally, some at a time
+//! ([`local`]), or to Slurm as one job array ([`slurm`]). Each result is a file
+//! `results.d/<run>.json`, also appended to the `results.jsonl` log, and `results.parquet`
+//! is rewritten from them ([`results`]).
+//!
+//! A sweep file:
+//!
+//! ```toml
+//! base = "../quickstart.toml"           # relative to the sweep file
+//! [set]                                 # overrides for every run
+//! "learner.steps" = 1000
+//! [axes]                                # the grid: every combination is one run
+//! seed = [0, 1, 2]
+//! variant = ["cobimo", "bimo", "forward-only", "backward-only", "none"]
+//! "rollout.k1" = [1, 5]
+//! ```
+//!
+//! `seed` sets the run seed; `variant` sets `rollout.variant`, or with `none` trains the
+//! learner on D alone (then the `rollout.*` axes do not apply and such runs are one run);
+//! any other axis is a dot path of the run config (`learner.algo`, `data.collect.env`, …).
+
+pub mod local;
+pub mod results;
+pub mod slurm;
+
+use std::collections::{BTreeMap, BTreeSet, VecDeque};
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use serde::{Deserialize, Serialize};
+use serde_json::{Value, json};
+
+pub use results::{RunResult, RunStatus, read_results, write_table};
+
+use crate::config::load_config;
+use crate::overrides::read_toml;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SweepFile {
+    /// The run config every point of the grid starts from.
+    pub base: PathBuf,
+    /// Overrides applied to every run (dot paths, as `--set`).
+    #[serde(default)]
+    pub set: BTreeMap<String, toml::Value>,
+    /// The grid.
+    pub axes: BTreeMap<String, Vec<toml::Value>>,
+    /// More grids (`[[also]]` tables of axes) whose points join the first: a study's
+    /// comparisons need not be one full cross product.
+    #[serde(default)]
+    pub also: Vec<BTreeMap<String, Vec<toml::Value>>>,
+}
+
+/// One point of the grid.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct RunPoint {
+    /// blake3 of the base config's bytes, the fixed overrides and the axis values.
+    pub run_id: String,
+    /// Axis name → value (JSON); `seed` included.
+    pub axes: BTreeMap<String, Value>,
+}
+
+fn to_json(v: &toml::Value) -> Value {
+    serde_json::to_value(v).expect("TOML values are JSON values")
+}
+
+/// The sweep file and its resolved base config path.
+pub fn read_sweep(path: &Path) -> anyhow::Result<(SweepFile, PathBuf)> {
+    let sweep: SweepFile = read_toml(path)?;
+    let base = if sweep.base.is_relative() {
+        path.parent().unwrap_or(Path::new(".")).join(&sweep.base)
+    } else {
+        sweep.base.clone()
+    };
+    for (name, values) in std::iter::once(&sweep.axes).chain(&sweep.also).flatten() {
+        if values.is_empty() {
+            bail!("{}: axis '{name}' has no values", path.display());
+        }
+    }
+    Ok((sweep, base))
+}
+
+/// A sweep file read, its grid expanded and every point's config checked.
+#[derive(Debug)]
+pub struct Sweep {
+    pub file: SweepFile,
+    /// The base run config, resolved against the sweep file's folder.
+    pub base: PathBuf,
+    pub points: Vec<RunPoint>,
+}
+
+/// Reads and expands the sweep at `path`; every point's config must load before anything
+/// runs, so a typo fails the sweep at once.
+pub fn load_sweep(path: &Path) -> anyhow::Result<Sweep> {
+    let (file, base) = read_sweep(path)?;
+    let points = expand(&file, &base)?;
+    for p in &points {
+        let args = run_args(&file, p);
+        let (sets, seed) = split_args(&args);
+        load_config(&base, &sets, seed)
+            .with_context(|| format!("run {} ({})", p.run_id, label(&p.axes)))?;
+    }
+    Ok(Sweep { file, base, points })
+}
+
+/// The runs of `points` recorded as done in `dir`, and the rest in the order to run them.
+pub fn pending(
+    points: &[RunPoint],
+    dir: &Path,
+) -> anyhow::Result<(BTreeSet<String>, VecDeque<RunPoint>)> {
+    let done: BTreeSet<String> = read_results(dir)?
+        .into_iter()
+        .filter(|r| r.status == RunStatus::Ok)
+        .map(|r| r.run_id)
+        .collect();
+    let todo = interleave_upstream(
+        points
+            .iter()
+            .filter(|p| !done.contains(&p.run_id))
+            .cloned()
+            .collect(),
+    );
+    Ok((done, todo))
+}
+
+/// The points that share their upstream artifacts (dataset, ensembles, CVAEs: every axis
+/// but the variant's, the rollout's and the learner's) form a group; the order takes one
+/// point of each group in turn, so that concurrent jobs make different groups' components
+/// instead of waiting on one another's locks. Order within a group is kept.
+fn interleave_upstream(points: Vec<RunPoint>) -> VecDeque<RunPoint> {
+    let mut groups: Vec<(BTreeMap<String, Value>, VecDeque<RunPoint>)> = Vec::new();
+    for p in points {
+        let key: BTreeMap<String, Value> = p
+            .axes
+            .iter()
+            .filter(|(k, _)| {
+                !(k.as_str() == "variant" || k.starts_with("rollout.") || k.starts_with("learner."))
+            })
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        match groups.iter_mut().find(|(g, _)| *g == key) {
+            Some((_, q)) => q.push_back(p),
+            None => groups.push((key, VecDeque::from([p]))),
+        }
+    }
+    let mut out = VecDeque::new();
+    while groups.iter().any(|(_, q)| !q.is_empty()) {
+        for (_, q) in groups.iter_mut() {
+            if let Some(p) = q.pop_front() {
+                out.push_back(p);
+            }
+        }
+    }
+    out
+}
+
+/// Whether a point trains on D alone (then its `rollout.*` and `learner.real_ratio` values
+/// do not apply).
+fn without_buffer(axes: &BTreeMap<String, Value>) -> bool {
+    axes.get("variant").and_then(Value::as_str) == Some("none")
+}
+
+/// Every combination of the axes of each grid, in a stable order; `variant = none` points
+/// drop their `rollout.*` and `learner.real_ratio` values (shown as "-") and collapse into
+/// one, as do points that two grids share.
+pub fn expand(sweep: &SweepFile, base: &Path) -> anyhow::Result<Vec<RunPoint>> {
+    let base_hash =
+        blake3::hash(&std::fs::read(base).with_context(|| format!("{}", base.display()))?)
+            .to_hex()
+            .to_string();
+    let mut points: Vec<BTreeMap<String, Value>> = Vec::new();
+    for grid in std::iter::once(&sweep.axes).chain(&sweep.also) {
+        let mut grid_points: Vec<BTreeMap<String, Value>> = vec![BTreeMap::new()];
+        for (name, values) in grid {
+            grid_points = grid_points
+                .into_iter()
+                .flat_map(|p| {
+                    values.iter().map(move |v| {
+                        let mut q = p.clone();
+                        q.insert(name.clone(), to_json(v));
+                        q
+                    })
+                })
+                .collect();
+        }
+        points.extend(grid_points);
+    }
+    let fixed: BTreeMap<&String, Value> = sweep.set.iter().map(|(k, v)| (k, to_json(v))).collect();
+    let mut seen = BTreeSet::new();
+    let mut out = Vec::new();
+    for mut axes in points {
+        if without_buffer(&axes) {
+            for (k, v) in axes.iter_mut() {
+                if k.starts_with("rollout.") || k == "learner.real_ratio" {
+                    *v = json!("-");
+                }
+            }
+        }
+        let id = blake3::hash(
+            serde_json::to_string(&json!({ "base": base_hash, "set": fixed, "axes": axes }))?
+                .as_bytes(),
+        )
+        .to_hex()[..16]
+            .to_string();
+        if seen.insert(id.clone()) {
+            out.push(RunPoint { run_id: id, axes });
+        }
+    }
+    Ok(out)
+}
+
+/// The `cobimo run` arguments of a point: `--set` for the fixed overrides and each axis.
+pub fn run_args(sweep: &SweepFile, point: &RunPoint) -> Vec<String> {
+    let mut args = Vec::new();
+    for (k, v) in &sweep.set {
+        args.extend(["--set".into(), format!("{k}={}", to_json(v))]);
+    }
+    for (k, v) in &point.axes {
+        match k.as_str() {
+            "seed" => args.extend(["--seed".into(), v.to_string()]),
+            "variant" if v == "none" => args.extend(["--set".into(), "use_buffer=false".into()]),
+            "variant" => args.extend(["--set".into(), format!("rollout.variant={v}")]),
+            _ if v == "-" => {}
+            _ => args.extend(["--set".into(), format!("{k}={v}")]),
+        }
+    }
+    args
+}
+
+/// `--set` values and the seed back out of a point's arguments (to validate in-process).
+fn split_args(args: &[String]) -> (Vec<String>, Option<u64>) {
+    let (mut sets, mut seed) = (Vec::new(), None);
+    for pair in args.chunks(2) {
+        match pair[0].as_str() {
+            "--seed" => seed = pair[1].parse().ok(),
+            _ => sets.push(pair[1].clone()),
+        }
+    }
+    (sets, seed)
+}
+
+/// "variant=cobimo seed=1 rollout.k1=5".
+pub fn label(axes: &BTreeMap<String, Value>) -> String {
+    axes.iter()
+        .map(|(k, v)| format!("{k}={}", v.as_str().map_or(v.to_string(), String::from)))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
+/// Where a sweep's results live: `--out`, or `sweeps/<file stem>/` under the store's parent.
+pub fn sweep_dir(sweep_path: &Path, store: &Path, out: Option<&Path>) -> PathBuf {
+    match out {
+        Some(o) => o.to_path_buf(),
+        None => {
+            let stem = sweep_path
+                .file_stem()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_else(|| "sweep".into());
+            store
+                .parent()
+                .unwrap_or(Path::new("."))
+                .join("sweeps")
+                .join(stem)
+        }
+    }
+}

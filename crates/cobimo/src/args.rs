@@ -1,0 +1,15 @@
+//! Flags that several commands share.
+
+/// The flags every training stage shares.
+#[derive(clap::Args, Debug, Clone)]
+pub struct StageArgs {
+    /// Override a config field (a dot-separated path): `--set hidden=[64,64]`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub sets: Vec<String>,
+    /// Run seed; each component's own seed is derived from it.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// cpu or cuda:N.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
