@@ -4,8 +4,10 @@
 //! dataset extended by the model buffer. The crate's name is the design card's; the four
 //! learners the paper reports and two modern baselines live here behind one trait.
 //!
-//! - [`OfflineLearner`] ([`learner`]): update, act, state; [`save`] / [`load`] write and
-//!   restore any learner exactly (weights, targets, optimiser moments, generator position).
+//! - [`OfflineLearner`] ([`learner`]): update, act, state.
+//! - [`AlgoConfig`] ([`registry`]): each learner's typed config; [`build`] makes a learner
+//!   from one, [`save`] / [`load`] write and restore any learner exactly (weights, targets,
+//!   optimiser moments, generator position).
 //! - [`train()`] ([`train`]): the one training loop — sampling, metrics, evaluation hook,
 //!   checkpoints and resume.
 //! - [`UnionSampler`]: minibatches from D ∪ B without copying the union (uniform over all
@@ -43,6 +45,7 @@ pub mod learner;
 mod mmd;
 pub mod nets;
 pub mod online;
+pub mod registry;
 pub mod sampler;
 pub mod td3bc;
 pub mod train;
@@ -53,13 +56,11 @@ pub use bear::{Bear, BearConfig, MmdKernel, mmd};
 pub use cql::{Cql, CqlConfig, PenaltyInputs, cql_penalty, lagrange_loss};
 pub use error::{LearnError, Result};
 pub use iql::{Iql, IqlConfig, IqlPolicy, advantage_weights, expectile_loss};
-pub use learner::{
-    Algo, LearnerCore, LearnerState, META_FILE, Metrics, OfflineLearner, WEIGHTS_FILE, build, load,
-    save, saved_algo,
-};
+pub use learner::{Algo, LearnerCore, LearnerState, Metrics, OfflineLearner};
 pub use online::{
     CheckpointRecord, EnvStep, Interaction, OnlineConfig, OnlineRun, pick_medium, train_online,
 };
+pub use registry::{AlgoConfig, META_FILE, WEIGHTS_FILE, build, load, save};
 pub use sampler::{Batch, UnionSampler};
 pub use td3bc::{Td3Bc, Td3BcConfig, td3bc_actor_loss};
 pub use train::{EvalHook, EvalPoint, LoopConfig, Trained, train};

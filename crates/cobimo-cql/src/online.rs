@@ -17,7 +17,8 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{LearnError, Result};
-use crate::learner::{OfflineLearner, save};
+use crate::learner::OfflineLearner;
+use crate::registry::save;
 use crate::sampler::UnionSampler;
 
 /// What one environment step returns.

@@ -9,7 +9,8 @@ use std::time::Instant;
 use serde_json::{Value, json};
 
 use crate::error::{LearnError, Result};
-use crate::learner::{self, Metrics, OfflineLearner};
+use crate::learner::{Metrics, OfflineLearner};
+use crate::registry;
 use crate::sampler::UnionSampler;
 
 /// When the loop logs, evaluates and checkpoints (none of it changes the result).
@@ -78,7 +79,7 @@ pub fn train(
     let latest = workdir.join(LATEST);
     let (mut learner, resumed_from) = match std::fs::read_to_string(&latest) {
         Ok(name) => {
-            let l = learner::load(&workdir.join(name.trim()), sampler.device())?;
+            let l = registry::load(&workdir.join(name.trim()), sampler.device())?;
             tracing::info!(
                 "resuming the learner from its checkpoint at step {}",
                 l.steps()
@@ -193,7 +194,7 @@ fn checkpoint(
     let name = format!("step-{}", learner.steps());
     let dir = workdir.join(&name);
     std::fs::create_dir_all(&dir).map_err(io(&dir))?;
-    learner::save(learner, &dir)?;
+    registry::save(learner, &dir)?;
     log.sync_all().map_err(io(metrics_path))?;
     cobimo_store::write_atomic(&workdir.join(LATEST), |f| f.write_all(name.as_bytes()))?;
     for e in std::fs::read_dir(workdir).map_err(io(workdir))?.flatten() {

@@ -7,31 +7,31 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use cobimo_cql::{
-    Algo, Bc, BcConfig, BcPolicy, Bcq, BcqConfig, Bear, BearConfig, CqlConfig, EvalPoint,
-    IqlConfig, LoopConfig, MmdKernel, OfflineLearner, Td3BcConfig, UnionSampler, WEIGHTS_FILE,
-    build, mmd, train,
+    Algo, AlgoConfig, Bc, BcConfig, BcPolicy, Bcq, BcqConfig, Bear, BearConfig, CqlConfig,
+    EvalPoint, IqlConfig, LoopConfig, MmdKernel, OfflineLearner, Td3BcConfig, UnionSampler,
+    WEIGHTS_FILE, build, mmd, train,
 };
 use cobimo_data::Dataset;
 use cobimo_nn::Normalizer;
 use common::{bandit, behaviour_data};
 
 /// Small networks so that each algorithm's test runs in seconds.
-fn small_config(algo: Algo) -> serde_json::Value {
+fn small_config(algo: Algo) -> AlgoConfig {
     match algo {
-        Algo::Cql => serde_json::to_value(CqlConfig {
+        Algo::Cql => AlgoConfig::Cql(CqlConfig {
             hidden: vec![32, 32],
             batch_size: 32,
             with_lagrange: true,
             ..Default::default()
         }),
-        Algo::Bcq => serde_json::to_value(BcqConfig {
+        Algo::Bcq => AlgoConfig::Bcq(BcqConfig {
             hidden: vec![32, 32],
             vae_hidden: vec![32, 32],
             batch_size: 32,
             act_samples: 10,
             ..Default::default()
         }),
-        Algo::Bear => serde_json::to_value(BearConfig {
+        Algo::Bear => AlgoConfig::Bear(BearConfig {
             hidden: vec![32, 32],
             vae_hidden: vec![32, 32],
             batch_size: 32,
@@ -39,14 +39,14 @@ fn small_config(algo: Algo) -> serde_json::Value {
             warmup_steps: 6,
             ..Default::default()
         }),
-        Algo::Bc => serde_json::to_value(BcConfig {
+        Algo::Bc => AlgoConfig::Bc(BcConfig {
             policy: BcPolicy::Gaussian,
             hidden: vec![32, 32],
             batch_size: 32,
             ..Default::default()
         }),
         // The loop's tests run on one-dimensional states; a fitted standardisation.
-        Algo::Td3Bc => serde_json::to_value(Td3BcConfig {
+        Algo::Td3Bc => AlgoConfig::Td3Bc(Td3BcConfig {
             hidden: vec![32, 32],
             batch_size: 32,
             state_norm: Some(Normalizer {
@@ -55,7 +55,7 @@ fn small_config(algo: Algo) -> serde_json::Value {
             }),
             ..Default::default()
         }),
-        Algo::Iql => serde_json::to_value(IqlConfig {
+        Algo::Iql => AlgoConfig::Iql(IqlConfig {
             hidden: vec![32, 32],
             batch_size: 32,
             actor_lr_decay_steps: Some(20),
@@ -66,7 +66,6 @@ fn small_config(algo: Algo) -> serde_json::Value {
             ..Default::default()
         }),
     }
-    .unwrap()
 }
 
 fn weights(l: &mut dyn OfflineLearner, dir: &Path) -> Vec<u8> {
@@ -95,7 +94,7 @@ fn run(algo: Algo, ds: &Dataset, seed: u64, work: &Path, fail_at: Option<u64>) -
             mean_score: None,
         })
     };
-    let fresh = || build(algo, 1, 1, &small_config(algo), seed, &Device::Cpu);
+    let fresh = || build(&small_config(algo), 1, 1, seed, &Device::Cpu);
     match train(fresh, &sampler, &cfg, work, Some(&mut hook)) {
         Ok(mut t) => {
             assert_eq!(t.learner.steps(), 20);
@@ -298,17 +297,10 @@ fn bear_keeps_its_actor_near_the_behaviour_policy() {
 
 #[test]
 fn bad_configs_and_inputs_are_clear_errors() {
-    let err = build(
-        Algo::Bcq,
-        1,
-        1,
-        &serde_json::json!({ "phii": 0.1 }),
-        0,
-        &Device::Cpu,
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let err = AlgoConfig::from_value(Algo::Bcq, &serde_json::json!({ "phii": 0.1 }))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("bcq") && err.contains("phii"), "{err}");
     let err = Bear::new(
         1,
@@ -333,7 +325,7 @@ fn bad_configs_and_inputs_are_clear_errors() {
     );
     // A checkpoint from another data shape is refused by the loop, not half-used.
     let dir = tempfile::tempdir().unwrap();
-    let mut other = build(Algo::Bc, 2, 1, &small_config(Algo::Bc), 0, &Device::Cpu).unwrap();
+    let mut other = build(&small_config(Algo::Bc), 2, 1, 0, &Device::Cpu).unwrap();
     std::fs::create_dir_all(dir.path().join("step-4")).unwrap();
     cobimo_cql::save(other.as_mut(), &dir.path().join("step-4")).unwrap();
     std::fs::write(dir.path().join("latest"), "step-4").unwrap();
@@ -345,7 +337,7 @@ fn bad_configs_and_inputs_are_clear_errors() {
         eval_every: 0,
         checkpoint_every: 0,
     };
-    let fresh = || build(Algo::Bc, 1, 1, &small_config(Algo::Bc), 0, &Device::Cpu);
+    let fresh = || build(&small_config(Algo::Bc), 1, 1, 0, &Device::Cpu);
     let err = train(fresh, &sampler, &cfg, dir.path(), None)
         .err()
         .unwrap()
@@ -374,7 +366,7 @@ fn evaluations_run_on_their_own_schedule_and_best_is_their_maximum() {
         })
     };
     let dir = tempfile::tempdir().unwrap();
-    let fresh = || build(Algo::Bc, 1, 1, &small_config(Algo::Bc), 0, &Device::Cpu);
+    let fresh = || build(&small_config(Algo::Bc), 1, 1, 0, &Device::Cpu);
     let t = train(fresh, &sampler, &cfg, dir.path(), Some(&mut hook)).unwrap();
     assert_eq!(t.best, Some(2.0));
     let text = std::fs::read_to_string(&t.metrics).unwrap();

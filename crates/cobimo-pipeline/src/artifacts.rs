@@ -20,6 +20,87 @@ pub const BUFFER_SCHEMA: u32 = 2;
 pub const POLICY_SCHEMA: u32 = 6;
 pub const COLLECT_SCHEMA: u32 = 1;
 
+/// What an artifact is: the `kind` of its spec and manifest.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ArtifactKind {
+    /// A dataset collected by a `[data.collect]` recipe.
+    Collect,
+    /// A D4RL-style dataset made by a `[data.recipe]`.
+    Recipe,
+    /// An online SAC behaviour run (checkpoints and replay).
+    Behaviour,
+    /// A dataset file put in by its content.
+    Dataset,
+    /// A forward or backward dynamics ensemble.
+    Dynamics,
+    /// A forward or backward CVAE rollout policy.
+    Cvae,
+    /// A model buffer.
+    Buffer,
+    /// A trained offline learner with its evaluation.
+    Policy,
+}
+
+impl ArtifactKind {
+    pub const ALL: [ArtifactKind; 8] = [
+        ArtifactKind::Collect,
+        ArtifactKind::Recipe,
+        ArtifactKind::Behaviour,
+        ArtifactKind::Dataset,
+        ArtifactKind::Dynamics,
+        ArtifactKind::Cvae,
+        ArtifactKind::Buffer,
+        ArtifactKind::Policy,
+    ];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ArtifactKind::Collect => "collect",
+            ArtifactKind::Recipe => "recipe",
+            ArtifactKind::Behaviour => "behaviour",
+            ArtifactKind::Dataset => "dataset",
+            ArtifactKind::Dynamics => "dynamics",
+            ArtifactKind::Cvae => "cvae",
+            ArtifactKind::Buffer => "buffer",
+            ArtifactKind::Policy => "policy",
+        }
+    }
+
+    /// The kind of a stored artifact (none for a kind this crate does not make).
+    pub fn of(artifact: &Artifact) -> Option<ArtifactKind> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.as_str() == artifact.manifest.kind)
+    }
+}
+
+/// The labels each stage's seed is derived under (`derive_seed(parent, label)`), in one
+/// list so that no two stages draw from one stream by accident. Changing one moves keys.
+pub mod seed_label {
+    use cobimo_models::Direction;
+
+    /// Under the run seed: the collected or recipe dataset.
+    pub const DATA: &str = "data";
+    /// Under the run seed (or `behaviour_seed`): the online SAC run; under the dataset's
+    /// seed: the collecting policy's samples.
+    pub const BEHAVIOUR: &str = "behaviour";
+    /// Under the dataset's seed: medium-expert's expert half.
+    pub const EXPERT: &str = "expert";
+    /// Under the run seed: the model buffer.
+    pub const ROLLOUT: &str = "rollout";
+    /// Under the run seed: the offline learner.
+    pub const LEARNER: &str = "learner";
+    /// Under the learner's seed: its evaluation episodes.
+    pub const EVAL: &str = "eval";
+    /// Under the run seed: `fidelity`'s start states and rollouts.
+    pub const FIDELITY: &str = "fidelity";
+
+    /// Under the run seed: a component, `<kind>/<direction>` (`dynamics/forward`).
+    pub fn component(kind: &str, direction: Direction) -> String {
+        format!("{kind}/{}", direction.as_str())
+    }
+}
+
 /// The file name of a model buffer inside its artifact.
 pub const BUFFER_FILE: &str = "buffer.parquet";
 
@@ -30,7 +111,7 @@ pub const DATASET_FILE: &str = "data.parquet";
 pub fn dataset_spec(bytes: &[u8]) -> anyhow::Result<Spec> {
     let hash = blake3::hash(bytes).to_hex().to_string();
     Ok(Spec::new(
-        "dataset",
+        ArtifactKind::Dataset.as_str(),
         DATASET_SCHEMA,
         &serde_json::json!({ "blake3": hash }),
         0,
@@ -70,8 +151,8 @@ pub fn log_outcome(kind: &str, artifact: &Artifact, outcome: Outcome) {
 
 /// The Parquet table inside a dataset, collect or buffer artifact.
 pub fn table_file(artifact: &Artifact) -> std::path::PathBuf {
-    match artifact.manifest.kind.as_str() {
-        "buffer" => artifact.path(BUFFER_FILE),
+    match ArtifactKind::of(artifact) {
+        Some(ArtifactKind::Buffer) => artifact.path(BUFFER_FILE),
         _ => artifact.path(DATASET_FILE),
     }
 }

@@ -199,8 +199,10 @@ pub fn collect_with_checkpoint(
     seed: u64,
 ) -> anyhow::Result<cobimo_data::Dataset> {
     let mut learner = checkpoint_policy(dir, env)?;
-    learner.core_mut().rng =
-        rand::SeedableRng::seed_from_u64(cobimo_store::derive_seed(seed, "behaviour"));
+    learner.core_mut().rng = rand::SeedableRng::seed_from_u64(cobimo_store::derive_seed(
+        seed,
+        crate::artifacts::seed_label::BEHAVIOUR,
+    ));
     let mut act = |o: &[f32]| learner.act(o, false).map_err(|e| e.to_string());
     Ok(cobimo_env::collect_with(
         env, name, noise, rows, seed, &mut act,

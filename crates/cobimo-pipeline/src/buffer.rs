@@ -10,7 +10,9 @@ use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::artifacts::{BUFFER_FILE, BUFFER_SCHEMA, DATASET_FILE, log_outcome};
+use crate::artifacts::{
+    ArtifactKind, BUFFER_FILE, BUFFER_SCHEMA, DATASET_FILE, log_outcome, seed_label,
+};
 use crate::components::{train_cvae, train_dynamics};
 
 /// Everything a buffer depends on besides the data and the seed; `--set` paths start with
@@ -122,10 +124,10 @@ pub fn buffer_spec(
     components: [cobimo_store::Key; 4],
 ) -> anyhow::Result<Spec> {
     let mut spec = Spec::new(
-        "buffer",
+        ArtifactKind::Buffer.as_str(),
         BUFFER_SCHEMA,
         &json!({ "rollout": rollout }),
-        derive_seed(seed, "rollout"),
+        derive_seed(seed, seed_label::ROLLOUT),
     )?
     .input(dataset);
     for k in components {
@@ -149,13 +151,13 @@ pub fn make_buffer(
         &parts.forward_policy,
         &parts.backward_policy,
     );
-    let rseed = derive_seed(seed, "rollout");
     let spec = buffer_spec(
         &job.rollout,
         seed,
         dataset.key(),
         [fdyn.key(), bdyn.key(), fpol.key(), bpol.key()],
     )?;
+    let rseed = spec.seed;
     let dev = cobimo_nn::device(device)?;
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {

@@ -10,7 +10,9 @@ use cobimo_models::{Direction, Ensemble, EnsembleConfig};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde_json::json;
 
-use crate::artifacts::{CVAE_SCHEMA, DATASET_FILE, DYNAMICS_SCHEMA, log_outcome};
+use crate::artifacts::{
+    ArtifactKind, CVAE_SCHEMA, DATASET_FILE, DYNAMICS_SCHEMA, log_outcome, seed_label,
+};
 
 /// A component of the dataset artifact `dataset`, of the spec `spec` makes from the
 /// dataset's key; `make` trains it on the dataset (with the spec's seed) into a folder.
@@ -49,7 +51,7 @@ fn component_spec(
     seed: u64,
     dataset: cobimo_store::Key,
 ) -> anyhow::Result<Spec> {
-    let seed = derive_seed(seed, &format!("{kind}/{}", direction.as_str()));
+    let seed = derive_seed(seed, &seed_label::component(kind, direction));
     Ok(Spec::new(kind, schema, config, seed)?.input(dataset))
 }
 
@@ -61,7 +63,7 @@ pub fn dynamics_spec(
 ) -> anyhow::Result<Spec> {
     let keyed = json!({"direction": direction, "ensemble": config});
     component_spec(
-        ("dynamics", DYNAMICS_SCHEMA),
+        (ArtifactKind::Dynamics.as_str(), DYNAMICS_SCHEMA),
         &keyed,
         direction,
         seed,
@@ -76,7 +78,13 @@ pub fn cvae_spec(
     seed: u64,
 ) -> anyhow::Result<Spec> {
     let keyed = json!({"direction": direction, "cvae": config});
-    component_spec(("cvae", CVAE_SCHEMA), &keyed, direction, seed, dataset)
+    component_spec(
+        (ArtifactKind::Cvae.as_str(), CVAE_SCHEMA),
+        &keyed,
+        direction,
+        seed,
+        dataset,
+    )
 }
 
 pub fn train_dynamics(

@@ -19,7 +19,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
-use crate::artifacts::{DATASET_FILE, dataset_artifact};
+use crate::artifacts::{DATASET_FILE, dataset_artifact, seed_label};
 use crate::buffer::{BufferJob, component_artifacts};
 use crate::charts::line_chart;
 use crate::config::RunConfig;
@@ -224,7 +224,7 @@ pub fn measure_fidelity(
     );
 
     // The start states: a seeded sample of the dataset's rows.
-    let seed = derive_seed(cfg.seed, "fidelity");
+    let seed = derive_seed(cfg.seed, seed_label::FIDELITY);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut starts = Dataset::empty(ds.meta.clone());
     for _ in 0..opts.starts {

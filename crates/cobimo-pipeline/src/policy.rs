@@ -7,7 +7,7 @@ use candle_core::Device;
 
 use anyhow::Context;
 use cobimo_cql::{
-    Algo, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, IqlConfig, LoopConfig,
+    Algo, AlgoConfig, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, IqlConfig, LoopConfig,
     OfflineLearner, Td3BcConfig, UnionSampler,
 };
 use cobimo_eval::Evaluation;
@@ -15,7 +15,7 @@ use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use crate::artifacts::{POLICY_SCHEMA, log_outcome, table_file};
+use crate::artifacts::{ArtifactKind, POLICY_SCHEMA, log_outcome, seed_label, table_file};
 
 /// The learner stage of a run: which algorithm, how long, how it samples D ∪ B, and each
 /// algorithm's own config (only the chosen one enters the artifact key).
@@ -64,17 +64,16 @@ impl Default for LearnerConfig {
 }
 
 impl LearnerConfig {
-    /// The chosen algorithm's config as JSON.
-    fn algo_config(&self) -> Value {
+    /// The chosen algorithm's config.
+    pub fn algo_config(&self) -> AlgoConfig {
         match self.algo {
-            Algo::Cql => serde_json::to_value(&self.cql),
-            Algo::Bcq => serde_json::to_value(&self.bcq),
-            Algo::Bear => serde_json::to_value(&self.bear),
-            Algo::Bc => serde_json::to_value(&self.bc),
-            Algo::Td3Bc => serde_json::to_value(&self.td3bc),
-            Algo::Iql => serde_json::to_value(&self.iql),
+            Algo::Cql => AlgoConfig::Cql(self.cql.clone()),
+            Algo::Bcq => AlgoConfig::Bcq(self.bcq.clone()),
+            Algo::Bear => AlgoConfig::Bear(self.bear.clone()),
+            Algo::Bc => AlgoConfig::Bc(self.bc.clone()),
+            Algo::Td3Bc => AlgoConfig::Td3Bc(self.td3bc.clone()),
+            Algo::Iql => AlgoConfig::Iql(self.iql.clone()),
         }
-        .expect("serialisable")
     }
 
     /// What determines the result: everything but logging, checkpointing and the
@@ -126,10 +125,10 @@ pub fn policy_spec(
     buffer: Option<cobimo_store::Key>,
 ) -> anyhow::Result<Spec> {
     let mut spec = Spec::new(
-        "policy",
+        ArtifactKind::Policy.as_str(),
         POLICY_SCHEMA,
         &json!({ "learner": cfg.keyed(), "eval_env": env }),
-        derive_seed(seed, "learner"),
+        derive_seed(seed, seed_label::LEARNER),
     )?
     .input(data);
     if let Some(b) = buffer {
@@ -150,8 +149,8 @@ pub fn learn_policy(
     device: &str,
     env: Option<&str>,
 ) -> anyhow::Result<Artifact> {
-    let lseed = derive_seed(seed, "learner");
     let spec = policy_spec(cfg, env, seed, data.key(), buffer.map(|b| b.key()))?;
+    let lseed = spec.seed;
     let key = spec.key();
     let dev = cobimo_nn::device(device)?;
     let (artifact, outcome) = store
@@ -204,18 +203,13 @@ fn train(
 ) -> anyhow::Result<Value> {
     let sampler = UnionSampler::new(d, b, cfg.real_ratio, dev)?;
     let mut algo_cfg = cfg.algo_config();
-    if algo_cfg["max_action"].is_null() {
-        algo_cfg["max_action"] = json!(data_max_action(d));
-    }
-    // What TD3+BC and IQL fit on the training data, and IQL's decay over the whole run.
-    if algo_cfg["normalize_states"] == json!(true) && algo_cfg["state_norm"].is_null() {
-        algo_cfg["state_norm"] = serde_json::to_value(sampler.state_norm())?;
-    }
-    if cfg.algo == Algo::Iql && algo_cfg["actor_lr_decay_steps"].is_null() {
-        algo_cfg["actor_lr_decay_steps"] = json!(cfg.steps);
-    }
+    algo_cfg.fill_from_data(
+        &data_max_action(d),
+        || sampler.state_norm(),
+        cfg.steps as u64,
+    );
     let work = store.root().join(".checkpoints").join(key);
-    let eval_seed = derive_seed(seed, "eval") % 1_000_000;
+    let eval_seed = derive_seed(seed, seed_label::EVAL) % 1_000_000;
     let episodes = cfg.eval_episodes;
     let mut hook = |l: &mut dyn OfflineLearner| -> Result<EvalPoint, String> {
         let env = env.expect("hooked only with an environment");
@@ -231,7 +225,7 @@ fn train(
         eval_every: cfg.eval_every as u64,
         checkpoint_every: cfg.checkpoint_every as u64,
     };
-    let fresh = || cobimo_cql::build(cfg.algo, d.obs_dim(), d.act_dim(), &algo_cfg, seed, dev);
+    let fresh = || cobimo_cql::build(&algo_cfg, d.obs_dim(), d.act_dim(), seed, dev);
     let hook = env
         .is_some()
         .then_some(&mut hook as &mut cobimo_cql::EvalHook);

@@ -17,7 +17,7 @@ use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 
-use crate::artifacts::{DATASET_FILE, log_outcome};
+use crate::artifacts::{ArtifactKind, DATASET_FILE, log_outcome, seed_label};
 use crate::behaviour::{
     BehaviourConfig, BehaviourSummary, REPLAY_FILE, SUMMARY_FILE, collect_with_checkpoint,
     train_behaviour,
@@ -58,10 +58,10 @@ pub struct RecipeConfig {
 
 fn behaviour_spec(recipe: &RecipeConfig, seed: u64) -> anyhow::Result<Spec> {
     Ok(Spec::new(
-        "behaviour",
+        ArtifactKind::Behaviour.as_str(),
         BEHAVIOUR_SCHEMA,
         &json!({ "env": recipe.env, "behaviour": recipe.behaviour }),
-        derive_seed(recipe.behaviour_seed.unwrap_or(seed), "behaviour"),
+        derive_seed(recipe.behaviour_seed.unwrap_or(seed), seed_label::BEHAVIOUR),
     )?)
 }
 
@@ -72,10 +72,10 @@ fn recipe_spec(
     behaviour: Option<cobimo_store::Key>,
 ) -> anyhow::Result<Spec> {
     let spec = Spec::new(
-        "recipe",
+        ArtifactKind::Recipe.as_str(),
         RECIPE_SCHEMA,
         &json!({ "env": recipe.env, "kind": recipe.kind, "rows": recipe.rows }),
-        derive_seed(seed, "data"),
+        derive_seed(seed, seed_label::DATA),
     )?;
     Ok(match behaviour {
         Some(k) => spec.input(k),
@@ -249,7 +249,7 @@ fn make_rows(recipe: &RecipeConfig, b: Option<&Artifact>, seed: u64) -> anyhow::
                 env,
                 pick(summary.expert, "expert")?,
                 recipe.rows,
-                derive_seed(seed, "expert"),
+                derive_seed(seed, seed_label::EXPERT),
             )?;
             concat(m, e)?
         }

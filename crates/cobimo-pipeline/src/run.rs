@@ -12,7 +12,10 @@ use cobimo_store::{Artifact, Key, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
-use crate::artifacts::{COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, dataset_spec, log_outcome};
+use crate::artifacts::{
+    ArtifactKind, COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, dataset_spec, log_outcome,
+    seed_label,
+};
 use crate::buffer::{BufferJob, buffer_spec, make_buffer};
 use crate::components::{cvae_spec, dynamics_spec};
 use crate::config::RunConfig;
@@ -22,10 +25,10 @@ use crate::recipe::{Stages, recipe_dataset, recipe_stages};
 fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
     let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
     Ok(Spec::new(
-        "collect",
+        ArtifactKind::Collect.as_str(),
         COLLECT_SCHEMA,
         recipe,
-        derive_seed(cfg.seed, "data"),
+        derive_seed(cfg.seed, seed_label::DATA),
     )?)
 }
 
@@ -245,7 +248,7 @@ pub fn run(store: &Store, cfg: &RunConfig) -> anyhow::Result<Finished> {
     let mut stages = vec![("dataset".to_string(), data.clone())];
     for inp in buffer.iter().flat_map(|b| b.manifest.inputs.clone()) {
         if let Some(a) = store.get(&inp)?
-            && a.manifest.kind != "dataset"
+            && ArtifactKind::of(&a) != Some(ArtifactKind::Dataset)
         {
             let direction = a.manifest.config["direction"].as_str().unwrap_or("");
             stages.push((format!("{} ({direction})", a.manifest.kind), a));

@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use candle_core::{Device, Tensor};
-use cobimo_cql::OfflineLearner;
+use cobimo_cql::{Algo, AlgoConfig, BcqConfig, BearConfig, IqlConfig, OfflineLearner, Td3BcConfig};
 use cobimo_cvae::{Cvae, CvaeConfig};
 use cobimo_data::{Dataset, DatasetMeta};
 use cobimo_models::{Direction, Ensemble, EnsembleConfig};
@@ -372,10 +372,10 @@ impl BenchCmd {
             })?)?;
         }
         for (name, algo) in [
-            ("td3bc_updates_per_s", cobimo_cql::Algo::Td3Bc),
-            ("iql_updates_per_s", cobimo_cql::Algo::Iql),
-            ("bcq_updates_per_s", cobimo_cql::Algo::Bcq),
-            ("bear_updates_per_s", cobimo_cql::Algo::Bear),
+            ("td3bc_updates_per_s", Algo::Td3Bc),
+            ("iql_updates_per_s", Algo::Iql),
+            ("bcq_updates_per_s", Algo::Bcq),
+            ("bear_updates_per_s", Algo::Bear),
         ] {
             if !want(name) {
                 continue;
@@ -383,22 +383,24 @@ impl BenchCmd {
             // Each learner at its defaults (the authors' sizes) on hopper dimensions.
             let ds = bench_data(&mut rng, 10_000, true);
             let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, dev)?;
-            let mut config = match algo {
-                cobimo_cql::Algo::Td3Bc => {
-                    serde_json::to_value(cobimo_cql::Td3BcConfig::default())?
-                }
-                cobimo_cql::Algo::Iql => serde_json::to_value(cobimo_cql::IqlConfig::default())?,
-                cobimo_cql::Algo::Bcq => serde_json::to_value(cobimo_cql::BcqConfig::default())?,
+            let norm = Some(sampler.state_norm());
+            let config = match algo {
+                Algo::Td3Bc => AlgoConfig::Td3Bc(Td3BcConfig {
+                    state_norm: norm,
+                    ..Default::default()
+                }),
+                Algo::Iql => AlgoConfig::Iql(IqlConfig {
+                    state_norm: norm,
+                    ..Default::default()
+                }),
+                Algo::Bcq => AlgoConfig::Bcq(BcqConfig::default()),
                 // Past its warm-up, as the reference: the actor's full loss, critics and all.
-                _ => serde_json::to_value(cobimo_cql::BearConfig {
+                _ => AlgoConfig::Bear(BearConfig {
                     warmup_steps: 0,
                     ..Default::default()
-                })?,
+                }),
             };
-            if config.get("state_norm").is_some() {
-                config["state_norm"] = serde_json::to_value(sampler.state_norm())?;
-            }
-            let mut learner = cobimo_cql::build(algo, OBS, ACT, &config, 0, dev)?;
+            let mut learner = cobimo_cql::build(&config, OBS, ACT, 0, dev)?;
             let updates = 20;
             figures.push(measure(dev, name, "updates/s", updates as f64, r, || {
                 for _ in 0..updates {
