@@ -1544,11 +1544,31 @@ fn d4rl_recipes_share_one_behaviour_run() {
             result["keys"]["dataset"].as_str().unwrap().to_string(),
         )
     };
+    // The plan knows the behaviour run's and the recipe's keys (from their specs) before
+    // anything is made, the dataset's only once its content exists.
+    let plan = || {
+        let o = cobimo(&["--store", s, "run", &config, "--plan"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let to_make: Value = serde_json::from_str(stdout(&o).trim()).unwrap();
+        (to_make["to_make"].as_u64().unwrap(), stderr(&o))
+    };
+    let (to_make, text) = plan();
+    assert_eq!(to_make, 4, "behaviour, recipe, dataset, policy: {text}");
+    let line = |name: &str| {
+        text.lines()
+            .find(|l| l.trim_start().starts_with(name))
+            .unwrap_or_else(|| panic!("no {name} line: {text}"))
+            .to_string()
+    };
+    assert!(!line("behaviour").contains("key known once"), "{text}");
+    assert!(!line("recipe").contains("key known once"), "{text}");
+    assert!(line("dataset").contains("key known once"), "{text}");
     let (first, expert) = run("expert");
     assert!(
         first.contains("behaviour: made") && first.contains("recipe: made"),
         "{first}"
     );
+    assert_eq!(plan().0, 0, "all made");
     let (second, both) = run("medium-expert");
     assert!(
         second.contains("behaviour: cached"),

@@ -145,6 +145,18 @@ pub fn make_buffer(
     device: &str,
 ) -> anyhow::Result<Artifact> {
     let parts = component_artifacts(store, dataset, job, seed, device)?;
+    buffer_from(store, dataset, &parts, &job.rollout, seed, device)
+}
+
+/// The buffer of `dataset` from its four components, made or fetched.
+pub fn buffer_from(
+    store: &Store,
+    dataset: &Artifact,
+    parts: &ComponentArtifacts,
+    rollout: &RolloutConfig,
+    seed: u64,
+    device: &str,
+) -> anyhow::Result<Artifact> {
     let (fdyn, bdyn, fpol, bpol) = (
         &parts.forward_model,
         &parts.backward_model,
@@ -152,7 +164,7 @@ pub fn make_buffer(
         &parts.backward_policy,
     );
     let spec = buffer_spec(
-        &job.rollout,
+        rollout,
         seed,
         dataset.key(),
         [fdyn.key(), bdyn.key(), fpol.key(), bpol.key()],
@@ -165,7 +177,7 @@ pub fn make_buffer(
             let loaded = parts.load(&ds, &dev)?;
             let comps = loaded.borrow();
             let started = std::time::Instant::now();
-            let (buffer, stats) = cobimo_rollout::rollout(&ds, &comps, &job.rollout, rseed)?;
+            let (buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
             let secs = started.elapsed().as_secs_f64();
             cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
             tracing::info!(

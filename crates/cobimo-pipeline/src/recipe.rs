@@ -9,8 +9,6 @@
 //! best checkpoint's; medium-replay — the replay buffer up to the medium checkpoint;
 //! medium-expert — medium and expert data concatenated.
 
-use std::path::PathBuf;
-
 use anyhow::{Context, bail};
 use cobimo_data::{Dataset, read_parquet};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
@@ -56,7 +54,8 @@ pub struct RecipeConfig {
     pub behaviour_seed: Option<u64>,
 }
 
-fn behaviour_spec(recipe: &RecipeConfig, seed: u64) -> anyhow::Result<Spec> {
+/// The behaviour run's spec (keyed by environment, schedule, SAC config and seed).
+pub fn behaviour_spec(recipe: &RecipeConfig, seed: u64) -> anyhow::Result<Spec> {
     Ok(Spec::new(
         ArtifactKind::Behaviour.as_str(),
         BEHAVIOUR_SCHEMA,
@@ -66,7 +65,7 @@ fn behaviour_spec(recipe: &RecipeConfig, seed: u64) -> anyhow::Result<Spec> {
 }
 
 /// The recipe dataset's spec; `behaviour` is the behaviour artifact's key (none for random).
-fn recipe_spec(
+pub fn recipe_spec(
     recipe: &RecipeConfig,
     seed: u64,
     behaviour: Option<cobimo_store::Key>,
@@ -83,32 +82,8 @@ fn recipe_spec(
     })
 }
 
-/// A run's stages: name and spec (none where upstream must be made first).
-pub type Stages = Vec<(String, Option<Spec>)>;
-
-/// The stages a recipe adds to a run (its behaviour run, unless random, then the dataset),
-/// and the dataset file if it is in the store already.
-pub fn recipe_stages(
-    store: &Store,
-    recipe: &RecipeConfig,
-    seed: u64,
-) -> anyhow::Result<(Stages, Option<PathBuf>)> {
-    if recipe.kind == DatasetKind::Random {
-        let spec = recipe_spec(recipe, seed, None)?;
-        let made = store.lookup(&spec)?.map(|a| a.path(DATASET_FILE));
-        return Ok((vec![("recipe".into(), Some(spec))], made));
-    }
-    let b = behaviour_spec(recipe, seed)?;
-    let spec = recipe_spec(recipe, seed, Some(b.key()))?;
-    let made = store.lookup(&spec)?.map(|a| a.path(DATASET_FILE));
-    Ok((
-        vec![("behaviour".into(), Some(b)), ("recipe".into(), Some(spec))],
-        made,
-    ))
-}
-
 /// The behaviour run of a recipe, trained or fetched (on `device`, not part of its key).
-fn behaviour(
+pub fn make_behaviour(
     store: &Store,
     recipe: &RecipeConfig,
     seed: u64,
@@ -174,26 +149,23 @@ fn concat(mut a: Dataset, b: Dataset) -> anyhow::Result<Dataset> {
     Ok(a)
 }
 
-/// The dataset file of a recipe: made into the store once (with its behaviour run).
-pub fn recipe_dataset(
+/// The recipe's dataset, made into the store once from its behaviour run (none for
+/// random).
+pub fn make_recipe(
     store: &Store,
     recipe: &RecipeConfig,
     seed: u64,
-    device: &str,
-) -> anyhow::Result<PathBuf> {
-    let b = match recipe.kind {
-        DatasetKind::Random => None,
-        _ => Some(behaviour(store, recipe, seed, device)?),
-    };
-    let spec = recipe_spec(recipe, seed, b.as_ref().map(|a| a.key()))?;
+    behaviour: Option<&Artifact>,
+) -> anyhow::Result<Artifact> {
+    let spec = recipe_spec(recipe, seed, behaviour.map(|a| a.key()))?;
     let data_seed = spec.seed;
     let (a, outcome) = store.get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
-        let ds = make_kind(recipe, b.as_ref(), data_seed)?;
+        let ds = make_kind(recipe, behaviour, data_seed)?;
         cobimo_data::write_parquet(&ds, &dir.join(DATASET_FILE))?;
         Ok(json!({ "rows": ds.len(), "episodes": ds.episodes().len() }))
     })?;
     log_outcome("recipe", &a, outcome);
-    Ok(a.path(DATASET_FILE))
+    Ok(a)
 }
 
 fn make_kind(recipe: &RecipeConfig, b: Option<&Artifact>, seed: u64) -> anyhow::Result<Dataset> {

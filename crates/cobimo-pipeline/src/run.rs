@@ -1,8 +1,9 @@
 //! A whole run over the store: dataset (collected, made by a recipe or imported) → four
 //! components → buffer → policy → evaluation, every stage an artifact, so a second run
-//! makes nothing and a killed run continues where it stopped.
+//! makes nothing and a killed run continues where it stopped. One list of stages
+//! ([`stage_list`]) drives both the plan and the run.
 
-use std::collections::{BTreeMap, BTreeSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -16,11 +17,11 @@ use crate::artifacts::{
     ArtifactKind, COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, dataset_spec, log_outcome,
     seed_label,
 };
-use crate::buffer::{BufferJob, buffer_spec, make_buffer};
-use crate::components::{cvae_spec, dynamics_spec};
+use crate::buffer::{ComponentArtifacts, buffer_from, buffer_spec};
+use crate::components::{cvae_spec, dynamics_spec, train_cvae, train_dynamics};
 use crate::config::RunConfig;
 use crate::policy::{learn_policy, policy_spec};
-use crate::recipe::{Stages, recipe_dataset, recipe_stages};
+use crate::recipe::{DatasetKind, behaviour_spec, make_behaviour, make_recipe, recipe_spec};
 
 fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
     let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
@@ -32,102 +33,240 @@ fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
     )?)
 }
 
-/// The artifact graph of a run, stage by stage: (stage, spec) where the spec is known
-/// without making anything upstream. A collected dataset not yet in the store leaves
-/// every later key unknown.
-pub fn stages(store: &Store, cfg: &RunConfig) -> anyhow::Result<Stages> {
-    let mut stages = Vec::new();
-    let file = match (&cfg.data.collect, &cfg.data.path, &cfg.data.recipe) {
-        (Some(_), ..) => {
-            let spec = collect_spec(cfg)?;
-            let made = store.lookup(&spec)?.map(|a| a.path(DATASET_FILE));
-            stages.push(("collect".to_string(), Some(spec)));
-            made
-        }
-        (None, Some(p), _) => Some(p.clone()),
-        (None, None, Some(r)) => {
-            let (specs, made) = recipe_stages(store, r, cfg.seed)?;
-            stages.extend(specs);
-            made
-        }
-        (None, None, None) => None,
-    };
-    let dataset = match &file {
-        Some(f) => Some(dataset_spec(
-            &std::fs::read(f).with_context(|| format!("{}", f.display()))?,
-        )?),
-        None => None,
-    };
-    let data_key = dataset.as_ref().map(Spec::key);
-    stages.push(("dataset".to_string(), dataset));
-    let mut parts = Vec::new();
-    for (name, spec) in [
-        ("dynamics (forward)", Direction::Forward, true),
-        ("dynamics (backward)", Direction::Backward, true),
-        ("cvae (forward)", Direction::Forward, false),
-        ("cvae (backward)", Direction::Backward, false),
-    ]
-    .map(|(name, d, dynamics)| {
-        let spec = data_key.map(|k| {
-            if dynamics {
-                dynamics_spec(k, d, &cfg.dynamics, cfg.seed)
-            } else {
-                cvae_spec(k, d, &cfg.cvae, cfg.seed)
-            }
-        });
-        (name, spec)
-    }) {
-        let spec = spec.transpose()?;
-        parts.push(spec.as_ref().map(Spec::key));
-        if cfg.use_buffer {
-            stages.push((name.to_string(), spec));
-        }
-    }
-    let buffer = match (
-        cfg.use_buffer,
-        data_key,
-        parts.iter().copied().collect::<Option<Vec<_>>>(),
-    ) {
-        (true, Some(d), Some(p)) => Some(buffer_spec(
-            &cfg.rollout,
-            cfg.seed,
-            d,
-            [p[0], p[1], p[2], p[3]],
-        )?),
-        _ => None,
-    };
-    let buffer_key = buffer.as_ref().map(Spec::key);
-    if cfg.use_buffer {
-        stages.push(("buffer".to_string(), buffer));
-    }
-    let policy = match (data_key, cfg.use_buffer, buffer_key) {
-        (Some(d), false, _) => Some(policy_spec(&cfg.learner, None, cfg.seed, d, None)?),
-        (Some(d), true, Some(b)) => Some(policy_spec(&cfg.learner, None, cfg.seed, d, Some(b))?),
-        _ => None,
-    };
-    stages.push(("policy".to_string(), policy));
-    Ok(stages)
+/// One stage of a run. [`stage_list`] is the one list of them that both [`plan`] (each
+/// stage's spec from the keys upstream) and [`run`] (each stage's artifact from the
+/// artifacts upstream) walk.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Stage {
+    /// `[data.collect]`: the dataset collected in the environment.
+    Collect,
+    /// `[data.recipe]` (but random): the online SAC behaviour run.
+    Behaviour,
+    /// `[data.recipe]`: the D4RL-style dataset.
+    Recipe,
+    /// The dataset D by its content (a file given, or the source stage's).
+    Dataset,
+    Dynamics(Direction),
+    Cvae(Direction),
+    Buffer,
+    Policy,
 }
 
-/// The dataset file of a run: collected into the store by its recipe, or the given file.
+impl Stage {
+    /// "dynamics (forward)", "buffer", …: the stage's name in plans, summaries and tables.
+    pub fn name(self) -> String {
+        match self {
+            Stage::Collect => "collect".into(),
+            Stage::Behaviour => "behaviour".into(),
+            Stage::Recipe => "recipe".into(),
+            Stage::Dataset => "dataset".into(),
+            Stage::Dynamics(d) => format!("dynamics ({})", d.as_str()),
+            Stage::Cvae(d) => format!("cvae ({})", d.as_str()),
+            Stage::Buffer => "buffer".into(),
+            Stage::Policy => "policy".into(),
+        }
+    }
+
+    /// Whether the stage makes the dataset's source (not part of a run's summary, which
+    /// starts at the dataset).
+    pub fn is_source(self) -> bool {
+        matches!(self, Stage::Collect | Stage::Behaviour | Stage::Recipe)
+    }
+}
+
+/// The stages of `cfg`, in the order a run makes them.
+pub fn stage_list(cfg: &RunConfig) -> Vec<Stage> {
+    let mut list = Vec::new();
+    if cfg.data.collect.is_some() {
+        list.push(Stage::Collect);
+    } else if let (None, Some(r)) = (&cfg.data.path, &cfg.data.recipe) {
+        if r.kind != DatasetKind::Random {
+            list.push(Stage::Behaviour);
+        }
+        list.push(Stage::Recipe);
+    }
+    list.push(Stage::Dataset);
+    if cfg.use_buffer {
+        for d in [Direction::Forward, Direction::Backward] {
+            list.push(Stage::Dynamics(d));
+        }
+        for d in [Direction::Forward, Direction::Backward] {
+            list.push(Stage::Cvae(d));
+        }
+        list.push(Stage::Buffer);
+    }
+    list.push(Stage::Policy);
+    list
+}
+
+/// The stage that made the dataset's file, if any.
+fn source_of(list: &[Stage]) -> Option<Stage> {
+    list.iter()
+        .copied()
+        .find(|s| matches!(s, Stage::Collect | Stage::Recipe))
+}
+
+/// The four components' stages, in the order a buffer's spec takes them.
+const COMPONENTS: [Stage; 4] = [
+    Stage::Dynamics(Direction::Forward),
+    Stage::Dynamics(Direction::Backward),
+    Stage::Cvae(Direction::Forward),
+    Stage::Cvae(Direction::Backward),
+];
+
+/// A stage's spec from the keys of the stages before it (none where one of those is not
+/// known without making it).
+fn stage_spec(
+    store: &Store,
+    cfg: &RunConfig,
+    stage: Stage,
+    keys: &HashMap<Stage, Key>,
+    source: Option<Stage>,
+) -> anyhow::Result<Option<Spec>> {
+    let recipe = || {
+        cfg.data
+            .recipe
+            .as_ref()
+            .expect("a recipe stage has a recipe")
+    };
+    let data = keys.get(&Stage::Dataset).copied();
+    Ok(match stage {
+        Stage::Collect => Some(collect_spec(cfg)?),
+        Stage::Behaviour => Some(behaviour_spec(recipe(), cfg.seed)?),
+        Stage::Recipe => match (recipe().kind, keys.get(&Stage::Behaviour)) {
+            (DatasetKind::Random, _) => Some(recipe_spec(recipe(), cfg.seed, None)?),
+            (_, Some(b)) => Some(recipe_spec(recipe(), cfg.seed, Some(*b))?),
+            (_, None) => None,
+        },
+        Stage::Dataset => {
+            let file = match (&cfg.data.path, source.and_then(|s| keys.get(&s))) {
+                (Some(p), _) => Some(p.clone()),
+                (None, Some(k)) => store.get(k)?.map(|a| a.path(DATASET_FILE)),
+                (None, None) => None,
+            };
+            match file {
+                Some(f) => Some(dataset_spec(
+                    &std::fs::read(&f).with_context(|| format!("{}", f.display()))?,
+                )?),
+                None => None,
+            }
+        }
+        Stage::Dynamics(d) => data
+            .map(|k| dynamics_spec(k, d, &cfg.dynamics, cfg.seed))
+            .transpose()?,
+        Stage::Cvae(d) => data
+            .map(|k| cvae_spec(k, d, &cfg.cvae, cfg.seed))
+            .transpose()?,
+        Stage::Buffer => match (data, COMPONENTS.map(|c| keys.get(&c).copied())) {
+            (Some(d), [Some(a), Some(b), Some(c), Some(e)]) => {
+                Some(buffer_spec(&cfg.rollout, cfg.seed, d, [a, b, c, e])?)
+            }
+            _ => None,
+        },
+        Stage::Policy => match (data, cfg.use_buffer, keys.get(&Stage::Buffer)) {
+            (Some(d), false, _) => Some(policy_spec(&cfg.learner, None, cfg.seed, d, None)?),
+            (Some(d), true, Some(b)) => {
+                Some(policy_spec(&cfg.learner, None, cfg.seed, d, Some(*b))?)
+            }
+            _ => None,
+        },
+    })
+}
+
+/// A stage's artifact, made or fetched, from the artifacts of the stages before it.
+fn make_stage(
+    store: &Store,
+    cfg: &RunConfig,
+    stage: Stage,
+    made: &HashMap<Stage, Artifact>,
+    source: Option<Stage>,
+) -> anyhow::Result<Artifact> {
+    let recipe = || {
+        cfg.data
+            .recipe
+            .as_ref()
+            .expect("a recipe stage has a recipe")
+    };
+    let upstream = |s: Stage| {
+        made.get(&s)
+            .expect("stage_list orders every stage's inputs first")
+    };
+    let (seed, device) = (cfg.seed, cfg.device.as_str());
+    Ok(match stage {
+        Stage::Collect => {
+            let collect = cfg.data.collect.as_ref().expect("checked in load_config");
+            let spec = collect_spec(cfg)?;
+            let data_seed = spec.seed;
+            let (a, outcome) = store.get_or_make(&spec, |dir| -> anyhow::Result<Value> {
+                let ds = cobimo_env::collect(collect, data_seed)?;
+                cobimo_data::write_parquet(&ds, &dir.join(DATASET_FILE))?;
+                Ok(json!({ "rows": ds.len(), "episodes": ds.episodes().len() }))
+            })?;
+            log_outcome("collect", &a, outcome);
+            a
+        }
+        Stage::Behaviour => make_behaviour(store, recipe(), seed, device)?,
+        Stage::Recipe => make_recipe(store, recipe(), seed, made.get(&Stage::Behaviour))?,
+        Stage::Dataset => {
+            let file = match (&cfg.data.path, source) {
+                (Some(p), _) => p.clone(),
+                (None, Some(s)) => upstream(s).path(DATASET_FILE),
+                (None, None) => unreachable!("load_config requires a data source"),
+            };
+            dataset_artifact(store, &file)?
+        }
+        Stage::Dynamics(d) => train_dynamics(
+            store,
+            upstream(Stage::Dataset),
+            d,
+            &cfg.dynamics,
+            seed,
+            device,
+        )?,
+        Stage::Cvae(d) => train_cvae(store, upstream(Stage::Dataset), d, &cfg.cvae, seed, device)?,
+        Stage::Buffer => {
+            let [a, b, c, e] = COMPONENTS.map(|s| upstream(s).clone());
+            let parts = ComponentArtifacts {
+                forward_model: a,
+                backward_model: b,
+                forward_policy: c,
+                backward_policy: e,
+            };
+            buffer_from(
+                store,
+                upstream(Stage::Dataset),
+                &parts,
+                &cfg.rollout,
+                seed,
+                device,
+            )?
+        }
+        Stage::Policy => learn_policy(
+            store,
+            upstream(Stage::Dataset),
+            made.get(&Stage::Buffer),
+            &cfg.learner,
+            seed,
+            device,
+            None,
+        )?,
+    })
+}
+
+/// The dataset file of a run: made into the store by its source stages, or the given file.
 pub fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
     if let Some(p) = &cfg.data.path {
         return Ok(p.clone());
     }
-    if let Some(r) = &cfg.data.recipe {
-        return recipe_dataset(store, r, cfg.seed, &cfg.device);
+    let list = stage_list(cfg);
+    let source = source_of(&list);
+    let mut made = HashMap::new();
+    for stage in list.into_iter().filter(|s| s.is_source()) {
+        let a = make_stage(store, cfg, stage, &made, source)?;
+        made.insert(stage, a);
     }
-    let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
-    let spec = collect_spec(cfg)?;
-    let seed = spec.seed;
-    let (a, outcome): (Artifact, _) =
-        store.get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
-            let ds = cobimo_env::collect(recipe, seed)?;
-            cobimo_data::write_parquet(&ds, &dir.join(DATASET_FILE))?;
-            Ok(json!({ "rows": ds.len(), "episodes": ds.episodes().len() }))
-        })?;
-    log_outcome("collect", &a, outcome);
-    Ok(a.path(DATASET_FILE))
+    let s = source.expect("load_config requires a data source");
+    Ok(made[&s].path(DATASET_FILE))
 }
 
 /// One stage of a plan: whether its artifact is in the store, and its key where known
@@ -141,28 +280,26 @@ pub struct PlanRow {
 
 /// For every stage of the run, whether its artifact is in the store or will be made.
 pub fn plan(store: &Store, cfg: &RunConfig) -> anyhow::Result<Vec<PlanRow>> {
+    let list = stage_list(cfg);
+    let source = source_of(&list);
+    let mut keys = HashMap::new();
     let mut rows = Vec::new();
-    for (stage, spec) in stages(store, cfg)? {
-        let row = match &spec {
-            Some(s) => match store.lookup(s)? {
-                Some(a) => PlanRow {
-                    stage,
-                    cached: true,
-                    key: Some(a.key()),
-                },
-                None => PlanRow {
-                    stage,
-                    cached: false,
-                    key: Some(s.key()),
-                },
-            },
-            None => PlanRow {
-                stage,
-                cached: false,
-                key: None,
-            },
+    for stage in list {
+        let spec = stage_spec(store, cfg, stage, &keys, source)?;
+        let cached = match &spec {
+            Some(s) => store.lookup(s)?.is_some(),
+            None => false,
         };
-        rows.push(row);
+        // Keys follow from specs, but the dataset's is its content's: `stage_spec` knows it
+        // only once its source is in the store.
+        if let Some(s) = &spec {
+            keys.insert(stage, s.key());
+        }
+        rows.push(PlanRow {
+            stage: stage.name(),
+            cached,
+            key: spec.as_ref().map(Spec::key),
+        });
     }
     Ok(rows)
 }
@@ -224,68 +361,44 @@ impl Finished {
 /// Runs every stage of `cfg` (making what the store lacks).
 pub fn run(store: &Store, cfg: &RunConfig) -> anyhow::Result<Finished> {
     let existed: BTreeSet<Key> = store.list()?.into_iter().map(|m| m.key).collect();
-    let file = dataset_file(store, cfg)?;
-    let data = dataset_artifact(store, &file)?;
-    let buffer = if cfg.use_buffer {
-        let job = BufferJob {
-            dynamics: cfg.dynamics.clone(),
-            cvae: cfg.cvae.clone(),
-            rollout: cfg.rollout.clone(),
-        };
-        Some(make_buffer(store, &data, &job, cfg.seed, &cfg.device)?)
-    } else {
-        None
-    };
-    let policy = learn_policy(
-        store,
-        &data,
-        buffer.as_ref(),
-        &cfg.learner,
-        cfg.seed,
-        &cfg.device,
-        None,
-    )?;
-    let mut stages = vec![("dataset".to_string(), data.clone())];
-    for inp in buffer.iter().flat_map(|b| b.manifest.inputs.clone()) {
-        if let Some(a) = store.get(&inp)?
-            && ArtifactKind::of(&a) != Some(ArtifactKind::Dataset)
-        {
-            let direction = a.manifest.config["direction"].as_str().unwrap_or("");
-            stages.push((format!("{} ({direction})", a.manifest.kind), a));
+    let list = stage_list(cfg);
+    let source = source_of(&list);
+    let mut made = HashMap::new();
+    let mut records = Vec::new();
+    for stage in list {
+        let artifact = make_stage(store, cfg, stage, &made, source)?;
+        if !stage.is_source() {
+            records.push(StageRecord {
+                name: stage.name(),
+                made_now: !existed.contains(&artifact.key()),
+                artifact: artifact.clone(),
+            });
         }
+        made.insert(stage, artifact);
     }
-    if let Some(b) = &buffer {
-        stages.push(("buffer".to_string(), b.clone()));
-    }
-    stages.push(("policy".to_string(), policy.clone()));
+    let policy = made
+        .remove(&Stage::Policy)
+        .expect("every run ends in a policy");
     let m = &policy.manifest.metrics;
     let summary = RunSummary {
         algo: cfg.learner.algo,
         best_score: m["best_score"].as_f64(),
-        keys: stages
+        keys: records
             .iter()
-            .map(|(name, a)| (name.clone(), a.key().to_string()))
+            .map(|r| (r.name.clone(), r.artifact.key().to_string()))
             .collect(),
         policy: policy.key().to_string(),
         mean_return: m["final"]["mean_return"].as_f64(),
         score: m["final"]["mean_score"].as_f64(),
         score_std: m["final"]["std_score"].as_f64(),
-        stage_seconds: stages
+        stage_seconds: records
             .iter()
-            .map(|(name, a)| (name.clone(), a.manifest.wall_time_s))
+            .map(|r| (r.name.clone(), r.artifact.manifest.wall_time_s))
             .collect(),
     };
-    let stages = stages
-        .into_iter()
-        .map(|(name, artifact)| StageRecord {
-            made_now: !existed.contains(&artifact.key()),
-            name,
-            artifact,
-        })
-        .collect();
     Ok(Finished {
         policy,
-        stages,
+        stages: records,
         summary,
     })
 }
