@@ -1,17 +1,18 @@
 #!/usr/bin/env bash
-# The whole study of docs/results.md on one machine: the five sweeps in their fixed order,
-# rollout fidelity on the three mazes, the reports and the diagnostics, into
-# experiments/results/study/ (about 2 h 50 min on 2 CPU cores: 1 h 57 min for the first grid,
-# 51 min for the large maze).
+# The whole study of docs/results.md on one machine: the sweeps in their fixed order,
+# rollout fidelity on the three mazes and hopper, the reports and the diagnostics, into
+# experiments/results/study/ (on 2 CPU cores: 1 h 57 min for the first grid, 51 min for the
+# large maze, about 1 h 45 min for BCQ on the U-maze and HOPPER_TIME for hopper).
 #
 #   bash scripts/study.sh [STORE]      # STORE defaults to artifacts/
 set -euo pipefail
 cd "$(dirname "$0")/.."
 store="${1:-artifacts}"
 out=experiments/results/study
-cargo build --release -q -p cobimo
+cargo xtask setup-mujoco
+cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
-for s in variants real-ratio iql large large-iql bcq; do
+for s in variants real-ratio iql large large-iql bcq hopper hopper-cql; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --out "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --out "$out/$s"
 done
@@ -19,6 +20,8 @@ for task in pointmaze-umaze pointmaze-medium pointmaze-large; do
   "$bin" --store "$store" fidelity experiments/study/base.toml --set "data.collect.env=$task" \
     --seed 0 --starts 500 --horizon 10 --max-horizon 10 --out "$out/fidelity-$task"
 done
+"$bin" --store "$store" fidelity experiments/study/hopper-base.toml \
+  --seed 0 --starts 500 --horizon 10 --max-horizon 10 --out "$out/fidelity-hopper"
 python3 experiments/study/diagnostics.py "$store" "$out/variants" "$out/real-ratio" "$out/iql" \
-  "$out/large" "$out/large-iql" "$out/bcq" \
+  "$out/large" "$out/large-iql" "$out/bcq" "$out/hopper" "$out/hopper-cql" \
   > "$out/diagnostics.md"

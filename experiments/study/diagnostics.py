@@ -40,7 +40,10 @@ def main():
             r["sweep"] = Path(d).name
             rows.append(r)
     rows = [r for r in rows if r["status"] == "ok"]
-    task = lambda r: r.get("axis.data.collect.env") or "base"
+    # The maze sweeps name their task on an axis; the hopper sweeps' base config is hopper.
+    task = lambda r: r.get("axis.data.collect.env") or (
+        "hopper-medium" if r["sweep"].startswith("hopper") else "base"
+    )
 
     # Dynamics: one forward and one backward ensemble per (task, seed).
     dyn = defaultdict(lambda: defaultdict(list))

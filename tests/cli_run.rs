@@ -1,0 +1,289 @@
+//! End-to-end tests of the `cobimo` binary: `cobimo run`: the whole pipeline, its plan and
+//! pinned keys, resume after a kill, seeding on every path, and every shipped config.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use cobimo_store::Store;
+use serde_json::Value;
+
+use common::{assert_clean_failure, cobimo, in_store, smoke_config, stderr, stdout};
+
+#[test]
+fn run_smoke_twice_makes_nothing_the_second_time() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = smoke_config();
+    let metrics = dir.path().join("stages.jsonl");
+    let m = metrics.to_str().unwrap();
+    let first = in_store(s, &["run", &config, "--metrics", m]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    let stage_lines = |made: bool| {
+        let text = std::fs::read_to_string(&metrics).unwrap();
+        let lines: Vec<Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(
+            lines.len(),
+            7,
+            "dataset, 4 components, buffer, policy: {text}"
+        );
+        assert!(
+            lines
+                .iter()
+                .all(|l| l["made_now"] == made && l["key"].is_string()),
+            "{text}"
+        );
+        assert!(
+            lines
+                .iter()
+                .any(|l| l["stage"] == "buffer" && l["metrics"]["stats"].is_object())
+        );
+    };
+    stage_lines(true);
+    assert!(
+        stderr(&first).contains("normalised score"),
+        "{}",
+        stderr(&first)
+    );
+    let result: Value = serde_json::from_str(stdout(&first).lines().last().unwrap()).unwrap();
+    assert!(result["score"].is_number());
+    // The keys are pinned: a change that moves one needs a schema bump, and a refactor
+    // must leave them as they are.
+    assert_eq!(
+        result["keys"],
+        serde_json::json!({
+            "dataset": "0936748591cd8e8f2072d6dd4c160e22059c54c285e8a06df9a751711dd695bf",
+            "dynamics (forward)": "7edf4507ab2b46b7ab93e7b9ba117fe557de07c19dcf10b9acaf01245d397bbd",
+            "dynamics (backward)": "3920a41a73cdc3dfd8268600516e4fdbaab3e008bfa1045a5b8e7a44efbc0b6d",
+            "cvae (forward)": "5e396fbbc16d7c461a03ce599cd0c7cd62e36f75cfe08feaf69398d864e281c8",
+            "cvae (backward)": "822cf42e91c2eeed45e4cfcf034bd4a41b7d1b272872ac0941af7496d6be2308",
+            "buffer": "2f08a9e4c298d4f5297c1d612247231fa9c27863b88072dcf284cbd37ab01f1a",
+            "policy": "0a900acb4a2667bdbed217f168a5dc1eeccf56090f83f59c90325d0ab8c3f473",
+        }),
+        "the smoke run's artifact keys moved"
+    );
+    let second = in_store(s, &["run", &config, "--metrics", m]);
+    assert!(second.status.success());
+    stage_lines(false);
+    // The plan: nothing to make now; a new k1 needs a buffer and a policy only.
+    let plan = |extra: &[&str]| -> Value {
+        let o = cobimo(&[&["--store", s, "run", &config, "--plan"][..], extra].concat());
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_str(stdout(&o).trim()).unwrap()
+    };
+    assert_eq!(plan(&[])["to_make"], 0);
+    assert_eq!(plan(&["--set", "rollout.k1=1"])["to_make"], 2);
+    assert!(
+        !stderr(&second).contains("made"),
+        "second run made something: {}",
+        stderr(&second)
+    );
+    assert_eq!(stdout(&second), stdout(&first), "same score, same keys");
+    // A new seed remakes everything downstream of the data recipe's seed.
+    let third = in_store(s, &["run", &config, "--seed", "1"]);
+    assert!(stderr(&third).contains("policy: made"));
+    // Bad configs are one-line errors naming the field.
+    let bad = dir.path().join("bad.toml");
+    std::fs::write(
+        &bad,
+        std::fs::read_to_string(&config)
+            .unwrap()
+            .replace("[rollout]", "[rollout]\nk3 = 1"),
+    )
+    .unwrap();
+    assert_clean_failure(&in_store(s, &["run", bad.to_str().unwrap()]), &["k3"]);
+    assert_clean_failure(
+        &in_store(s, &["run", &config, "--set", "learner.stepz=3"]),
+        &["stepz"],
+    );
+}
+
+#[test]
+fn every_shipped_experiment_and_sweep_is_valid() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../experiments");
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let s = store.to_str().unwrap();
+    let mut sweeps = 0;
+    // Every sweep file: the ablations, the study and its paper-scale twin (their run
+    // configs are named base.toml or <task>-base.toml).
+    let files: Vec<PathBuf> = ["sweeps", "study", "study/paper-scale"]
+        .iter()
+        .flat_map(|d| std::fs::read_dir(root.join(d)).unwrap())
+        .map(|e| e.unwrap().path())
+        .filter(|p| {
+            p.extension().is_some_and(|x| x == "toml")
+                && !p.to_string_lossy().ends_with("base.toml")
+        })
+        .collect();
+    for path in files {
+        let out = dir.path().join(path.file_stem().unwrap());
+        // --dry-run loads every point's config (so the paper's base configs too).
+        let o = in_store(
+            s,
+            &[
+                "sweep",
+                path.to_str().unwrap(),
+                "--dry-run",
+                "--out",
+                out.to_str().unwrap(),
+            ],
+        );
+        assert!(o.status.success(), "{}: {}", path.display(), stderr(&o));
+        assert!(stdout(&o).lines().count() > 1, "{}", path.display());
+        sweeps += 1;
+    }
+    assert!(sweeps >= 10, "{sweeps} sweep files");
+    for name in ["quickstart.toml", "smoke.toml"] {
+        let o = in_store(s, &["run", root.join(name).to_str().unwrap(), "--plan"]);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+    }
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_artifacts() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let long = [
+        "--set",
+        "learner.steps=400",
+        "--set",
+        "learner.checkpoint_every=40",
+    ];
+    let whole = dir.path().join("whole");
+    let o = cobimo(
+        &[
+            &["--store", whole.to_str().unwrap(), "run", &config][..],
+            &long[..],
+        ]
+        .concat(),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    let killed = dir.path().join("killed");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cobimo"))
+        .args(
+            [
+                &["--store", killed.to_str().unwrap(), "run", &config][..],
+                &long[..],
+            ]
+            .concat(),
+        )
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Wait for the learner's first checkpoint, then SIGKILL mid-training.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    let has_checkpoint = || {
+        std::fs::read_dir(killed.join(".checkpoints"))
+            .map(|d| d.flatten().any(|e| e.path().join("latest").exists()))
+            .unwrap_or(false)
+    };
+    while !has_checkpoint() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no checkpoint appeared"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it could be killed"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let st = Store::open(&killed).unwrap();
+    assert!(
+        st.list().unwrap().iter().all(|m| m.kind != "policy"),
+        "no policy yet"
+    );
+    assert!(
+        st.verify().unwrap().problems.is_empty(),
+        "the kill left the store inconsistent"
+    );
+
+    let o = cobimo(
+        &[
+            &["--store", killed.to_str().unwrap(), "run", &config][..],
+            &long[..],
+        ]
+        .concat(),
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("resuming the learner"),
+        "{}",
+        stderr(&o)
+    );
+    let policy = |root: &Path| {
+        let st = Store::open(root).unwrap();
+        let m = st
+            .list()
+            .unwrap()
+            .into_iter()
+            .find(|m| m.kind == "policy")
+            .unwrap();
+        (m.key, m.files["learner.safetensors"].blake3.clone())
+    };
+    assert_eq!(
+        policy(&killed),
+        policy(&whole),
+        "resumed policy differs from the uninterrupted one"
+    );
+}
+
+/// Every file hash of every artifact in a store, by kind and key, but for the learner's
+/// logs (`metrics.jsonl`, `summary.json`), which record its speed.
+fn artifact_hashes(root: &Path) -> BTreeMap<String, BTreeMap<String, String>> {
+    let st = Store::open(root).unwrap();
+    st.list()
+        .unwrap()
+        .into_iter()
+        .map(|m| {
+            let files = m
+                .files
+                .iter()
+                .filter(|(name, _)| !["metrics.jsonl", "summary.json"].contains(&name.as_str()))
+                .map(|(name, f)| (name.clone(), f.blake3.clone()))
+                .collect();
+            (format!("{} {}", m.kind, m.key), files)
+        })
+        .collect()
+}
+
+/// Off the CPU (CUDA) every layer runs the stock candle composition instead of the fused
+/// CPU op, and every random draw still comes from the run seed's generators on the host
+/// (nothing draws from a device RNG). `COBIMO_UNFUSED` puts the CPU on that same path: two
+/// runs on it give identical bytes in every artifact.
+#[test]
+fn the_path_other_devices_take_is_seeded_too() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let run = |name: &str| {
+        let store = dir.path().join(name);
+        let o = Command::new(env!("CARGO_BIN_EXE_cobimo"))
+            .args(["--store", store.to_str().unwrap(), "run", &config])
+            .env_remove("COBIMO_STORE")
+            .env("COBIMO_UNFUSED", "1")
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", stderr(&o));
+        artifact_hashes(&store)
+    };
+    let (a, b) = (run("a"), run("b"));
+    for kind in ["dataset", "dynamics", "cvae", "buffer", "policy"] {
+        assert!(
+            a.keys().any(|k| k.starts_with(kind)),
+            "no {kind}: {:?}",
+            a.keys()
+        );
+    }
+    assert_eq!(a, b, "two unfused runs of one seed differ");
+}

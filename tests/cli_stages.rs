@@ -1,0 +1,394 @@
+//! End-to-end tests of the `cobimo` binary: one stage at a time: `train`, `rollout`, `learn`
+//! with every learner, `fidelity`.
+
+mod common;
+
+use cobimo_store::Store;
+use serde_json::Value;
+
+use common::{assert_clean_failure, cobimo, collect_umaze, in_store, smoke_config, stderr, stdout};
+
+#[test]
+fn train_components_once_then_cache_hits() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("umaze.parquet");
+    let store = dir.path().join("store");
+    let (d, s) = (data.to_str().unwrap(), store.to_str().unwrap());
+    let o = collect_umaze(600, d);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let dynamics = [
+        "--store",
+        s,
+        "train",
+        "dynamics",
+        "--data",
+        d,
+        "--direction",
+        "backward",
+        "--set",
+        "members=3",
+        "--set",
+        "elites=2",
+        "--set",
+        "hidden=[16,16]",
+        "--set",
+        "weight_decay=[0,0,0]",
+        "--set",
+        "max_epochs=2",
+    ];
+    let first = cobimo(&dynamics);
+    assert!(first.status.success(), "{}", stderr(&first));
+    assert!(
+        stderr(&first).contains("dynamics: made"),
+        "{}",
+        stderr(&first)
+    );
+    let second = cobimo(&dynamics);
+    assert!(
+        stderr(&second).contains("dynamics: cached"),
+        "{}",
+        stderr(&second)
+    );
+    assert_eq!(stdout(&first), stdout(&second), "the same key both times");
+
+    let cvae = [
+        "--store",
+        s,
+        "train",
+        "cvae",
+        "--data",
+        d,
+        "--direction",
+        "forward",
+        "--set",
+        "hidden=[16]",
+        "--set",
+        "iterations=20",
+    ];
+    let o = cobimo(&cvae);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&cobimo(&cvae)).contains("cvae: cached"));
+
+    // One dataset, one ensemble, one CVAE; the ensemble's manifest names the dataset.
+    let store = Store::open(&store).unwrap();
+    let manifests = store.list().unwrap();
+    let kinds: Vec<&str> = manifests.iter().map(|m| m.kind.as_str()).collect();
+    assert_eq!(kinds, vec!["cvae", "dataset", "dynamics"]);
+    let dataset = manifests.iter().find(|m| m.kind == "dataset").unwrap();
+    let dyn_m = manifests.iter().find(|m| m.kind == "dynamics").unwrap();
+    assert_eq!(dyn_m.inputs, vec![dataset.key]);
+    assert_eq!(dyn_m.metrics["epochs"], 2);
+    assert!(
+        dyn_m.files.contains_key("model.safetensors") && dyn_m.files.contains_key("model.json")
+    );
+
+    assert_clean_failure(
+        &in_store(
+            s,
+            &[
+                "train",
+                "dynamics",
+                "--data",
+                d,
+                "--direction",
+                "forward",
+                "--set",
+                "widht=3",
+            ],
+        ),
+        &["widht"],
+    );
+    assert_clean_failure(
+        &in_store(
+            s,
+            &[
+                "train",
+                "dynamics",
+                "--data",
+                d,
+                "--direction",
+                "forward",
+                "--set",
+                "elites=9",
+            ],
+        ),
+        &["elites"],
+    );
+    assert_clean_failure(
+        &in_store(
+            s,
+            &[
+                "train",
+                "cvae",
+                "--data",
+                "/no/data.parquet",
+                "--direction",
+                "forward",
+            ],
+        ),
+        &["/no/data.parquet"],
+    );
+}
+
+#[test]
+fn rollout_reuses_components_across_k1_and_variants() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("umaze.parquet");
+    let buf = dir.path().join("buffer.parquet");
+    let store = dir.path().join("store");
+    let (d, s) = (data.to_str().unwrap(), store.to_str().unwrap());
+    let o = collect_umaze(800, d);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let tiny = [
+        "--set",
+        "dynamics.members=3",
+        "--set",
+        "dynamics.elites=2",
+        "--set",
+        "dynamics.hidden=[16,16]",
+        "--set",
+        "dynamics.weight_decay=[0,0,0]",
+        "--set",
+        "dynamics.max_epochs=2",
+        "--set",
+        "cvae.hidden=[16]",
+        "--set",
+        "cvae.iterations=20",
+        "--set",
+        "rollout.range_margin=1.0",
+    ];
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "--store",
+            s,
+            "rollout",
+            "--data",
+            d,
+            "--size",
+            "300",
+            "--candidates",
+            "3",
+        ];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&tiny);
+        cobimo(&args)
+    };
+    let first = run(&["--k1", "2", "--k2", "2", "--out", buf.to_str().unwrap()]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    let second = run(&["--k1", "3", "--k2", "2"]);
+    assert!(second.status.success(), "{}", stderr(&second));
+    let third = run(&["--k1", "3", "--k2", "2", "--variant", "forward-only"]);
+    assert!(third.status.success(), "{}", stderr(&third));
+    let again = run(&["--k1", "3", "--k2", "2"]);
+    assert_eq!(stdout(&again), stdout(&second), "same buffer key");
+    assert!(
+        stderr(&again).contains("buffer: cached"),
+        "{}",
+        stderr(&again)
+    );
+
+    // The components were trained once: one dataset, two ensembles, two CVAEs, three buffers.
+    let st = Store::open(&store).unwrap();
+    let count = |k: &str| st.list().unwrap().iter().filter(|m| m.kind == k).count();
+    assert_eq!(
+        (
+            count("dataset"),
+            count("dynamics"),
+            count("cvae"),
+            count("buffer")
+        ),
+        (1, 2, 2, 3)
+    );
+    let m = st
+        .list()
+        .unwrap()
+        .into_iter()
+        .find(|m| m.kind == "buffer")
+        .unwrap();
+    assert_eq!(m.inputs.len(), 5);
+    assert!(
+        m.metrics["stats"]["forward"]["recon_error_chosen"]
+            .as_f64()
+            .unwrap()
+            <= m.metrics["stats"]["forward"]["recon_error_all"]
+                .as_f64()
+                .unwrap()
+                + 1e-9
+    );
+
+    // The copied buffer is a Parquet table of kind buffer with the provenance columns.
+    let o = cobimo(&["data", "info", buf.to_str().unwrap(), "--json"]);
+    let info: Value = serde_json::from_str(&stdout(&o)).unwrap();
+    assert_eq!(info["kind"], "buffer");
+    assert_eq!(info["rows"], 300);
+    for col in [
+        "direction",
+        "offset",
+        "origin",
+        "candidate",
+        "recon_error",
+        "member",
+        "trajectory",
+    ] {
+        assert!(
+            info["extra_columns"][col].is_string(),
+            "missing {col}: {info}"
+        );
+    }
+    assert_clean_failure(&run(&["--variant", "sideways"]), &["sideways"]);
+}
+
+#[test]
+fn every_learner_runs_on_the_same_components() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = smoke_config();
+    let first = in_store(s, &["run", &config]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    for (algo, sets) in [
+        (
+            "bcq",
+            &[
+                "learner.bcq.hidden=[32,32]",
+                "learner.bcq.vae_hidden=[32,32]",
+            ][..],
+        ),
+        (
+            "bear",
+            &[
+                "learner.bear.hidden=[32,32]",
+                "learner.bear.vae_hidden=[32,32]",
+                "learner.bear.warmup_steps=20",
+            ][..],
+        ),
+        ("bc", &["learner.bc.policy=gaussian"][..]),
+        ("td3bc", &["learner.td3bc.hidden=[32,32]"][..]),
+        (
+            "iql",
+            &[
+                "learner.iql.hidden=[32,32]",
+                "learner.iql.policy=deterministic",
+            ][..],
+        ),
+    ] {
+        let mut args = vec!["--store", s, "run", &config];
+        let algo_set = format!("learner.algo={algo}");
+        for set in std::iter::once(algo_set.as_str()).chain(sets.iter().copied()) {
+            args.extend(["--set", set]);
+        }
+        let o = cobimo(&args);
+        assert!(o.status.success(), "{algo}: {}", stderr(&o));
+        let err = stderr(&o);
+        // Only the learner is new: dataset, models, CVAEs and buffer come from the store.
+        assert!(err.contains("policy: made"), "{algo}: {err}");
+        for stage in ["dynamics", "cvae", "buffer"] {
+            assert!(
+                !err.contains(&format!("{stage}: made")),
+                "{algo} remade {stage}: {err}"
+            );
+        }
+        let result: Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
+        assert_eq!(result["algo"], algo);
+        let key = result["policy"].as_str().unwrap().to_string();
+        let e = in_store(
+            s,
+            &[
+                "eval",
+                &key,
+                "--env",
+                "pointmaze-umaze",
+                "--episodes",
+                "2",
+                "--json",
+            ],
+        );
+        assert!(e.status.success(), "{algo}: {}", stderr(&e));
+        let e: Value = serde_json::from_str(&stdout(&e)).unwrap();
+        assert_eq!(e["episodes"], 2, "{algo}");
+    }
+    assert_clean_failure(
+        &in_store(s, &["run", &config, "--set", "learner.algo=sac"]),
+        &["sac"],
+    );
+}
+
+#[test]
+fn fidelity_replays_every_rollout_kind_in_the_simulator() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let out = dir.path().join("fidelity");
+    let config = smoke_config();
+    let args = [
+        "--store",
+        store.to_str().unwrap(),
+        "fidelity",
+        &config,
+        "--starts",
+        "40",
+        "--horizon",
+        "3",
+        "--max-horizon",
+        "3",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let o = cobimo(&args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let all: Vec<Value> =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fidelity.json")).unwrap()).unwrap();
+    let (rows, by_k): (Vec<Value>, Vec<Value>) =
+        all.into_iter().partition(|r| r.get("rollout").is_some());
+    // Against k = 1, 2, 3: up to four single-direction kinds at every k and two
+    // bidirectional ones from k = 2 (a step each way); a kind the smoke run's tiny models
+    // cannot extend at all is left out, not a failure.
+    assert!(by_k.len() <= 4 + 6 + 6, "{by_k:?}");
+    let has = |k: u64, kind: &str| by_k.iter().any(|r| r["k"] == k && r["kind"] == kind);
+    for k in 1..=3 {
+        assert!(has(k, "forward-only, C=3"), "{by_k:?}");
+        assert_eq!(has(k, "COBiMO, C=3"), k >= 2, "{by_k:?}");
+    }
+    assert!(
+        by_k.iter()
+            .all(|r| r["mean_reward_error"].as_f64().unwrap() >= 0.0)
+    );
+    assert_eq!(
+        rows.len(),
+        6,
+        "forward, backward, bidirectional; with and without selection"
+    );
+    for r in &rows {
+        let per_step = r["mean_error_per_step"].as_array().unwrap();
+        assert_eq!(per_step.len(), 3, "{r}");
+        assert!(
+            per_step
+                .iter()
+                .all(|e| e.as_f64().unwrap().is_finite() && e.as_f64().unwrap() >= 0.0)
+        );
+        assert!(r["trajectories"].as_u64().unwrap() > 0, "{r}");
+        assert_eq!(r["mean_reward_error_per_step"].as_array().unwrap().len(), 3);
+    }
+    let md = std::fs::read_to_string(out.join("fidelity.md")).unwrap();
+    assert!(
+        md.contains("COBiMO k1=2 + k2=1, C=3") && md.contains("step 3"),
+        "{md}"
+    );
+    assert!(
+        md.contains("| COBiMO, C=3 | – |") && md.contains("reward error over the joined"),
+        "{md}"
+    );
+    assert!(
+        md.contains("## Intervals over start states at k = 3")
+            && md.contains("| COBiMO, C=3 − BiMO, no selection |"),
+        "{md}"
+    );
+    assert!(
+        std::fs::read_to_string(out.join("fidelity.svg"))
+            .unwrap()
+            .contains("<polyline")
+    );
+    // The components came from (and stay in) the store: a second call trains nothing.
+    let again = cobimo(&args);
+    assert!(again.status.success());
+    assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
+}

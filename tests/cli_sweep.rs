@@ -1,0 +1,337 @@
+//! End-to-end tests of the `cobimo` binary: `cobimo sweep` and `report`: a grid on one store,
+//! locally and on a single-node Slurm.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use cobimo_store::Store;
+use serde_json::{Value, json};
+
+use common::{assert_clean_failure, cobimo, smoke_config, stderr, stdout};
+
+#[test]
+fn a_sweep_shares_components_records_results_and_reports() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let out = dir.path().join("results");
+    let sweep = dir.path().join("two-by-two.toml");
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[set]\n\"learner.eval_every\" = 20\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"bimo\", \"none\"]\n[[also]]\nseed = [0, 1]\nvariant = [\"cobimo\"]\n\"learner.real_ratio\" = [0.5]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    let args = |extra: &[&str]| {
+        let mut a = vec![
+            "--store",
+            store.to_str().unwrap(),
+            "sweep",
+            sweep.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        a.into_iter().map(String::from).collect::<Vec<_>>()
+    };
+    let run = |a: Vec<String>| cobimo(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = run(args(&["--jobs", "2"]));
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    // Each seed's four components were made exactly once, by one of its runs; the second
+    // grid adds one run per seed and no buffer.
+    let logs: String = std::fs::read_dir(out.join("logs"))
+        .unwrap()
+        .map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap())
+        .collect();
+    for (stage, want) in [
+        ("collect", 2),
+        ("dynamics", 4),
+        ("cvae", 4),
+        ("buffer", 4),
+        ("policy", 8),
+    ] {
+        let made = logs.matches(&format!("{stage}: made")).count();
+        assert_eq!(made, want, "{stage} made {made} times:\n{logs}");
+    }
+    let st = Store::open(&store).unwrap();
+    let kinds: Vec<String> = st.list().unwrap().into_iter().map(|m| m.kind).collect();
+    for (kind, want) in [("dynamics", 4), ("cvae", 4), ("buffer", 4), ("policy", 8)] {
+        assert_eq!(
+            kinds.iter().filter(|k| *k == kind).count(),
+            want,
+            "{kind} in the store"
+        );
+    }
+
+    // The results table: eight rows, every axis, scores and keys.
+    let file = std::fs::File::open(out.join("results.parquet")).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<_> = reader.map(|b| b.unwrap()).collect();
+    assert_eq!(batches.iter().map(|b| b.num_rows()).sum::<usize>(), 8);
+    let schema = batches[0].schema();
+    for col in [
+        "run_id",
+        "status",
+        "seed",
+        "axis.variant",
+        "axis.seed",
+        "score",
+        "best_score",
+        "key.policy",
+        "seconds.policy",
+    ] {
+        assert!(schema.field_with_name(col).is_ok(), "no column {col}");
+    }
+    let status = batches[0]
+        .column_by_name("status")
+        .unwrap()
+        .as_any()
+        .downcast_ref::<arrow_array::StringArray>()
+        .unwrap()
+        .iter()
+        .map(|s| s.unwrap().to_string())
+        .collect::<Vec<_>>();
+    assert!(status.iter().all(|s| s == "ok"), "{status:?}");
+
+    // Again: everything is complete, nothing runs.
+    let again = run(args(&[]));
+    assert!(again.status.success(), "{}", stderr(&again));
+    assert!(
+        stderr(&again).contains("8 already complete, 0 to run"),
+        "{}",
+        stderr(&again)
+    );
+
+    // The report: the paper's layout with both variants, and the learning-curve plot.
+    let o = cobimo(&[
+        "--store",
+        store.to_str().unwrap(),
+        "report",
+        sweep.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(
+        md.contains("| dataset / setting | COBiMO | BiMO (no selection) |"),
+        "{md}"
+    );
+    assert!(md.contains("| pointmaze-umaze |"), "{md}");
+    assert!(md.contains("(2) |"), "two seeds per cell: {md}");
+    // The study's statistics: intervals, paired comparisons (each variant against D alone,
+    // COBiMO against the others, the real-ratio column among them), the IQM.
+    for needle in [
+        "## Intervals",
+        "## Paired comparisons",
+        "| pointmaze-umaze | COBiMO | D alone | 2 |",
+        "| pointmaze-umaze | COBiMO | BiMO (no selection) | 2 |",
+        "| pointmaze-umaze | cobimo, real 0.5 | D alone | 2 |",
+        "## Across tasks",
+    ] {
+        assert!(md.contains(needle), "no {needle:?} in {md}");
+    }
+    let svg = std::fs::read_to_string(out.join("curves-pointmaze-umaze.svg")).unwrap();
+    assert!(svg.contains("<polyline") && svg.contains("COBiMO"), "{svg}");
+
+    // A bad axis fails before anything runs, naming the field.
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[axes]\n\"rollout.k9\" = [1]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    assert_clean_failure(&run(args(&[])), &["k9"]);
+}
+
+/// The daemons of a single-node Slurm under a folder, stopped by pid when dropped (also
+/// when the test fails).
+struct Slurm {
+    dir: PathBuf,
+    conf: PathBuf,
+}
+
+impl Slurm {
+    fn scripts() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts")
+    }
+
+    fn up(dir: &Path) -> Slurm {
+        let port = 20000 + (std::process::id() % 20000) as u16 * 2;
+        let o = Command::new("bash")
+            .arg(Self::scripts().join("slurm-up.sh"))
+            .arg(dir)
+            .arg(port.to_string())
+            .output()
+            .unwrap();
+        let slurm = Slurm {
+            dir: dir.to_path_buf(),
+            conf: dir.join("slurm.conf"),
+        };
+        assert!(
+            o.status.success(),
+            "slurm-up: {}{}",
+            String::from_utf8_lossy(&o.stdout),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        slurm
+    }
+}
+
+impl Drop for Slurm {
+    fn drop(&mut self) {
+        let _ = Command::new("bash")
+            .arg(Self::scripts().join("slurm-down.sh"))
+            .arg(&self.dir)
+            .status();
+    }
+}
+
+#[test]
+fn a_slurm_sweep_matches_a_local_one() {
+    if Command::new("slurmctld").arg("-V").output().is_err() {
+        eprintln!("skipping: Slurm is not installed (cargo xtask setup installs it)");
+        return;
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let slurm = Slurm::up(&dir.path().join("slurm"));
+    let sweep = dir.path().join("two-by-two.toml");
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[set]\n\"learner.eval_every\" = 20\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"bimo\"]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    let sweep_cmd = |backend: &str, extra: &[&str]| {
+        let store = dir.path().join(format!("store-{backend}"));
+        let out = dir.path().join(format!("results-{backend}"));
+        let mut c = Command::new(env!("CARGO_BIN_EXE_cobimo"));
+        c.env("SLURM_CONF", &slurm.conf).args([
+            "--store",
+            store.to_str().unwrap(),
+            "sweep",
+            sweep.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        c.args(extra);
+        (c.output().unwrap(), out)
+    };
+    let (local, local_out) = sweep_cmd("local", &[]);
+    assert!(local.status.success(), "{}", stderr(&local));
+    let (submitted, slurm_out) = sweep_cmd("slurm", &["--backend", "slurm", "--max-parallel", "2"]);
+    assert!(submitted.status.success(), "{}", stderr(&submitted));
+    // Watch it with --status until all four are done (or fail the test after 5 minutes).
+    let started = std::time::Instant::now();
+    loop {
+        let (st, _) = sweep_cmd("slurm", &["--status"]);
+        assert!(st.status.success(), "{}", stderr(&st));
+        let counts: Value = serde_json::from_str(stdout(&st).trim()).unwrap();
+        if counts["done"] == 4 {
+            break;
+        }
+        assert_eq!(counts["failed"], 0, "{counts}");
+        assert!(
+            started.elapsed().as_secs() < 300,
+            "Slurm sweep not done: {counts}"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    }
+    // Each seed's components were made once, by one of the array's tasks.
+    let logs: String = std::fs::read_dir(slurm_out.join("logs"))
+        .unwrap()
+        .map(|e| std::fs::read_to_string(e.unwrap().path()).unwrap())
+        .collect();
+    for (stage, want) in [("dynamics", 4), ("cvae", 4), ("buffer", 4), ("policy", 4)] {
+        assert_eq!(
+            logs.matches(&format!("{stage}: made")).count(),
+            want,
+            "{stage}:\n{logs}"
+        );
+    }
+    // Same runs, same artifact keys, same scores as the local backend.
+    let results = |out: &Path| -> BTreeMap<String, (Value, Value)> {
+        std::fs::read_dir(out.join("results.d"))
+            .unwrap()
+            .map(|e| {
+                let r: Value =
+                    serde_json::from_str(&std::fs::read_to_string(e.unwrap().path()).unwrap())
+                        .unwrap();
+                (
+                    r["run_id"].as_str().unwrap().to_string(),
+                    (r["keys"].clone(), r["score"].clone()),
+                )
+            })
+            .collect()
+    };
+    let (a, b) = (results(&local_out), results(&slurm_out));
+    assert_eq!(a.len(), 4);
+    assert_eq!(a, b, "the Slurm sweep differs from the local one");
+    // Nothing left to submit; the report renders from the Slurm results.
+    let (again, _) = sweep_cmd("slurm", &["--backend", "slurm"]);
+    assert!(
+        stderr(&again).contains("nothing to submit"),
+        "{}",
+        stderr(&again)
+    );
+    let o = Command::new(env!("CARGO_BIN_EXE_cobimo"))
+        .args([
+            "--store",
+            dir.path().join("store-slurm").to_str().unwrap(),
+            "report",
+        ])
+        .arg(&sweep)
+        .args(["--out", slurm_out.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+
+    // A run that fails (an environment nobody knows) is recorded as failed, reported by
+    // --status, and --resubmit-failed submits it alone again.
+    std::fs::write(
+        &sweep,
+        format!(
+            "base = {:?}\n[axes]\n\"data.collect.env\" = [\"pointmaze-umaze\", \"no-such-env\"]\n",
+            smoke_config()
+        ),
+    )
+    .unwrap();
+    let wait_settled = || loop {
+        let (st, _) = sweep_cmd("slurm", &["--status"]);
+        let counts: Value = serde_json::from_str(stdout(&st).trim()).unwrap();
+        if counts["queued"] == 0 && counts["running"] == 0 && counts["not_started"] == 0 {
+            return counts;
+        }
+        assert!(started.elapsed().as_secs() < 600, "{counts}");
+        std::thread::sleep(std::time::Duration::from_millis(500));
+    };
+    let (o, _) = sweep_cmd("slurm", &["--backend", "slurm"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let counts = wait_settled();
+    assert_eq!(
+        (counts["done"].clone(), counts["failed"].clone()),
+        (json!(1), json!(1)),
+        "{counts}"
+    );
+    let (o, _) = sweep_cmd("slurm", &["--backend", "slurm", "--resubmit-failed"]);
+    assert!(
+        stderr(&o).contains("submitted job array") && stderr(&o).contains(": 1 runs"),
+        "{}",
+        stderr(&o)
+    );
+    let counts = wait_settled();
+    assert_eq!(counts["failed"], 1, "{counts}");
+    drop(slurm);
+}
