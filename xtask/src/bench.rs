@@ -33,7 +33,7 @@ fn read_figures(path: &Path) -> anyhow::Result<Vec<Value>> {
 impl Bench {
     pub fn run(self) -> anyhow::Result<()> {
         let exe = crate::delegate::build_release()?;
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let root = crate::wheels::root();
         let tmp = tempfile_dir()?;
         let ours_json = tmp.join("cobimo.json");
         let mut cmd = Command::new(exe);
@@ -143,8 +143,8 @@ impl Bench {
 
 /// A fresh scratch folder under the target directory.
 fn tempfile_dir() -> anyhow::Result<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../target/tmp")
+    let dir = crate::wheels::root()
+        .join("target/tmp")
         .join(format!("bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
     Ok(dir)

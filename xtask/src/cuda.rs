@@ -1,4 +1,4 @@
-//! The CUDA build without a system toolkit (issue 10).
+//! The CUDA build without a system toolkit.
 //!
 //! - `setup-cuda`: fetches NVIDIA's CUDA 13.0 wheels from PyPI into `.cuda/wheels`, unpacks
 //!   their `nvidia/cu13` trees into one toolkit at `.cuda/toolkit` (nvcc, headers, the

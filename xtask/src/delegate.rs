@@ -2,7 +2,7 @@
 //! hand it the arguments (`cobimo sweep`, `cobimo report`), so sweeps always run optimised
 //! code and xtask itself links none of the numeric crates.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 use anyhow::{Context, bail};
@@ -10,7 +10,7 @@ use anyhow::{Context, bail};
 /// Builds the release `cobimo` binary (with the MuJoCo tasks once `cargo xtask
 /// setup-mujoco` has run); returns its path.
 pub fn build_release() -> anyhow::Result<PathBuf> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let root = crate::wheels::root();
     let mut cmd = Command::new(env!("CARGO"));
     cmd.args(["build", "--release", "--quiet", "-p", "cobimo"]);
     if root.join(".mujoco/.complete").exists() {
@@ -20,7 +20,7 @@ pub fn build_release() -> anyhow::Result<PathBuf> {
     if !status.success() {
         bail!("building the release binary failed");
     }
-    Ok(Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/release/cobimo"))
+    Ok(root.join("target/release/cobimo"))
 }
 
 pub fn release_cobimo(subcommand: &str, args: &[String]) -> anyhow::Result<()> {
@@ -38,9 +38,7 @@ pub fn release_cobimo(subcommand: &str, args: &[String]) -> anyhow::Result<()> {
 
 /// Runs one of the repository's scripts/ with arguments.
 pub fn script(name: &str, args: &[String]) -> anyhow::Result<()> {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../scripts")
-        .join(name);
+    let path = crate::wheels::root().join("scripts").join(name);
     let status = Command::new("bash")
         .arg(&path)
         .args(args)

@@ -1,5 +1,5 @@
 //! `cargo xtask setup-mujoco`: MuJoCo's C library and Gymnasium's model files from PyPI, for
-//! the `mujoco` feature (issue 6).
+//! the `mujoco` feature.
 //!
 //! The `mujoco==3.17.0` wheel ships `mujoco/libmujoco.so.3.17.0` (the version mujoco-rs 7
 //! binds); the `gymnasium` wheel ships the locomotion models under

@@ -6,7 +6,8 @@ use std::process::Command;
 
 use anyhow::{Context, bail};
 
-/// The repository root (where `.cuda/` and `.mujoco/` go).
+/// The repository root (where `.cuda/`, `.mujoco/` and `target/` are): the one every task
+/// resolves paths against.
 pub fn root() -> std::path::PathBuf {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
     root.canonicalize().unwrap_or(root)

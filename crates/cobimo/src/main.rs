@@ -36,8 +36,8 @@ use std::process::ExitCode;
 use clap::{Parser, Subcommand};
 
 /// candle allocates a fresh buffer for every op; glibc serves large ones with mmap and
-/// returns them at once, so a third of the time went to page faults (shared/PERF-NOTES.md).
-/// mimalloc keeps freed memory for reuse.
+/// returns them at once, so page faults take a large share of a training step. mimalloc
+/// keeps freed memory for reuse.
 #[global_allocator]
 static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
@@ -45,7 +45,7 @@ static ALLOC: mimalloc::MiMalloc = mimalloc::MiMalloc;
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
 /// Never hand freed pages back to the OS: candle frees and re-allocates the same sizes every
-/// step, and purging made the ensemble step 2× slower (5.6 → 11.0 steps/s, `cargo xtask bench`).
+/// step, and purging them halves the ensemble's steps per second (`cargo xtask bench`).
 fn keep_freed_memory() {
     // SAFETY: sets a process-wide allocator option; valid at any time per mimalloc's docs.
     unsafe { libmimalloc_sys::mi_option_set(MI_OPTION_PURGE_DELAY, -1) };
