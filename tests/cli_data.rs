@@ -9,9 +9,9 @@ use std::path::{Path, PathBuf};
 use cobimo_store::Store;
 use serde_json::Value;
 
+use common::{assert_clean_failure, cobimo, in_store, stderr, stdout};
 #[cfg(feature = "hdf5")]
 use common::{import, py_fixture};
-use common::{assert_clean_failure, cobimo, in_store, stderr, stdout};
 
 #[cfg(feature = "hdf5")]
 #[test]

@@ -287,3 +287,70 @@ fn the_path_other_devices_take_is_seeded_too() {
     }
     assert_eq!(a, b, "two unfused runs of one seed differ");
 }
+
+#[test]
+fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = smoke_config();
+    let first = in_store(s, &["run", &config, "--name", "first"]);
+    assert!(first.status.success(), "{}", stderr(&first));
+    let folder = dir.path().join("runs").join("first");
+    let record: Value =
+        serde_json::from_str(&std::fs::read_to_string(folder.join("run.json")).unwrap()).unwrap();
+    let summary: Value = serde_json::from_str(stdout(&first).lines().last().unwrap()).unwrap();
+    assert_eq!(
+        record["summary"], summary,
+        "run.json holds the printed summary"
+    );
+    assert_eq!(record["stages"].as_array().unwrap().len(), 7);
+    for s in record["stages"].as_array().unwrap() {
+        assert!(
+            std::path::Path::new(s["dir"].as_str().unwrap())
+                .join("manifest.json")
+                .exists(),
+            "{s}"
+        );
+    }
+    let config_json: Value =
+        serde_json::from_str(&std::fs::read_to_string(folder.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config_json["rollout"]["k1"], 2, "the resolved config");
+    // The learner's metrics as a table: a header with `step` first, a row per logged step.
+    let csv = std::fs::read_to_string(folder.join("metrics.csv")).unwrap();
+    let jsonl = std::fs::read_to_string(folder.join("metrics.jsonl")).unwrap();
+    assert!(csv.starts_with("step,"), "{csv}");
+    assert_eq!(csv.lines().count(), jsonl.lines().count() + 1);
+    // A second run under the default name; `runs ls` lists both, oldest first.
+    let second = in_store(s, &["run", &config]);
+    assert!(second.status.success(), "{}", stderr(&second));
+    assert!(
+        stderr(&second).contains("run folder:"),
+        "{}",
+        stderr(&second)
+    );
+    let ls = in_store(s, &["runs", "ls", "--json"]);
+    assert!(ls.status.success(), "{}", stderr(&ls));
+    let names: Vec<String> = stdout(&ls)
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<Value>(l).unwrap()["name"]
+                .as_str()
+                .unwrap()
+                .to_string()
+        })
+        .collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+    assert!(names.contains(&"first".to_string()), "{names:?}");
+    assert!(
+        names.iter().any(|n| n.starts_with("smoke-s0-")),
+        "{names:?}"
+    );
+    let table = in_store(s, &["runs", "ls"]);
+    assert!(stdout(&table).lines().count() == 3, "{}", stdout(&table));
+    // A name with a slash is refused before anything is written.
+    let bad = in_store(s, &["run", &config, "--name", "a/b"]);
+    assert!(!bad.status.success());
+    assert!(!dir.path().join("runs").join("a").exists());
+}

@@ -12,7 +12,8 @@
 //! - [`components`] — forward and backward dynamics ensembles and CVAEs of a dataset.
 //! - [`buffer`] — the model buffer from the four components (Algorithm 4).
 //! - [`policy`] — the offline learner on D ∪ B and its evaluation.
-//! - [`run`] — the stages of a run, its plan, and the whole run with its `RunSummary`.
+//! - [`run`] — the stages of a run, its plan, and the whole run with its `RunSummary`;
+//!   [`runs`] — the named folder a finished run leaves (config, summary, metrics as CSV).
 //! - [`sweep`] — grids of runs: expansion, the local runner, Slurm, the results table.
 //! - [`report`] — a sweep's tables, statistics ([`stats`]) and SVG plots ([`charts`]).
 //! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,
@@ -30,5 +31,6 @@ pub mod policy;
 pub mod recipe;
 pub mod report;
 pub mod run;
+pub mod runs;
 pub mod stats;
 pub mod sweep;

@@ -6,6 +6,7 @@ use std::process::ExitCode;
 use cobimo_pipeline::config::load_config;
 use cobimo_pipeline::policy::eval_line;
 use cobimo_pipeline::run::{final_eval, plan, run};
+use cobimo_pipeline::runs::{default_name, runs_beside, write_run_folder};
 use cobimo_store::Store;
 use serde_json::json;
 
@@ -26,6 +27,13 @@ pub struct RunCmd {
     /// policy's metrics.jsonl).
     #[arg(long)]
     metrics: Option<PathBuf>,
+    /// The run folder's name (default: `<config>-s<seed>-<UTC time>`); a folder of that name
+    /// is replaced.
+    #[arg(long)]
+    name: Option<String>,
+    /// Where run folders go (default: `runs/` beside the store).
+    #[arg(long)]
+    runs: Option<PathBuf>,
 }
 
 impl RunCmd {
@@ -69,6 +77,13 @@ impl RunCmd {
             let text = finished.stage_lines();
             cobimo_store::write_atomic(path, |f| std::io::Write::write_all(f, text.as_bytes()))?;
         }
+        let runs = self.runs.clone().unwrap_or_else(|| runs_beside(root));
+        let name = self
+            .name
+            .clone()
+            .unwrap_or_else(|| default_name(&self.config, cfg.seed, std::time::SystemTime::now()));
+        let folder = write_run_folder(&runs, &name, &self.config, &cfg, &finished)?;
+        eprintln!("run folder: {}", folder.display());
         println!("{}", serde_json::to_string(&finished.summary)?);
         Ok(ExitCode::SUCCESS)
     }

@@ -1,7 +1,8 @@
 //! `cobimo`: the command line of the pipeline (`cobimo-pipeline` does the work; each
 //! module here parses its flags, calls the library and prints).
 //!
-//! - `cobimo run CONFIG.toml` — the whole pipeline (cmd_run.rs)
+//! - `cobimo run CONFIG.toml` — the whole pipeline, ending in a named run folder
+//!   (cmd_run.rs); `cobimo runs ls` lists the folders (cmd_runs.rs)
 //! - `cobimo data import | collect | train-behaviour | synth | info` — datasets and online
 //!   SAC behaviour policies (cmd_data/)
 //! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
@@ -25,6 +26,7 @@ mod cmd_learn;
 mod cmd_report;
 mod cmd_rollout;
 mod cmd_run;
+mod cmd_runs;
 mod cmd_store;
 mod cmd_sweep;
 mod cmd_train;
@@ -72,6 +74,9 @@ struct Cli {
 enum Command {
     /// Run a whole experiment: data, components, buffer, policy, evaluation.
     Run(cmd_run::RunCmd),
+    /// The named run folders that `run` leaves.
+    #[command(subcommand)]
+    Runs(cmd_runs::RunsCmd),
     /// Import and inspect datasets.
     #[command(subcommand)]
     Data(cmd_data::DataCmd),
@@ -133,6 +138,7 @@ fn main() -> ExitCode {
         Command::Bench(cmd) => cmd.run(),
         Command::Rollout(cmd) => cmd.run(&cli.store),
         Command::Run(cmd) => cmd.run(&cli.store),
+        Command::Runs(cmd) => cmd.run(&cli.store),
         Command::Learn(cmd) => cmd.run(&cli.store),
         Command::Eval(cmd) => cmd.run(&cli.store),
         Command::Fidelity(cmd) => cmd.run(&cli.store),
