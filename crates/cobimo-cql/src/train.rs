@@ -132,6 +132,17 @@ pub fn train(
                 line["eval_score"] = json!(e.mean_score);
                 line["eval_figure"] = json!(e.figure());
                 best = Some(best.map_or(e.figure(), |b| b.max(e.figure())));
+                bar.clear();
+                tracing::info!(
+                    "{} step {step}/{}: evaluation {}, best so far {:.2}",
+                    learner.algo(),
+                    cfg.steps,
+                    match e.mean_score {
+                        Some(s) => format!("score {s:.2} (return {:.2})", e.mean_return),
+                        None => format!("return {:.2}", e.mean_return),
+                    },
+                    best.unwrap_or(e.figure())
+                );
             }
             writeln!(log, "{line}").map_err(io(&metrics_path))?;
             bar.clear();

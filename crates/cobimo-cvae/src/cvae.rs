@@ -28,8 +28,8 @@ pub struct CvaeConfig {
     pub learning_rate: f64,
     /// 100 — N_B (paper §C.2).
     pub batch_size: usize,
-    /// 0.5 — weight of the KL term: BCQ's code (the paper's eq. 4/5 write 1; see
-    /// PAPER-NOTES 8).
+    /// 0.5 — weight of the KL term: BCQ's code, which the paper says it follows (its eq. 4/5
+    /// write 1).
     pub kl_weight: f64,
     /// 100000 — gradient steps T_p (the paper gives none; BCQ trains its VAE alongside a
     /// 1M-step run; 1e5 fits a behaviour policy of a D4RL dataset well).
@@ -122,7 +122,8 @@ impl Cvae {
         self.net.device()
     }
 
-    /// Trains on `ds` (Algorithm 3 with eq. 4/5 as corrected in PAPER-NOTES 7): minibatches
+    /// Trains on `ds` (Algorithm 3 with eq. 4/5's squared reconstruction error, each
+    /// direction into its own loss where line 9 writes L_fp for L_bp): minibatches
     /// of `batch_size` rows drawn with replacement, Adam, seeded throughout.
     pub fn train(
         ds: &Dataset,
@@ -241,12 +242,13 @@ impl Cvae {
             }
         }
         bar.finish();
-        tracing::info!(
-            "{} CVAE: {} iterations, final reconstruction {:?}",
-            direction.as_str(),
-            config.iterations,
-            model.report.curve.last()
-        );
+        if let Some((_, rec, kl)) = model.report.curve.last() {
+            tracing::info!(
+                "{} CVAE: {} iterations, final reconstruction loss {rec:.4}, KL {kl:.4}",
+                direction.as_str(),
+                config.iterations
+            );
+        }
         Ok(model)
     }
 

@@ -171,13 +171,6 @@ impl PointMaze {
         self.target
     }
 
-    /// Moves the goal (the data-collection controller chases moving goals, as D4RL's
-    /// generation script does; the reward stays tied to the evaluation goal unless this is
-    /// called).
-    pub fn set_target(&mut self, target: [f64; 2]) {
-        self.target = target;
-    }
-
     pub fn reward_of(&self, pos: [f64; 2]) -> f64 {
         let d = ((pos[0] - self.target[0]).powi(2) + (pos[1] - self.target[1]).powi(2)).sqrt();
         match self.reward {

@@ -1,6 +1,7 @@
 //! # cobimo-eval
 //!
-//! Scores a policy the way the paper reports it (§5.1, PAPER-NOTES 12): episodes in the
+//! Scores a policy the way the paper reports it (§5.1, the last iteration's score; the
+//! spread beside it, which the paper leaves out): episodes in the
 //! environment from fixed seeds, the mean and spread of the return, and D4RL's normalised
 //! score `100 · (return − random) / (expert − random)` where reference scores are known
 //! (D4RL's table, or the native environments' measured ones).
@@ -40,7 +41,8 @@ pub struct Evaluation {
 /// A policy: one observation to one action.
 pub type Policy<'a, E> = dyn FnMut(&[f32]) -> Result<Vec<f32>, E> + 'a;
 
-fn mean_std(x: &[f64]) -> (f64, f64) {
+/// Mean and population standard deviation; (0, 0) for no values.
+pub fn mean_std(x: &[f64]) -> (f64, f64) {
     let m = x.iter().sum::<f64>() / x.len().max(1) as f64;
     let v = x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / x.len().max(1) as f64;
     (m, v.sqrt())

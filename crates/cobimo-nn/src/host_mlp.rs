@@ -2,7 +2,7 @@
 //! dominate a run (the dynamics ensembles, CQL's critics). Through candle's autograd a
 //! step also pays, per op, a graph node, fresh buffers, a zero-filled gradient slot and a
 //! barrier between threads; with 2 cores most of that runs on one of them while the other
-//! waits (shared/PERF-NOTES.md). Here one call runs every layer of every member as
+//! waits. Here one call runs every layer of every member as
 //! (member, block of rows) tasks, keeps what backward needs on a reusable [`Tape`] (each
 //! layer's activation, written over its pre-activation, and σ for Swish), and returns the
 //! parameter gradients.

@@ -1,4 +1,4 @@
-//! Fused CPU ops for the layers every learner runs (shared/PERF-NOTES.md): stock candle
+//! Fused CPU ops for the layers every learner runs: stock candle
 //! spends a third of a training step outside the matmuls — the bias gradient as a strided
 //! scalar reduction, activations and their backward as many separate passes, fresh buffers
 //! for each. [`affine`] computes `act(x)·W + b` (plain or batched over ensemble members) in
@@ -381,8 +381,8 @@ pub(crate) unsafe fn gemm_into(
 
 /// dst[m×n] (row-major) = (accumulate ? dst : 0) + lhs[m×k]·rhs[k×n] for each member, as
 /// tasks of (member, block of rows), each a single-threaded gemm: on two cores this beats
-/// letting gemm split the work itself, for ensembles (PERF-NOTES) and for one big matrix
-/// alike (CQL 3 × 256: 3.3 → 3.6 updates/s).
+/// letting gemm split the work itself, for ensembles and for one big matrix alike (`cargo
+/// xtask bench`).
 #[allow(clippy::too_many_arguments)]
 fn batched_gemm(
     dst: &mut [f32],

@@ -11,13 +11,7 @@ use rand_chacha::ChaCha8Rng;
 /// report under a second and moves a 95 % bound by well under 1 % of the spread).
 pub const RESAMPLES: usize = 10_000;
 
-/// Mean and population standard deviation.
-pub fn mean_std(xs: &[f64]) -> (f64, f64) {
-    let n = xs.len() as f64;
-    let m = xs.iter().sum::<f64>() / n;
-    let var = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
-    (m, var.sqrt())
-}
+pub use cobimo_eval::mean_std;
 
 fn mean(xs: &[f64]) -> f64 {
     xs.iter().sum::<f64>() / xs.len() as f64

@@ -12,7 +12,8 @@ pub enum Variant {
     /// Bidirectional rollouts without selection: one candidate per direction.
     Bimo,
     /// Forward rollouts only, with selection. The paper calls this "COBiMO-bwd" (without
-    /// backward rollouts); see PAPER-NOTES 1.
+    /// backward rollouts): §5.2's reading of COBiMO-fwd beating it as ROMI's trust in
+    /// backward models makes COBiMO-fwd the backward-only variant.
     ForwardOnly,
     /// Backward rollouts only, with selection: the paper's "COBiMO-fwd".
     BackwardOnly,
@@ -60,7 +61,7 @@ pub struct RolloutConfig {
     pub k2: usize,
     /// 5 — candidates C per direction (paper §C.3); `bimo` uses 1.
     pub candidates: usize,
-    /// Transitions in the buffer, N; none means |D| (the paper gives no N; PAPER-NOTES 9).
+    /// Transitions in the buffer, N; none means |D| (the paper gives no N).
     pub size: Option<usize>,
     /// 1 — samples of ŝ per step estimating the expectation in eq. 7/14. One sample is what
     /// Algorithm 4 computes (one reconstruction per candidate), and it keeps the
@@ -69,7 +70,8 @@ pub struct RolloutConfig {
     /// 10000 — start states advanced together as one batch (× candidates rows).
     pub batch_starts: usize,
     /// 0.1 — a backward state is invalid if any dimension leaves the dataset's range by more
-    /// than this fraction of that range (PAPER-NOTES 10).
+    /// than this fraction of that range (the paper says nothing of termination; impossible
+    /// states end a backward rollout as terminal ones end a forward one).
     pub range_margin: f32,
 }
 

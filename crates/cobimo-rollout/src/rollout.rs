@@ -3,7 +3,7 @@
 //! Start states s0 are drawn from D. For each direction, C candidates per start advance
 //! together as one batch of B·C rows per step; each candidate's reconstruction error is the
 //! mean over its steps of ‖s − ŝ‖ where the other direction's model re-predicts the state
-//! from the candidate's own generated states (eq. 7 and 14; PAPER-NOTES 2 and 3); the
+//! from the candidate's own generated states (eq. 7 and 14: the norm, not its square); the
 //! candidate of least error is kept per direction and the two are joined at s0.
 
 use cobimo_data::{Column, Dataset, TableKind};
