@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
+    rows_of,
 };
 use crate::nets::{noise, scalar, sizes};
 use crate::sampler::Batch;
@@ -113,13 +114,7 @@ impl Bc {
 }
 
 impl OfflineLearner for Bc {
-    fn core(&self) -> &LearnerCore {
-        &self.core
-    }
-
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
-    }
+    core_field!();
 
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();

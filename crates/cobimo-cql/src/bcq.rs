@@ -23,7 +23,8 @@ use crate::host::{
     repeat_host_rows, soft_clipped,
 };
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
+    rows_of,
 };
 use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar, sizes};
 use crate::sampler::Batch;
@@ -388,13 +389,7 @@ impl Bcq {
 }
 
 impl OfflineLearner for Bcq {
-    fn core(&self) -> &LearnerCore {
-        &self.core
-    }
-
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
-    }
+    core_field!();
 
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();

@@ -25,7 +25,8 @@ use crate::host::{
     repeat_host_rows, soft_clipped, tanh_gaussian,
 };
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
+    rows_of,
 };
 use crate::mmd::host_mmd;
 pub use crate::mmd::{MmdKernel, mmd};
@@ -545,13 +546,7 @@ impl Bear {
 }
 
 impl OfflineLearner for Bear {
-    fn core(&self) -> &LearnerCore {
-        &self.core
-    }
-
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
-    }
+    core_field!();
 
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();

@@ -109,6 +109,21 @@ impl LearnerCore {
     }
 }
 
+/// The trait's `core` and `core_mut` for a learner whose [`LearnerCore`] is its `core`
+/// field (every learner here): `impl OfflineLearner for X { core_field!(); … }`.
+macro_rules! core_field {
+    () => {
+        fn core(&self) -> &$crate::learner::LearnerCore {
+            &self.core
+        }
+
+        fn core_mut(&mut self) -> &mut $crate::learner::LearnerCore {
+            &mut self.core
+        }
+    };
+}
+pub(crate) use core_field;
+
 /// An offline learner: gradient steps on minibatches of D ∪ B, and a policy to act with.
 /// The training loop, sampling, checkpoints and evaluation are written once, outside it
 /// ([`crate::train`]).

@@ -22,7 +22,8 @@ use crate::host::{
     target_min,
 };
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
+    rows_of,
 };
 use crate::nets::{
     TwinCritic, host_net, mlp_params, mlp_sizes, noise, resolve_state_norm, scalar, sizes,
@@ -377,13 +378,7 @@ impl Td3Bc {
 }
 
 impl OfflineLearner for Td3Bc {
-    fn core(&self) -> &LearnerCore {
-        &self.core
-    }
-
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
-    }
+    core_field!();
 
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();

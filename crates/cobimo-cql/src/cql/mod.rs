@@ -30,7 +30,8 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::error::Result;
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, resolve_max_action, rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
+    rows_of,
 };
 use crate::nets::{TanhGaussian, TwinCritic, noise};
 use crate::sampler::Batch;
@@ -121,13 +122,7 @@ impl Cql {
 }
 
 impl OfflineLearner for Cql {
-    fn core(&self) -> &LearnerCore {
-        &self.core
-    }
-
-    fn core_mut(&mut self) -> &mut LearnerCore {
-        &mut self.core
-    }
+    core_field!();
 
     fn config_value(&self) -> serde_json::Value {
         let mut c = self.config.clone();
