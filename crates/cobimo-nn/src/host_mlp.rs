@@ -25,8 +25,9 @@ use std::sync::atomic::{AtomicUsize, Ordering::AcqRel};
 use candle_core::{DType, Storage, Tensor};
 use rayon::prelude::*;
 
-use crate::layers::Activation;
-use crate::ops::{Mat, act_backward, bias_act_forward, gemm_into, uninit};
+use crate::activation::Activation;
+use crate::cpu::{Mat, Ptr, gemm_into, uninit};
+use crate::ops::{act_backward, bias_act_forward};
 
 /// One layer's parameters per member: weight `[in, out]` and bias `[out]`, row-major.
 pub struct HostLayer<'a> {
@@ -96,29 +97,6 @@ pub struct HostGrads {
     pub weight: Vec<Vec<f32>>,
     pub bias: Vec<Vec<f32>>,
     pub input: Option<Vec<f32>>,
-}
-
-/// A raw pointer that may cross into rayon tasks: every task writes a disjoint range.
-#[derive(Clone, Copy)]
-pub(crate) struct Ptr(pub(crate) *mut f32);
-unsafe impl Send for Ptr {}
-unsafe impl Sync for Ptr {}
-
-impl Ptr {
-    /// Through a method, so closures capture the whole `Ptr` (Sync), not its field.
-    pub(crate) fn at(self, offset: usize) -> *mut f32 {
-        self.0.wrapping_add(offset)
-    }
-
-    /// The `len` values from `offset` on.
-    ///
-    /// # Safety
-    /// They lie within the buffer, which outlives `'x`, and nothing else reads or writes
-    /// them meanwhile.
-    unsafe fn slice<'x>(self, offset: usize, len: usize) -> &'x mut [f32] {
-        // SAFETY: the caller's contract.
-        unsafe { std::slice::from_raw_parts_mut(self.at(offset), len) }
-    }
 }
 
 /// A single-threaded product into `dst` (see [`gemm_into`]).

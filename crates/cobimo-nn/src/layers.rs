@@ -4,27 +4,10 @@
 use candle_core::{Device, Tensor, Var};
 use rand::Rng;
 
+use crate::activation::Activation;
 use crate::error::Result;
 use crate::init::{truncated_normal, uniform};
 use crate::ops::affine;
-
-/// Hidden activations.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Activation {
-    Relu,
-    /// x·sigmoid(x), MBPO's choice for the dynamics ensembles.
-    Swish,
-}
-
-impl Activation {
-    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
-        Ok(match self {
-            Activation::Relu => x.relu()?,
-            Activation::Swish => x.silu()?,
-        })
-    }
-}
 
 /// E independent affine maps run as one batched matmul: weight `[E, in, out]`, bias
 /// `[E, 1, out]`.

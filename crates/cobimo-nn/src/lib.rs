@@ -6,13 +6,14 @@
 //!   every random tensor comes from a `rand` generator).
 //! - [`layers`]: [`Linear`], [`Mlp`], and [`EnsembleLinear`] / [`EnsembleMlp`], which run
 //!   E members as one batched matmul over `[E, in, out]` weights.
+//! - [`Activation`] ([`activation`]): ReLU and Swish.
 //! - [`Normalizer`]: input standardisation fitted on training rows.
 //! - [`ops`]: the fused affine op every layer runs on the CPU (one op for act(x)·W + b and a
 //!   gemm-shaped backward), with the stock-candle composition elsewhere.
 //! - [`host_mlp`]: a whole MLP's forward and backward on host buffers, for the hot
 //!   training steps (the ensembles, CQL's critics and actor), beside autograd; its
 //!   [`host_mlp::on_pool`] runs a step on a worker thread; [`host_nets`] builds host nets
-//!   from [`Mlp`]s.
+//!   from [`Mlp`]s; `cpu.rs` holds the raw-pointer primitives they and [`ops`] share.
 //! - [`Adam`]: the optimiser (one in-place pass per parameter on the CPU), with
 //!   inspectable moments; [`Progress`]: a terminal progress bar.
 //! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
@@ -27,6 +28,8 @@
 //! # Ok::<(), cobimo_nn::NnError>(())
 //! ```
 
+pub mod activation;
+mod cpu;
 pub mod device;
 pub mod error;
 pub mod host_mlp;
@@ -39,9 +42,10 @@ pub mod ops;
 pub mod optim;
 pub mod progress;
 
+pub use activation::Activation;
 pub use device::device;
 pub use error::{NnError, Result};
-pub use layers::{Activation, EnsembleLinear, EnsembleMlp, Linear, Mlp, softplus};
+pub use layers::{EnsembleLinear, EnsembleMlp, Linear, Mlp, softplus};
 pub use normalizer::Normalizer;
 pub use optim::Adam;
 pub use progress::Progress;

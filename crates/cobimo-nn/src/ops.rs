@@ -12,8 +12,9 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Shape, Tensor};
 use rayon::prelude::*;
 
+use crate::activation::Activation;
+use crate::cpu::{Mat, gemm_into, uninit};
 use crate::error::Result;
-use crate::layers::Activation;
 
 /// `act(x)·w + b`, where `act` (if any) is the previous layer's activation applied to this
 /// layer's input. Shapes: `x` `[N, in]`, `w` `[in, out]`, `b` `[out]` → `[N, out]`, or
@@ -273,110 +274,6 @@ fn times_derivative(act: Activation, g: &mut [f32], x: &[f32]) {
     g.par_chunks_mut(BLOCK)
         .zip(x.par_chunks(BLOCK))
         .for_each(|(g, x)| dispatch(act, g, x, derivative_block, avx2::derivative));
-}
-
-/// A buffer for gemm to overwrite (`accumulate = false` writes every value), without the
-/// zero-fill pass.
-pub(crate) fn uninit(len: usize) -> Vec<f32> {
-    let mut v = Vec::with_capacity(len);
-    // SAFETY: f32 has no invalid bit patterns, and every caller overwrites all `len`
-    // values before reading any.
-    #[allow(clippy::uninit_vec)]
-    unsafe {
-        v.set_len(len)
-    };
-    v
-}
-
-/// Row-major matrices as (pointer, column stride, row stride).
-#[derive(Clone, Copy)]
-pub(crate) struct Mat {
-    pub(crate) ptr: *const f32,
-    pub(crate) cs: isize,
-    pub(crate) rs: isize,
-}
-// Read-only views of buffers that outlive the parallel section.
-unsafe impl Send for Mat {}
-unsafe impl Sync for Mat {}
-
-impl Mat {
-    /// A row-major `[rows, cols]` block at `ptr`; `transposed` reads it as `[cols, rows]`.
-    pub(crate) fn new(ptr: *const f32, cols: usize, transposed: bool) -> Mat {
-        if transposed {
-            Mat {
-                ptr,
-                cs: cols as isize,
-                rs: 1,
-            }
-        } else {
-            Mat {
-                ptr,
-                cs: 1,
-                rs: cols as isize,
-            }
-        }
-    }
-
-    /// The row-major `[_, cols]` matrix at `ptr`.
-    pub(crate) fn rows(ptr: *const f32, cols: usize) -> Mat {
-        Mat::new(ptr, cols, false)
-    }
-
-    /// The transpose of the row-major `[_, cols]` matrix at `ptr`.
-    pub(crate) fn cols(ptr: *const f32, cols: usize) -> Mat {
-        Mat::new(ptr, cols, true)
-    }
-
-    /// Member `e` of a stack whose members lie `stride` values apart.
-    fn member(self, e: usize, stride: usize) -> Mat {
-        Mat {
-            ptr: self.ptr.wrapping_add(e * stride),
-            ..self
-        }
-    }
-
-    /// The same matrix from row `r` on.
-    pub(crate) fn skip_rows(self, r: usize) -> Mat {
-        Mat {
-            ptr: self.ptr.wrapping_offset(r as isize * self.rs),
-            ..self
-        }
-    }
-}
-
-/// dst `[m, n]` (row stride n) = (accumulate ? dst : 0) + a `[m, k]` · b `[k, n]`.
-///
-/// # Safety
-/// `dst` must be valid for `m·n` writes and `a`, `b` for the reads their strides imply.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm_into(
-    dst: *mut f32,
-    m: usize,
-    n: usize,
-    k: usize,
-    a: Mat,
-    b: Mat,
-    accumulate: bool,
-    par: gemm::Parallelism,
-) {
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        // An empty product: nothing for gemm to write.
-        if !accumulate {
-            // SAFETY: the caller's contract.
-            unsafe { std::slice::from_raw_parts_mut(dst, m * n).fill(0.0) };
-        }
-        return;
-    }
-    // SAFETY: the caller's contract.
-    unsafe {
-        gemm::gemm(
-            m, n, k, dst, 1, n as isize, accumulate, a.ptr, a.cs, a.rs, b.ptr, b.cs, b.rs, 1.0,
-            1.0, false, false, false, par,
-        )
-    }
 }
 
 /// dst[m×n] (row-major) = (accumulate ? dst : 0) + lhs[m×k]·rhs[k×n] for each member, as

@@ -12,8 +12,9 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, InplaceOp1, Layout, Tensor, Var};
 use rayon::prelude::*;
 
+use crate::cpu::Ptr;
 use crate::error::Result;
-use crate::host_mlp::{Ptr, with_host_slices};
+use crate::host_mlp::with_host_slices;
 
 /// A parameter's first and second moments.
 #[derive(Debug)]
