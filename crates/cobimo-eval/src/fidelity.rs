@@ -23,6 +23,10 @@ pub struct Fidelity {
     /// Trajectories replayed, and those whose earliest state the simulator cannot take.
     pub trajectories: usize,
     pub skipped: usize,
+    /// Replayed trajectories the simulator ended before their last transition (it reached a
+    /// terminal state, e.g. hopper fell): their later transitions have no true successor and
+    /// are left out.
+    pub ended_early: usize,
 }
 
 impl Fidelity {
@@ -89,9 +93,10 @@ pub fn replay(env: &mut dyn Env, buffer: &Dataset) -> Result<Fidelity, FidelityE
         env.reset(Some(0));
         env.set_state(&state)?;
         out.trajectories += 1;
-        let mut sum = 0.0;
+        let (mut sum, mut replayed) = (0.0, 0);
         for (j, &(_, i)) in steps.iter().enumerate() {
             let step = env.step(buffer.action(i))?;
+            let ended = step.terminated || step.truncated;
             let sim = step.observation;
             let model = buffer.next_observation(i);
             let reward_err = (step.reward as f64 - buffer.rewards[i] as f64).abs();
@@ -108,8 +113,13 @@ pub fn replay(env: &mut dyn Env, buffer: &Dataset) -> Result<Fidelity, FidelityE
             out.per_step[j].push(err);
             out.reward_per_step[j].push(reward_err);
             sum += err;
+            replayed += 1;
+            if ended {
+                out.ended_early += (replayed < steps.len()) as usize;
+                break;
+            }
         }
-        out.per_trajectory.push(sum / steps.len() as f64);
+        out.per_trajectory.push(sum / replayed as f64);
     }
     Ok(out)
 }

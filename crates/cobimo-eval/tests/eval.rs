@@ -116,3 +116,84 @@ fn fidelity_is_zero_for_the_true_dynamics_and_measures_a_known_drift() {
             .contains("trajectory")
     );
 }
+
+/// A one-dimensional walk that ends once x reaches 1: x' = x + a.
+struct Walk {
+    x: f64,
+    ready: bool,
+    space: cobimo_env::BoxSpace,
+}
+
+impl cobimo_env::Env for Walk {
+    fn id(&self) -> &str {
+        "walk"
+    }
+    fn observation_space(&self) -> &cobimo_env::BoxSpace {
+        &self.space
+    }
+    fn action_space(&self) -> &cobimo_env::BoxSpace {
+        &self.space
+    }
+    fn max_episode_steps(&self) -> usize {
+        100
+    }
+    fn reset(&mut self, _: Option<u64>) -> Vec<f32> {
+        (self.x, self.ready) = (0.0, true);
+        vec![0.0]
+    }
+    fn step(&mut self, action: &[f32]) -> cobimo_env::Result<cobimo_env::Step> {
+        if !self.ready {
+            return Err(cobimo_env::EnvError::NotReset { env: "walk".into() });
+        }
+        self.x += action[0] as f64;
+        let terminated = self.x >= 1.0;
+        self.ready = !terminated;
+        Ok(cobimo_env::Step {
+            observation: vec![self.x as f32],
+            reward: 1.0,
+            terminated,
+            truncated: false,
+        })
+    }
+    fn state(&self) -> Vec<f64> {
+        vec![self.x]
+    }
+    fn set_state(&mut self, state: &[f64]) -> cobimo_env::Result<()> {
+        (self.x, self.ready) = (state[0], true);
+        Ok(())
+    }
+    fn state_of_observation(&self, obs: &[f32]) -> Option<Vec<f64>> {
+        Some(vec![obs[0] as f64])
+    }
+    fn termination(&self) -> Box<dyn cobimo_env::Termination> {
+        Box::new(cobimo_env::NeverTerminal)
+    }
+}
+
+/// A model trajectory that runs on past the simulator's terminal state is replayed up to
+/// it: the steps after have no true successor.
+#[test]
+fn a_replay_stops_where_the_simulator_ends_the_episode() {
+    use cobimo_data::{Column, Dataset, DatasetMeta};
+    let mut env = Walk {
+        x: 0.0,
+        ready: false,
+        space: cobimo_env::BoxSpace::new(vec![-1.0], vec![1.0]),
+    };
+    // From x = 0.5, steps of 0.3: the true walk ends after the second (x = 1.1); the model's
+    // four transitions (its states exact until then) would go on to 1.7.
+    let mut buf = Dataset::empty(DatasetMeta::new("walk", 1, 1, "test"));
+    for k in 0..4 {
+        let x = 0.5 + 0.3 * k as f32;
+        buf.push(&[x], &[0.3], 1.0, &[x + 0.3], false, false);
+    }
+    buf.extra
+        .insert("trajectory".into(), Column::I64(vec![0; 4]));
+    buf.extra
+        .insert("offset".into(), Column::I64(vec![0, 1, 2, 3]));
+    let f = cobimo_eval::replay(&mut env, &buf).unwrap();
+    assert_eq!((f.trajectories, f.ended_early), (1, 1));
+    assert_eq!(f.per_step.len(), 2, "two transitions replayed");
+    assert!(f.mean_errors().0 < 1e-6, "{:?}", f.mean_errors());
+    assert!(f.per_trajectory[0] < 1e-6);
+}

@@ -336,6 +336,7 @@ pub fn measure_fidelity(
             "mean_reward_error_per_step": f.mean_reward_per_step(),
             "mean_reward_error": reward_mean,
             "trajectories": f.trajectories,
+            "ended_early": f.ended_early,
         }));
     }
     let svg = line_chart(
