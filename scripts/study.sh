@@ -3,7 +3,7 @@
 # rollout fidelity on the three mazes and hopper, the reports and the diagnostics, into
 # experiments/results/study/ (on 2 CPU cores: 1 h 57 min for the first grid, 51 min for the
 # large maze, about 1 h 45 min for BCQ on the U-maze, 1 h 3 min for hopper with TD3+BC (39 of
-# them the behaviour run) and about 1 h for hopper with CQL).
+# them the behaviour run) and 62 min for hopper with CQL).
 #
 #   bash scripts/study.sh [STORE]      # STORE defaults to artifacts/
 set -euo pipefail
