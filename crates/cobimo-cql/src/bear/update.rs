@@ -1,215 +1,25 @@
-//! BEAR (Kumar et al. 2019): a SAC-style tanh-Gaussian actor kept within an MMD ball of
-//! the behaviour policy (a CVAE fitted beside it), the constraint enforced by a Lagrange
-//! multiplier. Defaults are d3rlpy's `BEARConfig` (a maintained reimplementation that
-//! reproduces the paper): actor lr 1e-4, critic and imitator lr 3e-4, temperature lr 1e-4,
-//! multiplier lr 1e-3, batch 256, γ = 0.99, τ = 0.005, λ = 0.75, 10 target samples, 4 MMD
-//! samples, Laplacian kernel with σ = 20, threshold ε = 0.05, 40k warm-up steps, 100
-//! candidates when acting; the imitator is BCQ's 750-750 CVAE as in the authors' code.
-//!
-//! On the CPU the imitator's step, the target and the critics' step run as host passes
-//! ([`crate::host`], [`CvaeNet::host_step`]); the actor's MMD-constrained step and the
-//! dual variables go through candle's autograd everywhere.
+//! One BEAR update — imitator, critics, actor under the MMD constraint, temperature,
+//! multiplier, targets — by host passes on the CPU, else by autograd.
 
-use candle_core::{D, Device, Tensor, Var};
-use cobimo_cvae::CvaeNet;
-use cobimo_nn::Adam;
-use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use candle_core::{D, Tensor};
+use cobimo_nn::host_mlp::with_host_slices;
 
-use crate::bcq::pick_best;
-use crate::error::{LearnError, Result};
+use super::*;
+use crate::error::Result;
 use crate::host::{
-    HostBatch, cat_rows, critic_step, host_path, host_values, member_grads, not_host, outputs,
+    HostBatch, cat_rows, critic_step, host_values, member_grads, not_host, outputs,
     repeat_host_rows, soft_clipped, tanh_gaussian,
 };
-use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
-    rows_of,
-};
+use crate::learner::Metrics;
 use crate::mmd::host_mmd;
-pub use crate::mmd::{MmdKernel, mmd};
-use crate::nets::{
-    TanhGaussian, TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar,
-};
+use crate::mmd::mmd;
+use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar};
 use crate::sampler::Batch;
-
-/// The MMD kernel (BEAR's code offers both; Laplacian is its default for Gym tasks).
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct BearConfig {
-    /// [256, 256] — actor and critics (d3rlpy's default encoder).
-    pub hidden: Vec<usize>,
-    /// [750, 750] — the behaviour CVAE (BEAR's code, after BCQ).
-    pub vae_hidden: Vec<usize>,
-    pub actor_lr: f64,
-    pub critic_lr: f64,
-    pub vae_lr: f64,
-    pub temperature_lr: f64,
-    pub multiplier_lr: f64,
-    /// 1.0 — initial SAC temperature and initial Lagrange multiplier (d3rlpy).
-    pub initial_temperature: f64,
-    pub initial_multiplier: f64,
-    /// 0.05 — the MMD threshold ε (d3rlpy's `alpha_threshold`).
-    pub mmd_threshold: f64,
-    pub mmd_kernel: MmdKernel,
-    /// 20 — kernel width σ (d3rlpy, for the Laplacian kernel).
-    pub mmd_sigma: f64,
-    /// 4 — samples from actor and imitator per state in the MMD estimate (d3rlpy).
-    pub mmd_samples: usize,
-    /// 10 — actor samples per next state for the target (d3rlpy).
-    pub target_samples: usize,
-    /// 100 — candidates per state when acting; the one of highest Q1 is taken (d3rlpy).
-    pub act_samples: usize,
-    /// 0.75 — weight of the minimum in the target's mix of the twin critics.
-    pub lambda: f64,
-    pub gamma: f64,
-    pub tau: f64,
-    pub batch_size: usize,
-    /// 0.5 (BCQ's CVAE).
-    pub kl_weight: f64,
-    /// 40000 — steps in which the actor minimises only the constraint (d3rlpy).
-    pub warmup_steps: u64,
-    /// Target entropy; none means −|A| (SAC).
-    pub target_entropy: Option<f64>,
-    /// Action bounds m; none means 1 per dimension.
-    pub max_action: Option<Vec<f32>>,
-    /// Tests only: update through candle's autograd on the CPU too, to check the host
-    /// passes against it. Never serialised, so never in a key.
-    #[serde(skip)]
-    pub autograd: bool,
-}
-
-impl Default for BearConfig {
-    fn default() -> Self {
-        BearConfig {
-            hidden: vec![256, 256],
-            vae_hidden: vec![750, 750],
-            actor_lr: 1e-4,
-            critic_lr: 3e-4,
-            vae_lr: 3e-4,
-            temperature_lr: 1e-4,
-            multiplier_lr: 1e-3,
-            initial_temperature: 1.0,
-            initial_multiplier: 1.0,
-            mmd_threshold: 0.05,
-            mmd_kernel: MmdKernel::Laplacian,
-            mmd_sigma: 20.0,
-            mmd_samples: 4,
-            target_samples: 10,
-            act_samples: 100,
-            lambda: 0.75,
-            gamma: 0.99,
-            tau: 0.005,
-            batch_size: 256,
-            kl_weight: 0.5,
-            warmup_steps: 40_000,
-            target_entropy: None,
-            max_action: None,
-            autograd: false,
-        }
-    }
-}
-
-pub struct Bear {
-    pub config: BearConfig,
-    core: LearnerCore,
-    actor: TanhGaussian,
-    critic: TwinCritic,
-    vae: CvaeNet,
-    log_temperature: Var,
-    log_multiplier: Var,
-    actor_opt: Adam,
-    critic_opt: Adam,
-    vae_opt: Adam,
-    temperature_opt: Adam,
-    multiplier_opt: Adam,
-    /// The host passes' buffers, kept between updates: the imitator's encoder and
-    /// decoder, the target's and the critics' passes.
-    tapes: [Tape; 4],
-}
-
-impl Bear {
-    pub fn new(
-        obs_dim: usize,
-        act_dim: usize,
-        config: &BearConfig,
-        seed: u64,
-        device: &Device,
-    ) -> Result<Bear> {
-        let max_action = resolve_max_action(&config.max_action, act_dim)?;
-        for (field, v) in [
-            ("initial_temperature", config.initial_temperature),
-            ("initial_multiplier", config.initial_multiplier),
-            ("mmd_sigma", config.mmd_sigma),
-        ] {
-            if !(v.is_finite() && v > 0.0) {
-                return Err(LearnError::Config {
-                    field: field.into(),
-                    what: format!("must be positive, got {v}"),
-                });
-            }
-        }
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let actor = TanhGaussian::new(
-            &mut rng,
-            obs_dim,
-            act_dim,
-            &config.hidden,
-            max_action.clone(),
-            device,
-        )?;
-        let critic = TwinCritic::new(&mut rng, obs_dim, act_dim, &config.hidden, device)?;
-        let low: Vec<f32> = max_action.iter().map(|m| -m).collect();
-        let vae = CvaeNet::new(
-            &mut rng,
-            (obs_dim, act_dim, 2 * act_dim),
-            &config.vae_hidden,
-            &low,
-            &max_action,
-            device,
-        )?;
-        let scalar_var = |v: f64| -> Result<Var> {
-            Ok(Var::from_tensor(&Tensor::new(&[v.ln() as f32], device)?)?)
-        };
-        let log_temperature = scalar_var(config.initial_temperature)?;
-        let log_multiplier = scalar_var(config.initial_multiplier)?;
-        Ok(Bear {
-            actor_opt: Adam::new(actor.net.vars(), config.actor_lr)?,
-            critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
-            vae_opt: Adam::new(vae.vars(), config.vae_lr)?,
-            temperature_opt: Adam::new(vec![log_temperature.clone()], config.temperature_lr)?,
-            multiplier_opt: Adam::new(vec![log_multiplier.clone()], config.multiplier_lr)?,
-            config: config.clone(),
-            core: LearnerCore::new(Algo::Bear, obs_dim, act_dim, config.batch_size, rng, device),
-            actor,
-            critic,
-            vae,
-            log_temperature,
-            log_multiplier,
-            tapes: Default::default(),
-        })
-    }
-
-    /// n actor samples per state of `s` (`[B·n, …]`, rows grouped by state).
-    fn sample_n(&mut self, s: &Tensor, n: usize) -> Result<crate::nets::Sample> {
-        let s_rep = repeat_rows(s, n)?;
-        let eps = noise(
-            &mut self.core.rng,
-            s_rep.dims2()?.0,
-            self.core.act_dim,
-            &self.core.device,
-        )?;
-        self.actor.sample(&s_rep, &eps)
-    }
-}
 
 impl Bear {
     /// The imitator's and the critics' steps of [`OfflineLearner::update`] on host
     /// buffers, in the same order and drawing the same noise; then the actor's step.
-    fn update_host(&mut self, batch: &Batch) -> Result<Metrics> {
+    pub(super) fn update_host(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let (b, od, ad) = (batch.rewards.dims1()?, self.core.obs_dim, self.core.act_dim);
         let (ld, n) = (self.vae.latent_dim, cfg.target_samples);
@@ -264,7 +74,7 @@ impl Bear {
     }
 
     /// The update through candle's autograd (devices other than the CPU).
-    fn update_tensors(&mut self, batch: &Batch) -> Result<Metrics> {
+    pub(super) fn update_tensors(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let b = batch.rewards.dims1()?;
         let (s, a) = (&batch.obs, &batch.actions);
@@ -313,7 +123,7 @@ impl Bear {
 
     /// The MMD-constrained actor step (host passes where `host`), the temperature, the
     /// multiplier and the targets.
-    fn actor_step(
+    pub(super) fn actor_step(
         &mut self,
         batch: &Batch,
         temperature: &Tensor,
@@ -372,7 +182,7 @@ impl Bear {
     /// The actor's loss α log π − min Q + multiplier·(MMD − ε) (the constraint alone in
     /// warm-up) through candle's autograd, and its step. Returns the loss, the MMD per
     /// state and log π of the actor's sample per state.
-    fn tensor_actor_step(
+    pub(super) fn tensor_actor_step(
         &mut self,
         s: &Tensor,
         temperature: &Tensor,
@@ -417,7 +227,11 @@ impl Bear {
     /// MMD = √(S), S = K̄xx + K̄yy − 2K̄xy + 1e-6, ∂MMD/∂x_p = (1/2MMD)·(1/k²)·
     /// Σ_q (2·∂κ(x_p, x_q)/∂x_p − 2·∂κ(x_p, y_q)/∂x_p), ∂κ/∂x = −κ/2σ·∂D/∂x; then
     /// u = μ + σε carries it to μ and log σ. The SAC term is CQL's actor loss.
-    fn host_actor_step(&mut self, s: &[f32], temp: f32) -> Result<(f64, Vec<f32>, Vec<f32>)> {
+    pub(super) fn host_actor_step(
+        &mut self,
+        s: &[f32],
+        temp: f32,
+    ) -> Result<(f64, Vec<f32>, Vec<f32>)> {
         let cfg = self.config.clone();
         let (od, ad, k) = (self.core.obs_dim, self.core.act_dim, cfg.mmd_samples);
         let b = s.len() / od;
@@ -542,68 +356,5 @@ impl Bear {
         let none = vec![0.0; grads.len()];
         self.actor_opt.apply_host_grads(grads, &none)?;
         Ok((loss, dist, logp))
-    }
-}
-
-impl OfflineLearner for Bear {
-    core_field!();
-
-    fn config_value(&self) -> serde_json::Value {
-        let mut c = self.config.clone();
-        c.max_action = Some(self.actor.max_action.clone());
-        serde_json::to_value(c).expect("serialisable")
-    }
-
-    /// d3rlpy's BEAR step: imitator, critics, actor (constraint only during warm-up),
-    /// temperature, multiplier, targets.
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        if host_path(&self.core.device) && !self.config.autograd {
-            on_pool(|| self.update_host(batch))
-        } else {
-            self.update_tensors(batch)
-        }
-    }
-
-    /// `act_samples` actor samples per state, the one of highest Q1 (d3rlpy). Deterministic
-    /// mode draws them from a generator seeded by the step count (repeatable, training
-    /// stream untouched).
-    fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.core.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
-        let n = self.config.act_samples.max(1);
-        let saved = deterministic.then(|| {
-            std::mem::replace(
-                &mut self.core.rng,
-                ChaCha8Rng::seed_from_u64(self.core.steps),
-            )
-        });
-        let sample = self.sample_n(&s, n);
-        if let Some(r) = saved {
-            self.core.rng = r;
-        }
-        let a = sample?.action;
-        let q =
-            TwinCritic::value(&self.critic.q[0], &repeat_rows(&s, n)?, &a)?.reshape((rows, n))?;
-        pick_best(&a, &q, self.core.act_dim)
-    }
-
-    fn state(&mut self) -> LearnerState<'_> {
-        let mut params = self.actor.net.named_vars("actor");
-        params.extend(self.critic.named_vars());
-        params.extend(self.vae.named_vars("vae."));
-        params.push(("log_temperature".into(), self.log_temperature.clone()));
-        params.push(("log_multiplier".into(), self.log_multiplier.clone()));
-        LearnerState {
-            params,
-            optimisers: vec![
-                ("actor", &mut self.actor_opt),
-                ("critic", &mut self.critic_opt),
-                ("vae", &mut self.vae_opt),
-                ("temperature", &mut self.temperature_opt),
-                ("multiplier", &mut self.multiplier_opt),
-            ],
-            rng: &mut self.core.rng,
-            steps: &mut self.core.steps,
-        }
     }
 }

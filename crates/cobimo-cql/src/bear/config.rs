@@ -1,0 +1,81 @@
+//! BEAR's config: its defaults and where each comes from.
+
+use serde::{Deserialize, Serialize};
+
+use crate::mmd::MmdKernel;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BearConfig {
+    /// [256, 256] — actor and critics (d3rlpy's default encoder).
+    pub hidden: Vec<usize>,
+    /// [750, 750] — the behaviour CVAE (BEAR's code, after BCQ).
+    pub vae_hidden: Vec<usize>,
+    pub actor_lr: f64,
+    pub critic_lr: f64,
+    pub vae_lr: f64,
+    pub temperature_lr: f64,
+    pub multiplier_lr: f64,
+    /// 1.0 — initial SAC temperature and initial Lagrange multiplier (d3rlpy).
+    pub initial_temperature: f64,
+    pub initial_multiplier: f64,
+    /// 0.05 — the MMD threshold ε (d3rlpy's `alpha_threshold`).
+    pub mmd_threshold: f64,
+    pub mmd_kernel: MmdKernel,
+    /// 20 — kernel width σ (d3rlpy, for the Laplacian kernel).
+    pub mmd_sigma: f64,
+    /// 4 — samples from actor and imitator per state in the MMD estimate (d3rlpy).
+    pub mmd_samples: usize,
+    /// 10 — actor samples per next state for the target (d3rlpy).
+    pub target_samples: usize,
+    /// 100 — candidates per state when acting; the one of highest Q1 is taken (d3rlpy).
+    pub act_samples: usize,
+    /// 0.75 — weight of the minimum in the target's mix of the twin critics.
+    pub lambda: f64,
+    pub gamma: f64,
+    pub tau: f64,
+    pub batch_size: usize,
+    /// 0.5 (BCQ's CVAE).
+    pub kl_weight: f64,
+    /// 40000 — steps in which the actor minimises only the constraint (d3rlpy).
+    pub warmup_steps: u64,
+    /// Target entropy; none means −|A| (SAC).
+    pub target_entropy: Option<f64>,
+    /// Action bounds m; none means 1 per dimension.
+    pub max_action: Option<Vec<f32>>,
+    /// Tests only: update through candle's autograd on the CPU too, to check the host
+    /// passes against it. Never serialised, so never in a key.
+    #[serde(skip)]
+    pub autograd: bool,
+}
+
+impl Default for BearConfig {
+    fn default() -> Self {
+        BearConfig {
+            hidden: vec![256, 256],
+            vae_hidden: vec![750, 750],
+            actor_lr: 1e-4,
+            critic_lr: 3e-4,
+            vae_lr: 3e-4,
+            temperature_lr: 1e-4,
+            multiplier_lr: 1e-3,
+            initial_temperature: 1.0,
+            initial_multiplier: 1.0,
+            mmd_threshold: 0.05,
+            mmd_kernel: MmdKernel::Laplacian,
+            mmd_sigma: 20.0,
+            mmd_samples: 4,
+            target_samples: 10,
+            act_samples: 100,
+            lambda: 0.75,
+            gamma: 0.99,
+            tau: 0.005,
+            batch_size: 256,
+            kl_weight: 0.5,
+            warmup_steps: 40_000,
+            target_entropy: None,
+            max_action: None,
+            autograd: false,
+        }
+    }
+}
