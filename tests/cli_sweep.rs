@@ -298,12 +298,13 @@ fn a_slurm_sweep_matches_a_local_one() {
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
 
-    // A run that fails (an environment nobody knows) is recorded as failed, reported by
+    // A run that fails (the controller policy has no controller for hopper: a config that
+    // passes its checks, then fails while collecting) is recorded as failed, reported by
     // --status, and --resubmit-failed submits it alone again.
     std::fs::write(
         &sweep,
         format!(
-            "base = {:?}\n[axes]\n\"data.collect.env\" = [\"pointmaze-umaze\", \"no-such-env\"]\n",
+            "base = {:?}\n[axes]\n\"data.collect.env\" = [\"pointmaze-umaze\", \"hopper\"]\n",
             smoke_config()
         ),
     )

@@ -49,3 +49,20 @@ pub fn script(name: &str, args: &[String]) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// The property tests over hostile input, release-built, with `cases` cases each.
+pub fn fuzz(cases: u32) -> anyhow::Result<()> {
+    let status = Command::new(env!("CARGO"))
+        .current_dir(crate::wheels::root())
+        .env("PROPTEST_CASES", cases.to_string())
+        .args(["test", "--release"])
+        .args(["-p", "cobimo-data", "--test", "damaged_files"])
+        .args(["-p", "cobimo-store", "--test", "damage"])
+        .args(["-p", "cobimo-pipeline", "--test", "hostile_config"])
+        .status()
+        .context("cargo test")?;
+    if !status.success() {
+        bail!("a hostile-input property failed (proptest prints the smallest input)");
+    }
+    Ok(())
+}

@@ -10,6 +10,8 @@
 //!   their tables and plots).
 //! - `slurm-up`, `slurm-down`: a single-node Slurm for trying the Slurm backend.
 //! - `setup-mujoco`: MuJoCo's C library and Gymnasium's model files for the `mujoco` feature.
+//! - `fuzz`: the damaged-file and random-config properties for many more cases than CI
+//!   runs (`--cases N`, default 20000), release-built.
 //! - `setup-cuda`, `check-cuda`, `device-bench`: the CUDA build from PyPI's toolkit, its
 //!   check, and the GPU machine's benchmark script (`cuda.rs`).
 
@@ -56,6 +58,12 @@ enum Command {
     CheckCuda(cuda::CheckCuda),
     /// Run scripts/device-bench.sh (GPU benchmarks, PyTorch on the GPU, a paper-scale run).
     DeviceBench(cuda::DeviceBench),
+    /// The hostile-input properties (damaged Parquet files and artifacts, random config
+    /// overrides) for `--cases` cases each, release-built; not part of CI.
+    Fuzz {
+        #[arg(long, default_value_t = 20_000)]
+        cases: u32,
+    },
     /// `cobimo report SWEEP.toml [--out DIR]` on the release build.
     Report {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -73,6 +81,7 @@ fn main() -> anyhow::Result<()> {
         Command::CheckCuda(cmd) => cmd.run(),
         Command::DeviceBench(cmd) => cmd.run(),
         Command::Report { args } => delegate::release_cobimo("report", &args),
+        Command::Fuzz { cases } => delegate::fuzz(cases),
         Command::SlurmUp { dir, port } => {
             let mut args = vec![dir];
             args.extend(port.map(|p| p.to_string()));

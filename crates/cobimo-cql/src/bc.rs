@@ -4,6 +4,7 @@
 //! policy N(m·tanh(μ(s)), σ(s)²) trained by negative log-likelihood.
 
 use candle_core::{D, Device, Tensor};
+use cobimo_check::{Validate, rule};
 use cobimo_nn::{Activation, Adam, Mlp};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -26,17 +27,22 @@ pub enum BcPolicy {
     Gaussian,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BcConfig {
+    #[garde(skip)]
     pub policy: BcPolicy,
     /// [256, 256] (d3rlpy).
+    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
     /// 1e-3 (d3rlpy).
+    #[garde(custom(rule::positive))]
     pub lr: f64,
     /// 100 (d3rlpy).
+    #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// Action bounds m; none means 1 per dimension.
+    #[garde(inner(inner(custom(rule::positive))))]
     pub max_action: Option<Vec<f32>>,
 }
 

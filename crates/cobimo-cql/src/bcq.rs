@@ -10,6 +10,7 @@
 //! candle's autograd.
 
 use candle_core::{D, Device, Tensor};
+use cobimo_check::{Validate, rule};
 use cobimo_cvae::CvaeNet;
 use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
 use cobimo_nn::{Activation, Adam, Mlp};
@@ -29,42 +30,59 @@ use crate::learner::{
 use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar, sizes};
 use crate::sampler::Batch;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BcqConfig {
     /// [400, 300] — perturbation network and critics (BCQ).
+    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
     /// [750, 750] — the behaviour CVAE's encoder and decoder (BCQ).
+    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub vae_hidden: Vec<usize>,
     /// None — latent size; none means 2·|A| (BCQ).
+    #[garde(inner(custom(rule::at_least(1))))]
     pub latent_dim: Option<usize>,
     /// 1e-3 — actor, critic and VAE learning rates (BCQ).
+    #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    #[garde(custom(rule::positive))]
     pub critic_lr: f64,
+    #[garde(custom(rule::positive))]
     pub vae_lr: f64,
     /// 0.5 — KL weight of the VAE loss (BCQ).
+    #[garde(custom(rule::non_negative))]
     pub kl_weight: f64,
     /// 0.99 (BCQ).
+    #[garde(custom(rule::fraction))]
     pub gamma: f64,
     /// 0.005 (BCQ).
+    #[garde(custom(rule::fraction))]
     pub tau: f64,
     /// 0.75 — weight of the minimum in the soft clipped double-Q target (BCQ).
+    #[garde(custom(rule::fraction))]
     pub lambda: f64,
     /// 0.05 — the perturbation's bound Φ, as a fraction of the action bound (BCQ).
+    #[garde(custom(rule::non_negative))]
     pub phi: f64,
     /// 100 (BCQ).
+    #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// 10 — proposals per next state for the target (BCQ).
+    #[garde(custom(rule::at_least(1)))]
     pub target_samples: usize,
     /// 100 — proposals per state when acting (BCQ's `select_action`).
+    #[garde(custom(rule::at_least(1)))]
     pub act_samples: usize,
     /// 0.5 — z clipped to ±this when the VAE proposes (BCQ).
+    #[garde(custom(rule::positive))]
     pub latent_clip: f32,
     /// Action bounds m (actions in [−m, m]); none means 1 per dimension.
+    #[garde(inner(inner(custom(rule::positive))))]
     pub max_action: Option<Vec<f32>>,
     /// Tests only: update through candle's autograd on the CPU too, to check the host
     /// passes against it. Never serialised, so never in a key.
     #[serde(skip)]
+    #[garde(skip)]
     pub autograd: bool,
 }
 

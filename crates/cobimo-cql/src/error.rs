@@ -25,6 +25,15 @@ pub enum LearnError {
     Checkpoint { path: PathBuf, what: String },
     #[error("evaluation: {0}")]
     Eval(String),
+    /// An update produced a non-finite loss: the learner is not stored.
+    #[error(
+        "training diverged at step {step}: {metric} is {value} (a smaller learning rate, or check the data's scale)"
+    )]
+    Diverged {
+        step: u64,
+        metric: String,
+        value: f64,
+    },
 }
 
 pub type Result<T> = std::result::Result<T, LearnError>;

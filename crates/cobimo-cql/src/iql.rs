@@ -14,6 +14,7 @@
 //! elsewhere through candle's autograd.
 
 use candle_core::{D, Device, Tensor, Var};
+use cobimo_check::{Validate, rule};
 use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
 use cobimo_nn::{Activation, Adam, Mlp, Normalizer};
 use rand::SeedableRng;
@@ -45,42 +46,58 @@ pub enum IqlPolicy {
     Deterministic,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct IqlConfig {
+    #[garde(skip)]
     pub policy: IqlPolicy,
     /// [256, 256] — actor, critics and value network (IQL).
+    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
     /// 3e-4 — actor, critic and value learning rates (IQL).
+    #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    #[garde(custom(rule::positive))]
     pub critic_lr: f64,
+    #[garde(custom(rule::positive))]
     pub value_lr: f64,
     /// The actor's rate decays as lr·(1 + cos(π t / T))/2 over T updates (IQL, CORL's
     /// `CosineAnnealingLR`); none means no decay. `cobimo learn` sets it to the run's
     /// step count when none is given.
+    #[garde(inner(custom(rule::at_least(1))))]
     pub actor_lr_decay_steps: Option<u64>,
     /// 0.7 — the expectile τ of the value regression (IQL, locomotion).
+    #[garde(custom(rule::open_fraction))]
     pub expectile: f64,
     /// 3.0 — inverse temperature β of the advantage weights (IQL, locomotion).
+    #[garde(custom(rule::non_negative))]
     pub beta: f64,
     /// 100 — the advantage weights are clipped at this (IQL).
+    #[garde(custom(rule::positive))]
     pub max_weight: f64,
     /// 0.99 (IQL).
+    #[garde(custom(rule::fraction))]
     pub gamma: f64,
     /// 0.005 — Polyak rate of the target critics (IQL).
+    #[garde(custom(rule::fraction))]
     pub tau: f64,
     /// 256 (IQL).
+    #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// true — standardise states by the training data's mean and std (CORL's
     /// `normalize`).
+    #[garde(skip)]
     pub normalize_states: bool,
     /// The standardisation; `cobimo learn` fits it on D ∪ B when none is given.
+    #[garde(skip)]
     pub state_norm: Option<Normalizer>,
     /// Action bounds m; none means 1 per dimension.
+    #[garde(inner(inner(custom(rule::positive))))]
     pub max_action: Option<Vec<f32>>,
     /// Tests only: update through candle's autograd on the CPU too, to check the host
     /// passes against it. Never serialised, so never in a key.
     #[serde(skip)]
+    #[garde(skip)]
     pub autograd: bool,
 }
 

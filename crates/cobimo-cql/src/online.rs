@@ -12,6 +12,7 @@
 
 use std::path::{Path, PathBuf};
 
+use cobimo_check::{Validate, rule};
 use cobimo_data::{Dataset, DatasetMeta};
 use rand::Rng;
 use serde::{Deserialize, Serialize};
@@ -40,16 +41,20 @@ pub trait Interaction {
     fn action_bounds(&self) -> (Vec<f32>, Vec<f32>);
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct OnlineConfig {
     /// Environment steps.
+    #[garde(custom(rule::at_least(1)))]
     pub steps: u64,
     /// 10 000 — uniform-random actions before the policy acts (SpinningUp's SAC).
+    #[garde(skip)]
     pub start_steps: u64,
     /// 1000 — stored steps before the first update (SpinningUp).
+    #[garde(skip)]
     pub update_after: u64,
     /// 10 000 — evaluate and save the policy this often (and at the end).
+    #[garde(custom(rule::at_least(1)))]
     pub checkpoint_every: u64,
 }
 

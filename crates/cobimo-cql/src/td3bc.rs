@@ -10,6 +10,7 @@
 //! critic differentiated by hand; elsewhere through candle's autograd.
 
 use candle_core::{Device, Tensor};
+use cobimo_check::{Validate, rule};
 use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
 use cobimo_nn::{Activation, Adam, Mlp, Normalizer};
 use rand::SeedableRng;
@@ -31,40 +32,54 @@ use crate::nets::{
 };
 use crate::sampler::Batch;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct Td3BcConfig {
     /// [256, 256] — actor and critic hidden layers (TD3+BC).
+    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
     /// 3e-4 — actor and critic learning rates (TD3+BC).
+    #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    #[garde(custom(rule::positive))]
     pub critic_lr: f64,
     /// 2.5 — the weight α of the Q term against behaviour cloning (TD3+BC).
+    #[garde(custom(rule::non_negative))]
     pub alpha: f64,
     /// 0.99 (TD3+BC).
+    #[garde(custom(rule::fraction))]
     pub gamma: f64,
     /// 0.005 — Polyak rate of every target network (TD3+BC).
+    #[garde(custom(rule::fraction))]
     pub tau: f64,
     /// 0.2 — σ of the target policy's smoothing noise, as a fraction of the action bound
     /// (TD3+BC).
+    #[garde(custom(rule::non_negative))]
     pub policy_noise: f64,
     /// 0.5 — the smoothing noise is clipped to ±this fraction of the action bound (TD3+BC).
+    #[garde(custom(rule::non_negative))]
     pub noise_clip: f64,
     /// 2 — the actor and the targets are updated every this many critic updates (TD3+BC).
+    #[garde(custom(rule::at_least(1)))]
     pub policy_freq: u64,
     /// 256 (TD3+BC).
+    #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// true — standardise states by the training data's mean and std (TD3+BC's
     /// `normalize`).
+    #[garde(skip)]
     pub normalize_states: bool,
     /// The standardisation itself; `cobimo learn` fills it in from D ∪ B (std + 1e-3,
     /// as TD3+BC) when `normalize_states` is on and none is given.
+    #[garde(skip)]
     pub state_norm: Option<Normalizer>,
     /// Action bounds m (actions in [−m, m]); none means 1 per dimension.
+    #[garde(inner(inner(custom(rule::positive))))]
     pub max_action: Option<Vec<f32>>,
     /// Tests only: update through candle's autograd on the CPU too, to check the host
     /// passes against it. Never serialised, so never in a key.
     #[serde(skip)]
+    #[garde(skip)]
     pub autograd: bool,
 }
 

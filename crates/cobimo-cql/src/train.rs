@@ -77,9 +77,8 @@ pub fn train(
 ) -> Result<Trained> {
     std::fs::create_dir_all(workdir).map_err(io(workdir))?;
     let latest = workdir.join(LATEST);
-    let (mut learner, resumed_from) = match std::fs::read_to_string(&latest) {
-        Ok(name) => {
-            let l = registry::load(&workdir.join(name.trim()), sampler.device())?;
+    let (mut learner, resumed_from) = match resume(workdir, sampler.device()) {
+        Some(l) => {
             tracing::info!(
                 "resuming the learner from its checkpoint at step {}",
                 l.steps()
@@ -87,7 +86,7 @@ pub fn train(
             let at = l.steps();
             (l, Some(at))
         }
-        Err(_) => (fresh()?, None),
+        None => (fresh()?, None),
     };
     if learner.dims() != (sampler.obs_dim(), sampler.act_dim()) {
         return Err(LearnError::Dims(format!(
@@ -118,6 +117,14 @@ pub fn train(
         let batch = sampler.sample(learner.batch_size(), learner.rng())?;
         let m = learner.update(&batch)?;
         let step = learner.steps();
+        if let Some((metric, &value)) = m.iter().find(|(_, v)| !v.is_finite()) {
+            bar.clear();
+            return Err(LearnError::Diverged {
+                step,
+                metric: metric.clone(),
+                value,
+            });
+        }
         bar.draw(step);
         // A metrics line at every log step and at every evaluation step: evaluations do
         // not wait for a log step (an eval_every below log_every used to be skipped).
@@ -194,8 +201,31 @@ fn headline(m: &Metrics) -> String {
         .join(", ")
 }
 
-/// Saves `step-N/`, then points `latest` at it atomically, then removes older ones: a kill
-/// at any moment leaves a complete checkpoint behind `latest`.
+/// The learner of the checkpoint `latest` names, if it is whole: its files must match the
+/// hashes saved with it. One that does not (or does not load) is dropped with a warning,
+/// and the learner starts over: a resumed run must end in the bytes of an uninterrupted one.
+fn resume(workdir: &Path, device: &candle_core::Device) -> Option<Box<dyn OfflineLearner>> {
+    let latest = workdir.join(LATEST);
+    let name = std::fs::read_to_string(&latest).ok()?;
+    let dir = workdir.join(name.trim());
+    let loaded = cobimo_store::verify_checksums(&dir)
+        .and_then(|()| registry::load(&dir, device).map_err(|e| e.to_string()));
+    match loaded {
+        Ok(l) => Some(l),
+        Err(why) => {
+            tracing::warn!(
+                "checkpoint {} is not usable ({why}): dropping it and training the learner from the start",
+                dir.display()
+            );
+            let _ = std::fs::remove_file(&latest);
+            let _ = std::fs::remove_dir_all(&dir);
+            None
+        }
+    }
+}
+
+/// Saves `step-N/` with its files' hashes, then points `latest` at it atomically, then
+/// removes older ones: a kill at any moment leaves a complete checkpoint behind `latest`.
 fn checkpoint(
     learner: &mut dyn OfflineLearner,
     workdir: &Path,
@@ -206,6 +236,7 @@ fn checkpoint(
     let dir = workdir.join(&name);
     std::fs::create_dir_all(&dir).map_err(io(&dir))?;
     registry::save(learner, &dir)?;
+    cobimo_store::write_checksums(&dir, &[registry::WEIGHTS_FILE, registry::META_FILE])?;
     log.sync_all().map_err(io(metrics_path))?;
     cobimo_store::write_atomic(&workdir.join(LATEST), |f| f.write_all(name.as_bytes()))?;
     for e in std::fs::read_dir(workdir).map_err(io(workdir))?.flatten() {

@@ -328,6 +328,11 @@ fn bad_configs_and_inputs_are_clear_errors() {
     let mut other = build(&small_config(Algo::Bc), 2, 1, 0, &Device::Cpu).unwrap();
     std::fs::create_dir_all(dir.path().join("step-4")).unwrap();
     cobimo_cql::save(other.as_mut(), &dir.path().join("step-4")).unwrap();
+    cobimo_store::write_checksums(
+        &dir.path().join("step-4"),
+        &[cobimo_cql::WEIGHTS_FILE, cobimo_cql::META_FILE],
+    )
+    .unwrap();
     std::fs::write(dir.path().join("latest"), "step-4").unwrap();
     let ds = bandit(50);
     let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
@@ -343,6 +348,69 @@ fn bad_configs_and_inputs_are_clear_errors() {
         .unwrap()
         .to_string();
     assert!(err.contains("dimensions"), "{err}");
+}
+
+#[test]
+fn a_damaged_checkpoint_is_dropped_and_the_run_ends_in_the_bytes_of_an_unbroken_one() {
+    let ds = bandit(60);
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let cfg = LoopConfig {
+        steps: 8,
+        log_every: 4,
+        eval_every: 0,
+        checkpoint_every: 4,
+    };
+    let fresh = || build(&small_config(Algo::Bc), 1, 1, 0, &Device::Cpu);
+    let weights = |work: &Path, out: &Path| {
+        let mut t = train(fresh, &sampler, &cfg, work, None).unwrap();
+        std::fs::create_dir_all(out).unwrap();
+        cobimo_cql::save(t.learner.as_mut(), out).unwrap();
+        (
+            t.resumed_from,
+            std::fs::read(out.join(cobimo_cql::WEIGHTS_FILE)).unwrap(),
+        )
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let (_, unbroken) = weights(&dir.path().join("a"), &dir.path().join("out-a"));
+    // The same run leaves its step-4 checkpoint behind; damage it and run again.
+    let work = dir.path().join("b");
+    weights(&work, &dir.path().join("out-b"));
+    let saved = work.join("step-4").join(cobimo_cql::WEIGHTS_FILE);
+    let mut bytes = std::fs::read(&saved).unwrap();
+    let at = bytes.len() - 3;
+    bytes[at] ^= 0x01;
+    std::fs::write(&saved, bytes).unwrap();
+    assert!(cobimo_store::verify_checksums(&work.join("step-4")).is_err());
+    let (resumed, again) = weights(&work, &dir.path().join("out-c"));
+    assert_eq!(resumed, None, "a damaged checkpoint must not be resumed");
+    assert_eq!(again, unbroken);
+    // A whole one is resumed.
+    let (resumed, again) = weights(&work, &dir.path().join("out-d"));
+    assert_eq!((resumed, again == unbroken), (Some(4), true));
+}
+
+#[test]
+fn a_non_finite_loss_stops_training() {
+    let ds = bandit(40);
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let cfg = LoopConfig {
+        steps: 200,
+        log_every: 100,
+        eval_every: 0,
+        checkpoint_every: 0,
+    };
+    // A learning rate of 1e30: the first steps overflow the weights.
+    let AlgoConfig::Bc(bc) = small_config(Algo::Bc) else {
+        unreachable!()
+    };
+    let wild = AlgoConfig::Bc(BcConfig { lr: 1e30, ..bc });
+    let fresh = || build(&wild, 1, 1, 0, &Device::Cpu);
+    let dir = tempfile::tempdir().unwrap();
+    let err = train(fresh, &sampler, &cfg, dir.path(), None)
+        .err()
+        .expect("weights of 1e30 give no finite loss")
+        .to_string();
+    assert!(err.contains("training diverged at step"), "{err}");
 }
 
 #[test]

@@ -10,6 +10,7 @@ use cobimo_nn::io::{load_json, load_tensors, save_json, save_tensors, take};
 use cobimo_nn::{Adam, Normalizer, init};
 
 use crate::net::CvaeNet;
+use cobimo_check::{Validate, rule};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -17,33 +18,45 @@ use serde::{Deserialize, Serialize};
 pub const WEIGHTS_FILE: &str = "cvae.safetensors";
 pub const META_FILE: &str = "cvae.json";
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct CvaeConfig {
     /// [750, 750] — hidden layers of encoder and decoder (BCQ).
+    #[garde(inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
     /// None — latent size; none means 2 × action dim (BCQ).
+    #[garde(inner(custom(rule::at_least(1))))]
     pub latent_dim: Option<usize>,
     /// 1e-3 — α_ω = α_ξ (paper §C.2).
+    #[garde(custom(rule::positive))]
     pub learning_rate: f64,
     /// 100 — N_B (paper §C.2).
+    #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// 0.5 — weight of the KL term: BCQ's code, which the paper says it follows (its eq. 4/5
     /// write 1).
+    #[garde(custom(rule::non_negative))]
     pub kl_weight: f64,
     /// 100000 — gradient steps T_p (the paper gives none; BCQ trains its VAE alongside a
     /// 1M-step run; 1e5 fits a behaviour policy of a D4RL dataset well).
+    #[garde(custom(rule::at_least(1)))]
     pub iterations: usize,
     /// 0.5 — z ~ N(0, I) clipped to ±this when sampling (BCQ).
+    #[garde(custom(rule::positive))]
     pub latent_clip: f32,
     /// [−4, 15] — clamp of the encoder's log σ (BCQ).
+    #[garde(custom(rule::finite))]
     pub log_std_min: f32,
+    #[garde(custom(rule::above(self.log_std_min, "log_std_min")))]
     pub log_std_max: f32,
     /// None — action bounds the decoder is squashed into; none means each dimension's range
     /// in the dataset.
+    #[garde(inner(inner(custom(rule::finite))))]
     pub action_low: Option<Vec<f32>>,
+    #[garde(inner(inner(custom(rule::finite))))]
     pub action_high: Option<Vec<f32>>,
     /// false — standardise the conditioning state (BCQ does not).
+    #[garde(skip)]
     pub normalize_states: bool,
 }
 
@@ -132,12 +145,10 @@ impl Cvae {
         seed: u64,
         device: &Device,
     ) -> Result<Cvae> {
+        cobimo_check::check(config, &cobimo_check::Origin::flags(&[]))?;
         let (od, ad, n) = (ds.obs_dim(), ds.act_dim(), ds.len());
         if n == 0 {
             return Err(ModelError::Dims("dataset is empty".into()));
-        }
-        if config.batch_size == 0 {
-            return Err(bad("batch_size", "must be at least 1".into()));
         }
         let (low, high) = match (&config.action_low, &config.action_high) {
             (Some(l), Some(h)) => (l.clone(), h.clone()),
@@ -221,8 +232,17 @@ impl Cvae {
             let (rec, kl) = model.net.losses(&s, &a, &noise)?;
             let loss = (&rec + (&kl * config.kl_weight)?)?;
             opt.backward_step(&loss)?;
-            rec_sum += rec.to_scalar::<f32>()? as f64;
-            kl_sum += kl.to_scalar::<f32>()? as f64;
+            let (rec, kl) = (rec.to_scalar::<f32>()?, kl.to_scalar::<f32>()?);
+            if !rec.is_finite() || !kl.is_finite() {
+                bar.clear();
+                return Err(ModelError::Diverged(format!(
+                    "the {} CVAE diverged at step {}: reconstruction {rec}, KL {kl} (a smaller learning_rate?)",
+                    direction.as_str(),
+                    it + 1
+                )));
+            }
+            rec_sum += rec as f64;
+            kl_sum += kl as f64;
             count += 1;
             if (it + 1) % window == 0 || it + 1 == config.iterations {
                 bar.clear();

@@ -8,6 +8,8 @@
 //! - [`import_d4rl`]: D4RL HDF5 files with the semantics of `d4rl.qlearning_dataset`.
 //! - [`import_minari`]: Minari dataset folders (`data/metadata.json`, `data/main_data.hdf5`).
 //! - [`scores`]: D4RL reference returns and the normalised score.
+//! - [`panic_is_guarded`]: Parquet decoding runs under a guard, so a damaged file that makes
+//!   the decoder panic is an error naming the file.
 //!
 //! Both importers read HDF5 through Debian's libhdf5 and need the `hdf5` feature; without
 //! it they return an error that says so.
@@ -23,6 +25,7 @@
 
 pub mod dataset;
 pub mod error;
+mod guard;
 #[cfg(feature = "hdf5")]
 mod h5;
 pub mod import;
@@ -32,6 +35,7 @@ pub mod scores;
 
 pub use dataset::{Column, Dataset, DatasetMeta, EpisodeSummary, TableKind};
 pub use error::{DataError, Result};
+pub use guard::panic_is_guarded;
 pub use import::{D4rlOptions, MinariOptions, import_d4rl, import_minari};
 pub use parquet_io::{SCHEMA_VERSION, read_parquet, read_parquet_meta, schema, write_parquet};
 pub use scores::{RefScores, normalize, normalized_score, reference_scores};

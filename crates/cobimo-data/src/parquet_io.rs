@@ -181,6 +181,10 @@ fn open_builder(path: &Path) -> Result<ParquetRecordBatchReaderBuilder<File>> {
 
 /// Reads the metadata and row count of a file without reading its rows.
 pub fn read_parquet_meta(path: &Path) -> Result<(DatasetMeta, usize)> {
+    crate::guard::guarded(path, || read_meta_unguarded(path))
+}
+
+fn read_meta_unguarded(path: &Path) -> Result<(DatasetMeta, usize)> {
     let builder = open_builder(path)?;
     let meta = parse_metadata(path, &builder)?;
     let rows = builder.metadata().file_metadata().num_rows() as usize;
@@ -272,6 +276,10 @@ fn describe(schema: &Schema) -> String {
 /// schema and metadata). The schema is checked against the metadata's dimensions, nulls are
 /// refused, and the result is validated (finite values, consistent lengths).
 pub fn read_parquet(path: &Path) -> Result<Dataset> {
+    crate::guard::guarded(path, || read_unguarded(path))
+}
+
+fn read_unguarded(path: &Path) -> Result<Dataset> {
     let builder = open_builder(path)?.with_batch_size(ROWS_PER_GROUP);
     let meta = parse_metadata(path, &builder)?;
     let found = builder.schema().clone();

@@ -1,5 +1,6 @@
 //! Behaviour policies and dataset collection.
 
+use cobimo_check::{Validate, rule};
 use cobimo_data::{Column, Dataset, DatasetMeta};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -36,15 +37,19 @@ impl std::str::FromStr for PolicyKind {
 }
 
 /// A collection recipe; as a store config it determines the dataset with the seed.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields)]
 pub struct CollectConfig {
+    #[garde(custom(crate::registry::check_id))]
     pub env: String,
+    #[garde(skip)]
     pub policy: PolicyKind,
     /// Standard deviation of Gaussian noise added to each action (then clipped); D4RL's
     /// maze2d data used 0.5.
+    #[garde(custom(rule::non_negative))]
     pub noise: f32,
     /// Transitions to collect.
+    #[garde(custom(rule::at_least(1)))]
     pub steps: usize,
 }
 
@@ -115,6 +120,8 @@ impl Actor {
 /// Collects `cfg.steps` transitions with the behaviour policy, deterministically from
 /// `seed`. Columns: the transition, `episode`, `step`, and the simulator `state` (f32) of s.
 pub fn collect(cfg: &CollectConfig, seed: u64) -> Result<Dataset> {
+    cobimo_check::check(cfg, &cobimo_check::Origin::flags(&[]))
+        .map_err(|e| EnvError::BadConfig(e.to_string()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut actor = Actor::new(cfg, &mut rng)?;
     let resets = actor.resets();

@@ -61,6 +61,23 @@ fn maze2d_id(id: &str) -> Option<&str> {
     matches!(layout, "umaze" | "medium" | "large").then_some(base)
 }
 
+/// Whether `id` names an environment (a config rule: a MuJoCo id counts in every build,
+/// and a build without the feature says so when it makes one).
+pub fn check_id(id: &str, _: &()) -> garde::Result {
+    let named = id == "pendulum"
+        || (id.starts_with("pointmaze-") && make_pointmaze(id).is_some())
+        || maze2d_id(id).is_some()
+        || Locomotion::parse(id).is_some();
+    if named {
+        Ok(())
+    } else {
+        Err(garde::Error::new(format!(
+            "unknown environment '{id}' (known: {})",
+            known_ids().join(", ")
+        )))
+    }
+}
+
 /// A new environment by id.
 pub fn make(id: &str) -> Result<Box<dyn Env>> {
     if id == "pendulum" {

@@ -59,6 +59,9 @@ pub fn evaluate<E>(
 where
     E: From<EnvError>,
 {
+    if episodes == 0 {
+        return Err(EnvError::BadConfig("episodes: must be at least 1, got 0".into()).into());
+    }
     let mut env = make(env_id)?;
     let (mut returns, mut lengths) = (Vec::new(), Vec::new());
     for i in 0..episodes {

@@ -1,9 +1,10 @@
 //! The ensemble's configuration: the paper's numbers where it gives them (§C.1), MBPO's
 //! (Janner et al. 2019, and MOPO which reuses it) where it is silent.
 
+use cobimo_check::{Validate, rule};
 use serde::{Deserialize, Serialize};
 
-use crate::error::{ModelError, Result};
+use crate::error::Result;
 
 /// Which conditional a model learns.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
@@ -37,37 +38,54 @@ impl std::str::FromStr for Direction {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnsembleConfig {
     /// 7 — ensemble size N (paper §C.1).
+    #[garde(custom(rule::at_least(1)))]
     pub members: usize,
     /// 5 — elites K used in rollouts (paper §C.1).
+    #[garde(custom(rule::at_least(1)), custom(rule::at_most(self.members, "members")))]
     pub elites: usize,
     /// [200, 200, 200, 200] — "4-layer feedforward network with 200 hidden units" (§C.1).
+    #[garde(inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
     /// 1e-3 — α_θ = α_φ (§C.1).
+    #[garde(custom(rule::positive))]
     pub learning_rate: f64,
     /// 0.2 — holdout ratio (§C.1).
+    #[garde(custom(rule::open_fraction))]
     pub holdout_ratio: f64,
     /// 5000 — cap on holdout rows (MBPO).
+    #[garde(custom(rule::at_least(1)))]
     pub max_holdout: usize,
     /// 256 — minibatch per member (MBPO).
+    #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// [2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4] — L2 weight decay per layer, input to output
     /// (MBPO); one per layer (hidden layers + output).
+    #[garde(
+        custom(rule::len_is(self.hidden.len() + 1, format!("{} layers ({} hidden + output) need one each", self.hidden.len() + 1, self.hidden.len()))),
+        inner(custom(rule::non_negative))
+    )]
     pub weight_decay: Vec<f64>,
     /// 0.5 / −10 — initial soft bounds of the log-variance, learned (MBPO).
+    #[garde(custom(rule::above(self.min_logvar_init, "min_logvar_init")))]
     pub max_logvar_init: f32,
+    #[garde(custom(rule::finite))]
     pub min_logvar_init: f32,
     /// 0.01 — weight of the penalty sum(max_logvar) − sum(min_logvar) (MBPO).
+    #[garde(custom(rule::non_negative))]
     pub logvar_bound_weight: f64,
     /// 5 — stop once no member improved its holdout MSE by more than
     /// `improvement_threshold` (relative) for more than this many epochs (MBPO).
+    #[garde(custom(rule::at_least(1)))]
     pub early_stop_epochs: usize,
     /// 0.01 (MBPO).
+    #[garde(custom(rule::non_negative))]
     pub improvement_threshold: f64,
     /// Epoch cap T_m; none (train until early stopping) in MBPO. CPU configs set one.
+    #[garde(inner(custom(rule::at_least(1))))]
     pub max_epochs: Option<usize>,
 }
 
@@ -93,48 +111,12 @@ impl Default for EnsembleConfig {
 }
 
 impl EnsembleConfig {
-    pub fn validate(&self) -> Result<()> {
-        let bad = |field: &str, what: String| {
-            Err(ModelError::Config {
-                field: field.into(),
-                what,
-            })
-        };
-        if self.members == 0 {
-            return bad("members", "must be at least 1".into());
-        }
-        if self.elites == 0 || self.elites > self.members {
-            return bad(
-                "elites",
-                format!(
-                    "must be 1..={} (members), got {}",
-                    self.members, self.elites
-                ),
-            );
-        }
-        if self.weight_decay.len() != self.hidden.len() + 1 {
-            return bad(
-                "weight_decay",
-                format!(
-                    "has {} entries; {} layers ({} hidden + output) need one each",
-                    self.weight_decay.len(),
-                    self.hidden.len() + 1,
-                    self.hidden.len()
-                ),
-            );
-        }
-        if !(self.holdout_ratio > 0.0 && self.holdout_ratio < 1.0) {
-            return bad(
-                "holdout_ratio",
-                format!("must be in (0, 1), got {}", self.holdout_ratio),
-            );
-        }
-        if self.batch_size == 0 {
-            return bad("batch_size", "must be at least 1".into());
-        }
-        if self.max_logvar_init <= self.min_logvar_init {
-            return bad("max_logvar_init", "must exceed min_logvar_init".into());
-        }
-        Ok(())
+    /// Every field's rule (a library caller's guard; configs from files are checked with
+    /// their sources by `cobimo_check::check`).
+    pub fn check(&self) -> Result<()> {
+        Ok(cobimo_check::check(
+            self,
+            &cobimo_check::Origin::flags(&[]),
+        )?)
     }
 }

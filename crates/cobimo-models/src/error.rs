@@ -12,12 +12,18 @@ pub enum ModelError {
     Dims(String),
     #[error("config field '{field}': {what}")]
     Config { field: String, what: String },
-    /// Every candidate of a whole batch of rollouts was rejected (non-finite, out of
-    /// range): the models cannot extend these start states at all.
+    #[error("invalid config: {0}")]
+    Invalid(#[from] cobimo_check::Invalid),
+    /// Training produced a non-finite loss or parameter: nothing is stored.
+    #[error("{0}")]
+    Diverged(String),
+    /// Every candidate of batch after batch of rollouts was rejected (non-finite, out of
+    /// range, terminal): the models cannot extend the data's states at all. The text says
+    /// how the candidates ended.
     #[error(
-        "rollouts produced no valid transition in a whole batch (check the models and the range margin)"
+        "rollouts produced no valid transition in {batches} batches in a row ({why}; check the models and the range margin)"
     )]
-    NoValidTransition,
+    NoValidTransition { batches: usize, why: String },
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

@@ -14,6 +14,13 @@ pub enum NnError {
     },
     #[error("{path}: {what}")]
     File { path: PathBuf, what: String },
+    /// Training diverged: weights that are not finite are not saved.
+    #[error("training diverged: {count} values of '{tensor}' are not finite (not saved to {path})")]
+    NotFinite {
+        path: PathBuf,
+        tensor: String,
+        count: usize,
+    },
     #[error("unknown device '{0}' (expected cpu or cuda:N)")]
     BadDevice(String),
     #[error("device '{0}' needs a build with the cuda feature")]

@@ -20,8 +20,25 @@ fn io_err(path: &Path, e: cobimo_store::StoreError) -> NnError {
 }
 
 /// Writes named tensors as one safetensors file. Names are sorted, so the same tensors give
-/// the same bytes.
+/// the same bytes. A tensor with a NaN or an infinity is refused (nothing is written): a
+/// diverged model or learner never reaches the store.
 pub fn save_tensors(tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<()> {
+    for (name, t) in tensors {
+        let bad = t
+            .flatten_all()?
+            .to_dtype(candle_core::DType::F64)?
+            .to_vec1::<f64>()?
+            .into_iter()
+            .filter(|x| !x.is_finite())
+            .count();
+        if bad > 0 {
+            return Err(NnError::NotFinite {
+                path: path.to_path_buf(),
+                tensor: name.clone(),
+                count: bad,
+            });
+        }
+    }
     let bytes = safetensors::serialize(tensors.iter(), None).map_err(|e| NnError::File {
         path: path.to_path_buf(),
         what: format!("cannot serialise tensors: {e}"),

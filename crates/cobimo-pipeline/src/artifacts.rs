@@ -121,11 +121,25 @@ pub fn dataset_spec(bytes: &[u8]) -> anyhow::Result<Spec> {
 /// Puts a Parquet dataset into the store under the blake3 of its bytes (so two copies of
 /// one file are one artifact), after checking that it reads as a dataset.
 pub fn dataset_artifact(store: &Store, path: &Path) -> anyhow::Result<Artifact> {
+    dataset_artifact_from(store, path, None)
+}
+
+/// As [`dataset_artifact`], recording the artifact that made the file (a collection or a
+/// recipe) so that `store gc` keeps it with the dataset.
+pub fn dataset_artifact_from(
+    store: &Store,
+    path: &Path,
+    source: Option<&Artifact>,
+) -> anyhow::Result<Artifact> {
     let bytes = std::fs::read(path).with_context(|| format!("{}", path.display()))?;
-    let spec = dataset_spec(&bytes)?;
+    let mut spec = dataset_spec(&bytes)?;
+    if let Some(s) = source {
+        spec = spec.made_from(s.key());
+    }
     let (artifact, _) = store.get_or_make(&spec, |dir| -> anyhow::Result<Value> {
         let ds = cobimo_data::read_parquet(path)?;
-        std::fs::write(dir.join(DATASET_FILE), &bytes)?;
+        let copy = dir.join(DATASET_FILE);
+        std::fs::write(&copy, &bytes).with_context(|| format!("{}", copy.display()))?;
         Ok(serde_json::json!({
             "rows": ds.len(),
             "env": ds.meta.env,

@@ -5,6 +5,7 @@
 use std::path::Path;
 
 use anyhow::{Context, bail};
+use cobimo_check::{Validate, rule};
 use cobimo_cql::{
     CheckpointRecord, Cql, CqlConfig, EnvStep, Interaction, OfflineLearner, OnlineConfig,
     pick_medium, train_online,
@@ -54,13 +55,16 @@ impl Interaction for EnvInteraction {
 
 /// How a behaviour policy is trained: the online schedule, the evaluation, SAC's config
 /// (fields given in a config file override [`sac_config`], not CQL's defaults).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BehaviourConfig {
+    #[garde(dive)]
     pub online: OnlineConfig,
     /// 10 — episodes per checkpoint evaluation.
+    #[garde(custom(rule::at_least(1)))]
     pub eval_episodes: usize,
     #[serde(deserialize_with = "sac_with_overrides")]
+    #[garde(dive)]
     pub sac: CqlConfig,
 }
 
@@ -74,16 +78,18 @@ impl Default for BehaviourConfig {
     }
 }
 
-/// A `sac` table as overrides of [`sac_config`] (unknown fields stay errors).
+/// A `sac` table as overrides of [`sac_config`] (unknown fields stay errors). Merged as
+/// TOML, which keeps a NaN for the checks to name.
 fn sac_with_overrides<'de, D: serde::Deserializer<'de>>(d: D) -> Result<CqlConfig, D::Error> {
-    let given = serde_json::Value::deserialize(d)?;
-    let mut base = serde_json::to_value(sac_config()).map_err(serde::de::Error::custom)?;
-    if let (Some(b), Some(g)) = (base.as_object_mut(), given.as_object()) {
+    use serde::de::Error;
+    let given = toml::Value::deserialize(d)?;
+    let mut base = toml::Value::try_from(sac_config()).map_err(D::Error::custom)?;
+    if let (Some(b), Some(g)) = (base.as_table_mut(), given.as_table()) {
         for (k, v) in g {
             b.insert(k.clone(), v.clone());
         }
     }
-    serde_json::from_value(base).map_err(serde::de::Error::custom)
+    base.try_into().map_err(D::Error::custom)
 }
 
 /// The checkpoints of a behaviour run, and D4RL's picks among them.

@@ -2,6 +2,7 @@
 //! conservative bidirectional rollouts, keyed by the rollout config and the five inputs.
 
 use anyhow::Context;
+use cobimo_check::Validate;
 use cobimo_cvae::{Cvae, CvaeConfig};
 use cobimo_env::{NeverTerminal, Termination};
 use cobimo_models::{Direction, Ensemble, EnsembleConfig};
@@ -17,11 +18,14 @@ use crate::components::{train_cvae, train_dynamics};
 
 /// Everything a buffer depends on besides the data and the seed; `--set` paths start with
 /// `dynamics.`, `cvae.` or `rollout.`.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BufferJob {
+    #[garde(dive)]
     pub dynamics: EnsembleConfig,
+    #[garde(dive)]
     pub cvae: CvaeConfig,
+    #[garde(dive)]
     pub rollout: RolloutConfig,
 }
 
@@ -171,6 +175,9 @@ pub fn buffer_from(
     )?;
     let rseed = spec.seed;
     let dev = cobimo_nn::device(device)?;
+    let (meta, rows) = cobimo_data::read_parquet_meta(&dataset.path(DATASET_FILE))?;
+    cobimo_rollout::check_buffer_fits(rollout, rows, meta.obs_dim, meta.act_dim)
+        .map_err(anyhow::Error::msg)?;
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
             let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
@@ -186,6 +193,17 @@ pub fn buffer_from(
                 stats.starts,
                 stats.model_queries as f64 / secs
             );
+            for (dir, st) in [("forward", &stats.forward), ("backward", &stats.backward)] {
+                let e = &st.ended;
+                tracing::info!(
+                    "buffer, {dir}: {} transitions; candidates ended by {} non-finite, {} out-of-range and {} terminal states, {} at terminal transitions",
+                    st.transitions,
+                    e.non_finite,
+                    e.out_of_range,
+                    e.terminal_state,
+                    e.terminal
+                );
+            }
             Ok(json!({ "stats": stats, "rows": buffer.len(), "model_transitions_per_s": stats.model_queries as f64 / secs }))
         })
         .context("making the model buffer")?;

@@ -5,7 +5,8 @@ use std::path::Path;
 
 use candle_core::Device;
 
-use anyhow::Context;
+use anyhow::{Context, bail};
+use cobimo_check::{Validate, rule};
 use cobimo_cql::{
     Algo, AlgoConfig, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, IqlConfig, LoopConfig,
     OfflineLearner, Td3BcConfig, UnionSampler,
@@ -19,27 +20,40 @@ use crate::artifacts::{ArtifactKind, POLICY_SCHEMA, log_outcome, seed_label, tab
 
 /// The learner stage of a run: which algorithm, how long, how it samples D ∪ B, and each
 /// algorithm's own config (only the chosen one enters the artifact key).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
+    #[garde(skip)]
     pub algo: Algo,
     /// Gradient steps (1M at paper scale, CQL).
+    #[garde(custom(rule::at_least(1)))]
     pub steps: usize,
     /// None: uniform over D ∪ B (Algorithm 1 adds B to D; the paper's setting); Some(f):
     /// that fraction of real rows in every batch. The peers fix it: ROMI 0.9 real on
     /// MuJoCo and 0.5–0.7 on maze2d, CABI 0.7, MOPO and COMBO 0.05 and 0.5.
+    #[garde(inner(custom(rule::fraction)))]
     pub real_ratio: Option<f64>,
     /// Evaluate every this many steps (0: only at the end), with `eval_episodes` episodes.
+    #[garde(skip)]
     pub eval_every: usize,
+    #[garde(custom(rule::at_least(1)))]
     pub eval_episodes: usize,
     /// Not part of the artifact key: they do not change the result.
+    #[garde(skip)]
     pub checkpoint_every: usize,
+    #[garde(custom(rule::at_least(1)))]
     pub log_every: usize,
+    #[garde(dive)]
     pub cql: CqlConfig,
+    #[garde(dive)]
     pub bcq: BcqConfig,
+    #[garde(dive)]
     pub bear: BearConfig,
+    #[garde(dive)]
     pub bc: BcConfig,
+    #[garde(dive)]
     pub td3bc: Td3BcConfig,
+    #[garde(dive)]
     pub iql: IqlConfig,
 }
 
@@ -104,14 +118,41 @@ pub fn evaluate(
     cobimo_eval::evaluate(env, &mut policy, episodes, seed)
 }
 
-fn eval_env(env: &str) -> Option<String> {
-    if cobimo_env::make(env).is_ok() {
-        Some(env.to_string())
-    } else {
-        tracing::warn!(
-            "environment '{env}' is not available in this build: the policy is trained but not evaluated"
+/// The environment a policy is evaluated in, checked against the data before the first
+/// update: one the caller names must exist in this build and have the data's dimensions;
+/// the data's own environment, where this build lacks it, means no evaluation (a warning).
+fn eval_env(given: Option<&str>, d: &cobimo_data::Dataset) -> anyhow::Result<Option<String>> {
+    let id = given.unwrap_or(&d.meta.env);
+    let env = match cobimo_env::make(id) {
+        Ok(env) => env,
+        Err(e) if given.is_some() => bail!("--env {id}: {e}"),
+        Err(_) => {
+            tracing::warn!(
+                "environment '{id}' is not available in this build: the policy is trained but not evaluated"
+            );
+            return Ok(None);
+        }
+    };
+    dims_match(env.as_ref(), d.obs_dim(), d.act_dim())?;
+    Ok(Some(id.to_string()))
+}
+
+fn dims_match(env: &dyn cobimo_env::Env, obs_dim: usize, act_dim: usize) -> anyhow::Result<()> {
+    let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
+    if (od, ad) != (obs_dim, act_dim) {
+        bail!(
+            "environment '{}' has {od}-dim observations and {ad}-dim actions, the data {obs_dim} and {act_dim}: evaluating there cannot work",
+            env.id()
         );
-        None
+    }
+    Ok(())
+}
+
+/// The data's environment, where this build has it, must have the data's dimensions.
+pub fn check_env_dims(env: &str, obs_dim: usize, act_dim: usize) -> anyhow::Result<()> {
+    match cobimo_env::make(env) {
+        Ok(e) => dims_match(e.as_ref(), obs_dim, act_dim),
+        Err(_) => Ok(()),
     }
 }
 
@@ -159,10 +200,10 @@ pub fn learn_policy(
             let b = buffer
                 .map(|b| cobimo_data::read_parquet(&table_file(b)))
                 .transpose()?;
-            let env = eval_env(env.unwrap_or(&d.meta.env));
+            let env = eval_env(env, &d)?;
             train(
                 store,
-                &key.to_string(),
+                &key,
                 &d,
                 b.as_ref(),
                 cfg,
@@ -192,7 +233,7 @@ fn data_max_action(d: &cobimo_data::Dataset) -> Vec<f32> {
 #[allow(clippy::too_many_arguments)]
 fn train(
     store: &Store,
-    key: &str,
+    key: &cobimo_store::Key,
     d: &cobimo_data::Dataset,
     b: Option<&cobimo_data::Dataset>,
     cfg: &LearnerConfig,
@@ -208,7 +249,7 @@ fn train(
         || sampler.state_norm(),
         cfg.steps as u64,
     );
-    let work = store.root().join(".checkpoints").join(key);
+    let work = store.checkpoint_dir(key);
     let eval_seed = derive_seed(seed, seed_label::EVAL) % 1_000_000;
     let episodes = cfg.eval_episodes;
     let mut hook = |l: &mut dyn OfflineLearner| -> Result<EvalPoint, String> {
@@ -236,7 +277,8 @@ fn train(
     let updates_per_s = made as f64 / started.elapsed().as_secs_f64();
     let learner = trained.learner.as_mut();
     cobimo_cql::save(learner, out)?;
-    std::fs::copy(&trained.metrics, out.join("metrics.jsonl"))?;
+    let metrics = out.join("metrics.jsonl");
+    std::fs::copy(&trained.metrics, &metrics).with_context(|| format!("{}", metrics.display()))?;
     let final_eval = match env {
         Some(env) => serde_json::to_value(evaluate(learner, env, cfg.eval_episodes, eval_seed)?)?,
         None => Value::Null,
@@ -248,10 +290,9 @@ fn train(
         "final": final_eval,
         "best_score": trained.best,
     });
-    std::fs::write(
-        out.join("summary.json"),
-        serde_json::to_string_pretty(&summary)?,
-    )?;
+    let path = out.join("summary.json");
+    std::fs::write(&path, serde_json::to_string_pretty(&summary)?)
+        .with_context(|| format!("{}", path.display()))?;
     let _ = std::fs::remove_dir_all(&work);
     Ok(summary)
 }

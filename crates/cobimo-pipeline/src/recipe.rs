@@ -10,6 +10,7 @@
 //! medium-expert — medium and expert data concatenated.
 
 use anyhow::{Context, bail};
+use cobimo_check::{Validate, rule};
 use cobimo_data::{Dataset, read_parquet};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
@@ -36,21 +37,26 @@ pub enum DatasetKind {
 }
 
 /// A D4RL-style dataset recipe.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields)]
 pub struct RecipeConfig {
+    #[garde(custom(cobimo_env::check_id))]
     pub env: String,
+    #[garde(skip)]
     pub kind: DatasetKind,
     /// Transitions per collecting policy (D4RL: 1M; medium-expert holds twice this;
     /// medium-replay holds what the replay had up to the medium checkpoint).
+    #[garde(custom(rule::at_least(1)))]
     pub rows: usize,
     /// How the behaviour policy is trained (not used by `random`).
     #[serde(default)]
+    #[garde(dive)]
     pub behaviour: BehaviourConfig,
     /// The behaviour run's seed; unset, the run's own. D4RL trains one behaviour policy per
     /// environment: a grid over seeds that fixes this shares one behaviour run and collects
     /// each seed's rows from it (the rows still differ per seed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[garde(skip)]
     pub behaviour_seed: Option<u64>,
 }
 

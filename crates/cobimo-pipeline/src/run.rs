@@ -14,13 +14,13 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::artifacts::{
-    ArtifactKind, COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, dataset_spec, log_outcome,
-    seed_label,
+    ArtifactKind, COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, dataset_artifact_from,
+    dataset_spec, log_outcome, seed_label,
 };
 use crate::buffer::{ComponentArtifacts, buffer_from, buffer_spec};
 use crate::components::{cvae_spec, dynamics_spec, train_cvae, train_dynamics};
 use crate::config::RunConfig;
-use crate::policy::{learn_policy, policy_spec};
+use crate::policy::{check_env_dims, learn_policy, policy_spec};
 use crate::recipe::{DatasetKind, behaviour_spec, make_behaviour, make_recipe, recipe_spec};
 
 fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
@@ -71,6 +71,18 @@ impl Stage {
     /// starts at the dataset).
     pub fn is_source(self) -> bool {
         matches!(self, Stage::Collect | Stage::Behaviour | Stage::Recipe)
+    }
+}
+
+/// A lookup for planning: a damaged artifact is one the run will remake (its maker moves it
+/// aside), so the plan counts it as missing instead of stopping.
+fn present(found: cobimo_store::Result<Option<Artifact>>) -> anyhow::Result<Option<Artifact>> {
+    match found {
+        Err(e) if e.is_damage() => {
+            tracing::warn!("{e}: it will be made again");
+            Ok(None)
+        }
+        other => Ok(other?),
     }
 }
 
@@ -141,7 +153,7 @@ fn stage_spec(
         Stage::Dataset => {
             let file = match (&cfg.data.path, source.and_then(|s| keys.get(&s))) {
                 (Some(p), _) => Some(p.clone()),
-                (None, Some(k)) => store.get(k)?.map(|a| a.path(DATASET_FILE)),
+                (None, Some(k)) => present(store.get(k))?.map(|a| a.path(DATASET_FILE)),
                 (None, None) => None,
             };
             match file {
@@ -207,14 +219,14 @@ fn make_stage(
         }
         Stage::Behaviour => make_behaviour(store, recipe(), seed, device)?,
         Stage::Recipe => make_recipe(store, recipe(), seed, made.get(&Stage::Behaviour))?,
-        Stage::Dataset => {
-            let file = match (&cfg.data.path, source) {
-                (Some(p), _) => p.clone(),
-                (None, Some(s)) => upstream(s).path(DATASET_FILE),
-                (None, None) => unreachable!("load_config requires a data source"),
-            };
-            dataset_artifact(store, &file)?
-        }
+        Stage::Dataset => match (&cfg.data.path, source) {
+            (Some(p), _) => dataset_artifact(store, p)?,
+            (None, Some(s)) => {
+                let from = upstream(s);
+                dataset_artifact_from(store, &from.path(DATASET_FILE), Some(from))?
+            }
+            (None, None) => unreachable!("load_config requires a data source"),
+        },
         Stage::Dynamics(d) => train_dynamics(
             store,
             upstream(Stage::Dataset),
@@ -253,6 +265,17 @@ fn make_stage(
     })
 }
 
+/// What can be known wrong once the dataset is there, before hours of training: a buffer
+/// this machine cannot hold, an evaluation environment of other dimensions than the data.
+fn preflight(cfg: &RunConfig, dataset: &Artifact) -> anyhow::Result<()> {
+    let (meta, rows) = cobimo_data::read_parquet_meta(&dataset.path(DATASET_FILE))?;
+    if cfg.use_buffer {
+        cobimo_rollout::check_buffer_fits(&cfg.rollout, rows, meta.obs_dim, meta.act_dim)
+            .map_err(anyhow::Error::msg)?;
+    }
+    check_env_dims(&meta.env, meta.obs_dim, meta.act_dim)
+}
+
 /// The dataset file of a run: made into the store by its source stages, or the given file.
 pub fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
     if let Some(p) = &cfg.data.path {
@@ -287,7 +310,7 @@ pub fn plan(store: &Store, cfg: &RunConfig) -> anyhow::Result<Vec<PlanRow>> {
     for stage in list {
         let spec = stage_spec(store, cfg, stage, &keys, source)?;
         let cached = match &spec {
-            Some(s) => store.lookup(s)?.is_some(),
+            Some(s) => present(store.lookup(s))?.is_some(),
             None => false,
         };
         // Keys follow from specs, but the dataset's is its content's: `stage_spec` knows it
@@ -367,6 +390,9 @@ pub fn run(store: &Store, cfg: &RunConfig) -> anyhow::Result<Finished> {
     let mut records = Vec::new();
     for stage in list {
         let artifact = make_stage(store, cfg, stage, &made, source)?;
+        if stage == Stage::Dataset {
+            preflight(cfg, &artifact)?;
+        }
         if !stage.is_source() {
             records.push(StageRecord {
                 name: stage.name(),

@@ -1,6 +1,30 @@
 //! The rollout configuration and the ablation variants.
 
+use cobimo_check::{Validate, rule};
 use serde::{Deserialize, Serialize};
+
+/// The most transitions a config may ask for (4.3e9, hundreds of GB at any dimension): a
+/// bound on typos. What this machine can hold is checked against the dataset's
+/// dimensions before any rollout ([`check_buffer_fits`]).
+pub const MAX_BUFFER_ROWS: usize = u32::MAX as usize;
+
+/// k1 (forward) and k2 (backward), as far as the variant uses them, must make at least one step.
+fn makes_steps(cfg: &RolloutConfig) -> impl FnOnce(&usize, &()) -> garde::Result + '_ {
+    move |_, _| {
+        let k1 = if cfg.variant.forward() { cfg.k1 } else { 0 };
+        let k2 = if cfg.variant.backward() { cfg.k2 } else { 0 };
+        if k1 + k2 > 0 {
+            Ok(())
+        } else {
+            Err(garde::Error::new(format!(
+                "variant {} with k1 = {} and k2 = {} makes no transitions",
+                cfg.variant.as_str(),
+                cfg.k1,
+                cfg.k2
+            )))
+        }
+    }
+}
 
 /// The paper's method and its ablations (§5.2), one field apart.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -51,27 +75,35 @@ impl std::str::FromStr for Variant {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct RolloutConfig {
+    #[garde(skip)]
     pub variant: Variant,
     /// 5 — forward steps (paper §C.3; 1 for walker2d).
+    #[garde(custom(makes_steps(self)))]
     pub k1: usize,
     /// 5 — backward steps (paper §C.3; 1 for walker2d).
+    #[garde(skip)]
     pub k2: usize,
     /// 5 — candidates C per direction (paper §C.3); `bimo` uses 1.
+    #[garde(custom(rule::at_least(1)))]
     pub candidates: usize,
     /// Transitions in the buffer, N; none means |D| (the paper gives no N).
+    #[garde(inner(custom(rule::between(1, MAX_BUFFER_ROWS))))]
     pub size: Option<usize>,
     /// 1 — samples of ŝ per step estimating the expectation in eq. 7/14. One sample is what
     /// Algorithm 4 computes (one reconstruction per candidate), and it keeps the
     /// reconstruction queries equal in number to the rollout steps.
+    #[garde(custom(rule::at_least(1)))]
     pub recon_samples: usize,
     /// 10000 — start states advanced together as one batch (× candidates rows).
+    #[garde(custom(rule::at_least(1)))]
     pub batch_starts: usize,
     /// 0.1 — a backward state is invalid if any dimension leaves the dataset's range by more
     /// than this fraction of that range (the paper says nothing of termination; impossible
     /// states end a backward rollout as terminal ones end a forward one).
+    #[garde(custom(rule::non_negative))]
     pub range_margin: f32,
 }
 
@@ -106,7 +138,48 @@ impl RolloutConfig {
         if self.variant == Variant::Bimo {
             1
         } else {
-            self.candidates.max(1)
+            self.candidates
         }
     }
+}
+
+/// Bytes a buffer of `rows` transitions needs while it is made: its columns twice (the
+/// rows collected, then the table written) with the per-row bookkeeping (direction,
+/// offsets, origin, candidate, member, trajectory). An estimate to refuse a size no machine
+/// holds before any component is trained, not an exact account.
+pub fn buffer_bytes(rows: usize, obs_dim: usize, act_dim: usize) -> u64 {
+    let floats = (2 * obs_dim + act_dim + 2) as u64;
+    rows as u64 * 2 * (floats * 4 + 85)
+}
+
+/// Refuses a buffer size this machine cannot hold (with the estimate), where the memory
+/// available is known (Linux's `MemAvailable`).
+pub fn check_buffer_fits(
+    cfg: &RolloutConfig,
+    data_rows: usize,
+    obs_dim: usize,
+    act_dim: usize,
+) -> Result<(), String> {
+    let rows = cfg.size.unwrap_or(data_rows);
+    let need = buffer_bytes(rows, obs_dim, act_dim);
+    match available_memory() {
+        Some(have) if need > have => Err(format!(
+            "rollout.size: a buffer of {rows} rows needs about {} and this machine has {} available",
+            gib(need),
+            gib(have)
+        )),
+        _ => Ok(()),
+    }
+}
+
+fn gib(bytes: u64) -> String {
+    format!("{:.1} GiB", bytes as f64 / (1u64 << 30) as f64)
+}
+
+/// `MemAvailable` of /proc/meminfo in bytes, where there is one.
+fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
 }

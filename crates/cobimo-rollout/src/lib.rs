@@ -19,5 +19,8 @@
 pub mod config;
 pub mod rollout;
 
-pub use config::{RolloutConfig, Variant};
-pub use rollout::{Components, DirectionStats, Dynamics, Policy, RolloutStats, rollout, select};
+pub use config::{RolloutConfig, Variant, buffer_bytes, check_buffer_fits};
+pub use rollout::{
+    Components, DirectionStats, Dynamics, Endings, MAX_EMPTY_BATCHES, Policy, RolloutStats,
+    rollout, select,
+};

@@ -58,9 +58,35 @@ pub struct DirectionStats {
     /// Fraction of candidate steps not taken: cut by a terminal state (forward) or ended by
     /// an invalid state (backward).
     pub cut_fraction: f64,
+    /// How candidate rollouts ended before their k steps, one count per candidate:
+    /// a non-finite state or reward, a state outside the data's range (backward), a
+    /// terminal earlier state (backward), a terminal transition (forward, kept).
+    pub ended: Endings,
     pub reward_mean: f64,
     pub reward_std: f64,
 }
+
+/// Counts of the ways candidate rollouts end early.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Endings {
+    pub non_finite: usize,
+    pub out_of_range: usize,
+    pub terminal_state: usize,
+    pub terminal: usize,
+}
+
+impl Endings {
+    fn add(&mut self, o: &Endings) {
+        self.non_finite += o.non_finite;
+        self.out_of_range += o.out_of_range;
+        self.terminal_state += o.terminal_state;
+        self.terminal += o.terminal;
+    }
+}
+
+/// Batches in a row without one valid transition before the rollouts give up: each retry
+/// draws new start states.
+pub const MAX_EMPTY_BATCHES: usize = 10;
 
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 pub struct RolloutStats {
@@ -72,6 +98,9 @@ pub struct RolloutStats {
     pub backward: DirectionStats,
     /// Every model query: candidate steps plus reconstruction queries, both directions.
     pub model_queries: usize,
+    /// Rows asked for but not made: the rollouts gave up after [`MAX_EMPTY_BATCHES`]
+    /// batches in a row without a valid transition (0 when the buffer is full).
+    pub shortfall: usize,
 }
 
 /// One direction's candidates for R = starts · C rows, step t = 0..k.
@@ -92,6 +121,7 @@ struct Branch {
     terminal: Vec<bool>,
     /// Mean reconstruction error of each row (∞ when it has no transition).
     error: Vec<f64>,
+    ended: Endings,
 }
 
 fn finite(x: &[f32]) -> bool {
@@ -152,6 +182,7 @@ fn grow(
         len: vec![0; rows],
         terminal: vec![false; rows],
         error: vec![f64::INFINITY; rows],
+        ended: Endings::default(),
     };
     let mut alive = vec![true; rows];
     for t in 0..k {
@@ -168,11 +199,13 @@ fn grow(
             let act = &a[r * ad..(r + 1) * ad];
             if forward {
                 if !finite(s2) || !next.rewards[r].is_finite() {
+                    br.ended.non_finite += 1;
                     alive[r] = false;
                     continue;
                 }
                 br.len[r] = t + 1;
                 if termination.is_terminal(s, act, s2) {
+                    br.ended.terminal += 1;
                     br.terminal[r] = true;
                     alive[r] = false;
                 }
@@ -183,11 +216,18 @@ fn grow(
                     .iter()
                     .zip(bounds.0.iter().zip(&bounds.1))
                     .all(|(v, (lo, hi))| v >= lo && v <= hi);
-                if !finite(s2)
-                    || !next.rewards[r].is_finite()
-                    || !in_box
-                    || termination.state_is_terminal(s2)
-                {
+                let ended = &mut br.ended;
+                let cut = if !finite(s2) || !next.rewards[r].is_finite() {
+                    Some(&mut ended.non_finite)
+                } else if !in_box {
+                    Some(&mut ended.out_of_range)
+                } else if termination.state_is_terminal(s2) {
+                    Some(&mut ended.terminal_state)
+                } else {
+                    None
+                };
+                if let Some(count) = cut {
+                    *count += 1;
                     alive[r] = false;
                     continue;
                 }
@@ -298,28 +338,18 @@ pub fn rollout(
         if v.forward() { cfg.k1 } else { 0 },
         if v.backward() { cfg.k2 } else { 0 },
     );
-    if k1 + k2 == 0 {
-        return Err(cobimo_models::ModelError::Config {
-            field: "k1".into(),
-            what: format!(
-                "variant {} with k1 = {} and k2 = {} makes no transitions",
-                v.as_str(),
-                cfg.k1,
-                cfg.k2
-            ),
-        });
-    }
+    cobimo_check::check(cfg, &cobimo_check::Origin::flags(&[]))?;
     let bounds = valid_box(ds, cfg.range_margin);
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut out = Rows::default();
     let mut stats = RolloutStats::default();
     let (mut fsum, mut bsum) = (Sums::default(), Sums::default());
     let mut trajectory = 0i64;
-    while out.r.len() < target {
+    let mut empty_batches = 0;
+    while out.r.len() < target && empty_batches < MAX_EMPTY_BATCHES {
         // No more starts than the rows still missing need (full-length trajectories).
         let b = cfg
             .batch_starts
-            .max(1)
             .min((target - out.r.len()).div_ceil(k1 + k2));
         let origins: Vec<usize> = (0..b).map(|_| rng.random_range(0..ds.len())).collect();
         let starts: Vec<f32> = origins
@@ -422,11 +452,41 @@ pub fn rollout(
             trajectory += 1;
         }
         stats.starts += b;
-        if out.r.len() == before {
-            return Err(cobimo_models::ModelError::NoValidTransition);
-        }
+        empty_batches = if out.r.len() == before {
+            empty_batches + 1
+        } else {
+            0
+        };
     }
-    let n = target;
+    let n = out.r.len().min(target);
+    let why = || {
+        let e = |s: &Sums| {
+            let x = &s.ended;
+            format!(
+                "{} non-finite, {} out of range, {} terminal states, {} terminal transitions",
+                x.non_finite, x.out_of_range, x.terminal_state, x.terminal
+            )
+        };
+        format!(
+            "candidate endings over {} starts: forward {}; backward {}",
+            stats.starts,
+            e(&fsum),
+            e(&bsum)
+        )
+    };
+    if n == 0 {
+        return Err(cobimo_models::ModelError::NoValidTransition {
+            batches: empty_batches,
+            why: why(),
+        });
+    }
+    if n < target {
+        tracing::warn!(
+            "rollouts gave up after {empty_batches} batches in a row without a valid transition: the buffer holds {n} of the {target} rows asked for ({})",
+            why()
+        );
+        stats.shortfall = target - n;
+    }
     stats.trajectories = out.trajectory[n - 1] as usize + 1;
     for (dir, sums, st) in [
         ("forward", &fsum, &mut stats.forward),
@@ -517,6 +577,7 @@ struct Sums {
     chosen_count: usize,
     steps_taken: usize,
     steps_possible: usize,
+    ended: Endings,
 }
 
 impl Sums {
@@ -529,6 +590,7 @@ impl Sums {
             self.steps_taken += br.len[r];
         }
         self.steps_possible += br.rows * br.k;
+        self.ended.add(&br.ended);
     }
     fn chosen(&mut self, e: f64) {
         self.chosen_error += e;
@@ -547,6 +609,7 @@ impl Sums {
             recon_error_chosen: self.chosen_error / self.chosen_count.max(1) as f64,
             recon_error_all: self.all_error / self.all_count.max(1) as f64,
             cut_fraction: 1.0 - self.steps_taken as f64 / self.steps_possible.max(1) as f64,
+            ended: self.ended,
             reward_mean: mean,
             reward_std: var.sqrt(),
         }

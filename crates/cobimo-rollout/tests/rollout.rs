@@ -368,12 +368,15 @@ fn invalid_backward_states_are_never_written() {
         range_margin: 0.0,
         ..Default::default()
     };
-    let (buf, _) = run(&ds, &Shift(1.0), &Shift(-1.0), &NeverTerminal, &cfg);
+    let (buf, stats) = run(&ds, &Shift(1.0), &Shift(-1.0), &NeverTerminal, &cfg);
     assert_eq!(i64s(&buf, "offset"), vec![-2, -1, -2, -1]);
+    // Each of the two candidates ended out of range at its third step.
+    assert_eq!(stats.backward.ended.out_of_range, 2);
+    assert_eq!(stats.backward.ended.non_finite, 0);
     assert!(buf.observations.chunks(2).all(|s| s[0] >= -2.05));
     // A state the environment calls terminal ends the branch too: below −1.5 is terminal.
     let wide = origin_data(-10.0);
-    let (buf, _) = run(
+    let (buf, stats) = run(
         &wide,
         &Shift(1.0),
         &Shift(-1.0),
@@ -385,7 +388,9 @@ fn invalid_backward_states_are_never_written() {
         },
     );
     assert_eq!(i64s(&buf, "offset"), vec![-1, -1]);
-    // Non-finite predictions are invalid: nothing can be written, which is an error.
+    assert_eq!(stats.backward.ended.terminal_state, 2);
+    // Non-finite predictions are invalid: batch after batch (each from new starts) writes
+    // nothing, which is an error that says how the candidates ended.
     let comps = Components {
         forward_model: &Shift(1.0),
         backward_model: &Shift(f32::NAN),
@@ -393,8 +398,54 @@ fn invalid_backward_states_are_never_written() {
         backward_policy: &Fixed(false),
         termination: &NeverTerminal,
     };
-    let err = rollout(&wide, &comps, &cfg, 0).unwrap_err();
-    assert!(err.to_string().contains("no valid transition"), "{err}");
+    let err = rollout(&wide, &comps, &cfg, 0).unwrap_err().to_string();
+    assert!(
+        err.contains("no valid transition in 10 batches in a row")
+            && err.contains("backward 10 non-finite"),
+        "{err}"
+    );
+}
+
+/// Finite predictions for the first `good` calls, NaN after.
+struct Failing {
+    good: usize,
+    calls: std::cell::Cell<usize>,
+}
+
+impl Dynamics for Failing {
+    fn sample(&self, states: &[f32], actions: &[f32], rng: &mut ChaCha8Rng) -> Result<Sample> {
+        let n = self.calls.get();
+        self.calls.set(n + 1);
+        let mut out = Shift(-1.0).sample(states, actions, rng)?;
+        if n >= self.good {
+            out.states.iter_mut().for_each(|x| *x = f32::NAN);
+        }
+        Ok(out)
+    }
+}
+
+#[test]
+fn rollouts_that_stop_producing_leave_a_shorter_buffer() {
+    // Backward only, one step, one candidate: the first batch (one model call, then one
+    // reconstruction) writes its rows; every later one writes none.
+    let ds = origin_data(-10.0);
+    let cfg = RolloutConfig {
+        variant: Variant::BackwardOnly,
+        k2: 1,
+        candidates: 1,
+        size: Some(50),
+        batch_starts: 10,
+        range_margin: 0.0,
+        ..Default::default()
+    };
+    let failing = Failing {
+        good: 1,
+        calls: std::cell::Cell::new(0),
+    };
+    let (buf, stats) = run(&ds, &Shift(1.0), &failing, &NeverTerminal, &cfg);
+    assert_eq!(buf.len(), 10);
+    assert_eq!(stats.shortfall, 40);
+    assert_eq!(stats.starts, 10 * (1 + cobimo_rollout::MAX_EMPTY_BATCHES));
 }
 
 #[test]

@@ -17,6 +17,10 @@ pub enum StoreError {
         #[source]
         source: serde_json::Error,
     },
+    #[error(
+        "{path}: an artifact folder without its manifest.json (an interrupted copy, or the manifest was deleted)"
+    )]
+    NoManifest { path: PathBuf },
     #[error("artifact {key} is corrupted: {path}: {what}")]
     Corrupt {
         key: String,
@@ -37,6 +41,20 @@ pub enum StoreError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+}
+
+impl StoreError {
+    /// Whether the error is damage to an artifact on disk (a changed or missing file, a bad
+    /// or missing manifest): what a maker repairs by moving the artifact aside and making
+    /// it again.
+    pub fn is_damage(&self) -> bool {
+        matches!(
+            self,
+            StoreError::Corrupt { .. }
+                | StoreError::Manifest { .. }
+                | StoreError::NoManifest { .. }
+        )
+    }
 }
 
 pub type Result<T> = std::result::Result<T, StoreError>;

@@ -85,6 +85,9 @@ pub struct Spec {
     /// Sorted and deduplicated on construction, so input order never changes the key.
     pub inputs: Vec<Key>,
     pub seed: u64,
+    /// Artifacts this one was made from that are not part of its key (a dataset is keyed by
+    /// its content, yet came from a recipe): `gc` keeps them with it.
+    pub made_from: Vec<Key>,
 }
 
 impl Spec {
@@ -102,6 +105,7 @@ impl Spec {
             config,
             inputs: Vec::new(),
             seed,
+            made_from: Vec::new(),
         })
     }
 
@@ -110,6 +114,14 @@ impl Spec {
         self.inputs.push(key);
         self.inputs.sort();
         self.inputs.dedup();
+        self
+    }
+
+    /// Records an artifact this one was made from, outside the key.
+    pub fn made_from(mut self, key: Key) -> Self {
+        self.made_from.push(key);
+        self.made_from.sort();
+        self.made_from.dedup();
         self
     }
 

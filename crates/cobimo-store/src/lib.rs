@@ -35,4 +35,7 @@ pub mod store;
 pub use error::{Result, StoreError};
 pub use key::{KEY_VERSION, Key, Spec, canonical_json, derive_seed};
 pub use manifest::{FileEntry, MANIFEST, Manifest};
-pub use store::{Artifact, GcReport, KeyLock, Outcome, Problem, Store, VerifyReport, write_atomic};
+pub use store::{
+    Artifact, CHECKSUMS_FILE, GcReport, KeyLock, Outcome, Problem, Store, VerifyReport,
+    verify_checksums, write_atomic, write_checksums,
+};

@@ -29,6 +29,9 @@ pub struct Manifest {
     pub schema: u32,
     pub config: Value,
     pub inputs: Vec<Key>,
+    /// What it was made from outside its key (see `Spec::made_from`); `gc` keeps these too.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub made_from: Vec<Key>,
     pub seed: u64,
     /// Relative paths ('/'-separated) to their hashes.
     pub files: BTreeMap<String, FileEntry>,

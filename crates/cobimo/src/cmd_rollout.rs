@@ -52,7 +52,6 @@ impl RolloutCmd {
         r.size = self.size.or(r.size);
         r.variant = self.variant.unwrap_or(r.variant);
         let job = with_overrides(&job, &self.stage.sets)?;
-        job.dynamics.validate()?;
         let buffer = make_buffer(
             &store,
             &dataset_artifact(&store, &self.data)?,

@@ -21,10 +21,13 @@ pub enum StoreCmd {
     Show { key: String },
     /// Re-hash every file of every artifact; exits non-zero naming each corrupted file.
     Verify,
-    /// Delete artifacts not reachable from the kept keys, and abandoned temporary folders.
+    /// Delete artifacts not reachable from the kept keys, abandoned temporary folders, stray
+    /// folders without a manifest, and checkpoints of finished (or, with --keep, unkept)
+    /// policies.
     Gc {
         /// Keep this artifact and everything it was made from (repeatable). Without any,
-        /// only abandoned temporary folders and trash are removed.
+        /// only leftovers are removed (temporary folders, trash, strays, finished
+        /// policies' checkpoints).
         #[arg(long = "keep")]
         keep: Vec<String>,
         /// Say what would be deleted, delete nothing.
@@ -60,8 +63,19 @@ impl StoreCmd {
                         );
                     }
                 }
+                let strays = store.strays()?;
                 if !json {
-                    println!("{} artifacts in {}", manifests.len(), root.display());
+                    for dir in &strays {
+                        println!(
+                            "stray        {}  (no readable manifest.json: not an artifact; remade by the next run that needs it, removed by `store gc`)",
+                            dir.display()
+                        );
+                    }
+                    let also = match strays.len() {
+                        0 => String::new(),
+                        n => format!(" and {n} stray folders"),
+                    };
+                    println!("{} artifacts{also} in {}", manifests.len(), root.display());
                 }
             }
             StoreCmd::Show { key } => {
@@ -78,9 +92,10 @@ impl StoreCmd {
                     println!("CORRUPT {}: {}", p.path.display(), p.what);
                 }
                 println!(
-                    "{} artifacts, {} files checked, {} problems",
+                    "{} artifacts, {} files and {} checkpoints checked, {} problems",
                     report.artifacts,
                     report.files,
+                    report.checkpoints,
                     report.problems.len()
                 );
                 if !report.problems.is_empty() {

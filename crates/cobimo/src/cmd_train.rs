@@ -38,7 +38,6 @@ impl TrainCmd {
             TrainCmd::Dynamics(c) => {
                 let config: EnsembleConfig =
                     with_overrides(&EnsembleConfig::default(), &c.stage.sets)?;
-                config.validate()?;
                 let a = train_dynamics(
                     &store,
                     &dataset_artifact(&store, &c.data)?,

@@ -118,7 +118,10 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     // A panic is a bug; still, say it in one line rather than with a backtrace.
     std::panic::set_hook(Box::new(|info| {
-        eprintln!("error: internal error (a bug in cobimo): {info}");
+        // A decoder's panic on a damaged file becomes that file's error instead.
+        if !cobimo_data::panic_is_guarded() {
+            eprintln!("error: internal error (a bug in cobimo): {info}");
+        }
     }));
     let filter = tracing_subscriber::EnvFilter::try_new(&cli.log_level)
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));

@@ -1,51 +1,76 @@
 //! BEAR's config: its defaults and where each comes from.
 
+use cobimo_check::{Validate, rule};
 use serde::{Deserialize, Serialize};
 
 use crate::mmd::MmdKernel;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BearConfig {
     /// [256, 256] — actor and critics (d3rlpy's default encoder).
+    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
     /// [750, 750] — the behaviour CVAE (BEAR's code, after BCQ).
+    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub vae_hidden: Vec<usize>,
+    #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    #[garde(custom(rule::positive))]
     pub critic_lr: f64,
+    #[garde(custom(rule::positive))]
     pub vae_lr: f64,
+    #[garde(custom(rule::positive))]
     pub temperature_lr: f64,
+    #[garde(custom(rule::positive))]
     pub multiplier_lr: f64,
     /// 1.0 — initial SAC temperature and initial Lagrange multiplier (d3rlpy).
+    #[garde(custom(rule::positive))]
     pub initial_temperature: f64,
+    #[garde(custom(rule::positive))]
     pub initial_multiplier: f64,
     /// 0.05 — the MMD threshold ε (d3rlpy's `alpha_threshold`).
+    #[garde(custom(rule::non_negative))]
     pub mmd_threshold: f64,
+    #[garde(skip)]
     pub mmd_kernel: MmdKernel,
     /// 20 — kernel width σ (d3rlpy, for the Laplacian kernel).
+    #[garde(custom(rule::positive))]
     pub mmd_sigma: f64,
     /// 4 — samples from actor and imitator per state in the MMD estimate (d3rlpy).
+    #[garde(custom(rule::at_least(1)))]
     pub mmd_samples: usize,
     /// 10 — actor samples per next state for the target (d3rlpy).
+    #[garde(custom(rule::at_least(1)))]
     pub target_samples: usize,
     /// 100 — candidates per state when acting; the one of highest Q1 is taken (d3rlpy).
+    #[garde(custom(rule::at_least(1)))]
     pub act_samples: usize,
     /// 0.75 — weight of the minimum in the target's mix of the twin critics.
+    #[garde(custom(rule::fraction))]
     pub lambda: f64,
+    #[garde(custom(rule::fraction))]
     pub gamma: f64,
+    #[garde(custom(rule::fraction))]
     pub tau: f64,
+    #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// 0.5 (BCQ's CVAE).
+    #[garde(custom(rule::non_negative))]
     pub kl_weight: f64,
     /// 40000 — steps in which the actor minimises only the constraint (d3rlpy).
+    #[garde(skip)]
     pub warmup_steps: u64,
     /// Target entropy; none means −|A| (SAC).
+    #[garde(inner(custom(rule::finite)))]
     pub target_entropy: Option<f64>,
     /// Action bounds m; none means 1 per dimension.
+    #[garde(inner(inner(custom(rule::positive))))]
     pub max_action: Option<Vec<f32>>,
     /// Tests only: update through candle's autograd on the CPU too, to check the host
     /// passes against it. Never serialised, so never in a key.
     #[serde(skip)]
+    #[garde(skip)]
     pub autograd: bool,
 }
 

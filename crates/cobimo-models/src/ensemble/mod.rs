@@ -131,7 +131,7 @@ impl Ensemble {
         seed: u64,
         device: &Device,
     ) -> Result<Ensemble> {
-        config.validate()?;
+        config.check()?;
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let mut m = Self::new_untrained((obs_dim, act_dim), direction, config, &mut rng, device)?;
         m.elites = (0..config.elites).collect();

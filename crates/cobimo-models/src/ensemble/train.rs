@@ -56,7 +56,7 @@ impl Ensemble {
         seed: u64,
         device: &Device,
     ) -> Result<Ensemble> {
-        config.validate()?;
+        config.check()?;
         let n = ds.len();
         if n < 2 {
             return Err(ModelError::Dims(format!(
@@ -135,6 +135,14 @@ impl Ensemble {
                 loss_sum += model.train_step(&xb, &yb, &mut opt, &mut tape)? as f64;
             }
             let (mse, nll) = model.holdout(&x_hold, &y_hold)?;
+            let train_loss = loss_sum / batches as f64;
+            if !train_loss.is_finite() || !nll.is_finite() || mse.iter().any(|m| !m.is_finite()) {
+                return Err(ModelError::Diverged(format!(
+                    "the {} ensemble diverged in epoch {}: train loss {train_loss}, holdout nll {nll} (a smaller learning_rate, or check the data's scale)",
+                    direction.as_str(),
+                    epoch + 1
+                )));
+            }
             // MBPO's _save_best: a member whose holdout MSE improved by more than the
             // threshold (relative) keeps these weights.
             let mut updated = false;
@@ -154,7 +162,7 @@ impl Ensemble {
             since_update = if updated { 0 } else { since_update + 1 };
             model.report.curve.push(EpochRecord {
                 epoch,
-                train_loss: loss_sum / batches as f64,
+                train_loss,
                 holdout_nll: nll,
                 holdout_mse: mse.clone(),
             });
@@ -166,7 +174,7 @@ impl Ensemble {
                 "{} ensemble epoch {}: train loss {:.4}, holdout nll {nll:.4}, best member mse {:.5}, {since_update} epochs without improvement",
                 direction.as_str(),
                 epoch + 1,
-                loss_sum / batches as f64,
+                train_loss,
                 mse.iter().copied().fold(f64::INFINITY, f64::min)
             );
             epoch += 1;
@@ -176,6 +184,12 @@ impl Ensemble {
             if since_update > config.early_stop_epochs {
                 break;
             }
+        }
+        if snapshot.iter().flatten().any(|w| !w.is_finite()) {
+            return Err(ModelError::Diverged(format!(
+                "the {} ensemble's weights are not finite after {epoch} epochs",
+                direction.as_str()
+            )));
         }
         model.set_host_weights(&snapshot)?;
         model.report.train_rows = n_train;
@@ -187,6 +201,12 @@ impl Ensemble {
         model.report.best_holdout_mse = best;
         // Elites: least model error of sampled predictions (eq. 38/39) on the holdout split.
         let errors = model.model_error(&x_hold, &y_hold, &mut rng)?;
+        if errors.iter().any(|x| !x.is_finite()) {
+            return Err(ModelError::Diverged(format!(
+                "the {} ensemble's model error on the holdout is not finite",
+                direction.as_str()
+            )));
+        }
         let mut order: Vec<usize> = (0..e).collect();
         order.sort_by(|&a, &b| errors[a].total_cmp(&errors[b]).then(a.cmp(&b)));
         model.elites = order[..config.elites].to_vec();

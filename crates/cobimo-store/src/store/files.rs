@@ -14,8 +14,14 @@ use super::maintain::Problem;
 
 pub(super) fn read_manifest(dir: &Path) -> Result<Manifest> {
     let path = dir.join(MANIFEST);
-    let text = fs::read_to_string(&path).at(&path)?;
-    serde_json::from_str(&text).map_err(|source| StoreError::Manifest { path, source })
+    if !path.exists() && dir.is_dir() {
+        return Err(StoreError::NoManifest {
+            path: dir.to_path_buf(),
+        });
+    }
+    // Bytes, not text: a manifest that is no longer UTF-8 is damage, not an I/O failure.
+    let bytes = fs::read(&path).at(&path)?;
+    serde_json::from_slice(&bytes).map_err(|source| StoreError::Manifest { path, source })
 }
 
 pub(super) fn check_files(dir: &Path, m: &Manifest) -> Result<()> {

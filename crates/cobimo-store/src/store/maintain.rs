@@ -5,7 +5,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use crate::error::{IoContext, Result};
+use crate::error::{IoContext, Result, StoreError};
 use crate::key::Key;
 use crate::manifest::MANIFEST;
 
@@ -23,6 +23,8 @@ pub struct Problem {
 pub struct VerifyReport {
     pub artifacts: usize,
     pub files: usize,
+    /// Learners' checkpoints checked against their hashes.
+    pub checkpoints: usize,
     pub problems: Vec<Problem>,
 }
 
@@ -30,7 +32,8 @@ pub struct VerifyReport {
 pub struct GcReport {
     pub kept: Vec<(String, Key)>,
     pub removed: Vec<(String, Key)>,
-    /// Abandoned temporary folders and trashed artifacts.
+    /// Abandoned temporary folders, trashed artifacts, folders without a manifest, and
+    /// checkpoints whose policy is made (or, with kept keys, not kept).
     pub leftovers: Vec<PathBuf>,
     pub dry_run: bool,
 }
@@ -46,7 +49,10 @@ impl Store {
                 Err(e) => {
                     report.problems.push(Problem {
                         path: dir.join(MANIFEST),
-                        what: e.to_string(),
+                        what: match e {
+                            StoreError::NoManifest { .. } => "no manifest.json: not an artifact (remade by the next run that needs it; `store gc` removes it)".into(),
+                            e => e.to_string(),
+                        },
                     });
                     continue;
                 }
@@ -66,7 +72,37 @@ impl Store {
             report.files += manifest.files.len();
             report.problems.extend(file_problems(&dir, &manifest));
         }
+        for (_, dir) in self.checkpoint_dirs()? {
+            let Ok(name) = fs::read_to_string(dir.join("latest")) else {
+                continue;
+            };
+            report.checkpoints += 1;
+            let step = dir.join(name.trim());
+            if let Err(what) = verify_checksums(&step) {
+                report.problems.push(Problem {
+                    path: step,
+                    what: format!("checkpoint: {what} (the next run drops it and trains the learner from the start)"),
+                });
+            }
+        }
         Ok(report)
+    }
+
+    /// Every checkpoint folder, with the policy key its name is.
+    fn checkpoint_dirs(&self) -> Result<Vec<(Option<Key>, PathBuf)>> {
+        let base = self.root.join(CHECKPOINTS);
+        let mut out = Vec::new();
+        if let Ok(entries) = fs::read_dir(&base) {
+            for entry in entries {
+                let path = entry.at(&base)?.path();
+                if path.is_dir() {
+                    let key = path.file_name().and_then(|n| n.to_str()?.parse().ok());
+                    out.push((key, path));
+                }
+            }
+        }
+        out.sort();
+        Ok(out)
     }
 
     /// Removes every artifact not reachable from `roots` through manifests' inputs, and
@@ -76,6 +112,8 @@ impl Store {
             dry_run,
             ..Default::default()
         };
+        let mut made = BTreeSet::new();
+        let mut live = BTreeSet::new();
         if let Some(roots) = roots {
             let mut by_key: BTreeMap<Key, (String, PathBuf, Vec<Key>)> = BTreeMap::new();
             for (kind, dir) in self.artifact_dirs()? {
@@ -85,10 +123,12 @@ impl Store {
                 else {
                     continue;
                 };
-                let inputs = read_manifest(&dir).map(|m| m.inputs).unwrap_or_default();
+                let Ok(m) = read_manifest(&dir) else {
+                    continue;
+                };
+                let inputs = m.inputs.iter().chain(&m.made_from).copied().collect();
                 by_key.insert(key, (kind, dir, inputs));
             }
-            let mut live = BTreeSet::new();
             let mut stack: Vec<Key> = roots.iter().copied().collect();
             while let Some(k) = stack.pop() {
                 if live.insert(k)
@@ -106,6 +146,34 @@ impl Store {
                     }
                     report.removed.push((kind, key));
                 }
+            }
+        }
+        for (_, dir) in self.artifact_dirs()? {
+            match read_manifest(&dir) {
+                Ok(m) => {
+                    made.insert(m.key);
+                }
+                Err(StoreError::NoManifest { .. } | StoreError::Manifest { .. }) => {
+                    if !dry_run {
+                        fs::remove_dir_all(&dir).at(&dir)?;
+                    }
+                    report.leftovers.push(dir);
+                }
+                Err(_) => {}
+            }
+        }
+        // A finished policy's checkpoints are left over; with kept keys, so are those of
+        // policies not kept (a run resumed later starts its learner over).
+        for (key, dir) in self.checkpoint_dirs()? {
+            let orphan = match key {
+                Some(k) => made.contains(&k) || (roots.is_some() && !live.contains(&k)),
+                None => true,
+            };
+            if orphan {
+                if !dry_run {
+                    fs::remove_dir_all(&dir).at(&dir)?;
+                }
+                report.leftovers.push(dir);
             }
         }
         for sub in [TMP, TRASH] {

@@ -2,11 +2,13 @@
 //! reading and listing; `put.rs` atomic puts and `get_or_make`; `lock.rs` the makers'
 //! locks; `maintain.rs` verify and gc; `files.rs` hashing and durable writes.
 
+mod checksums;
 mod files;
 mod lock;
 mod maintain;
 mod put;
 
+pub use checksums::{CHECKSUMS_FILE, verify_checksums, write_checksums};
 pub use files::write_atomic;
 pub use lock::KeyLock;
 pub use maintain::{GcReport, Problem, VerifyReport};
@@ -23,6 +25,8 @@ use files::*;
 const TMP: &str = ".tmp";
 const LOCKS: &str = ".locks";
 const TRASH: &str = ".trash";
+/// Learners' checkpoints, one folder per policy key: `<root>/.checkpoints/<key>/`.
+const CHECKPOINTS: &str = ".checkpoints";
 /// A temporary folder this old is abandoned whoever made it (other hosts' pids can't be checked).
 const STALE_TMP_SECS: u64 = 24 * 3600;
 
@@ -71,6 +75,11 @@ impl Store {
         &self.root
     }
 
+    /// The checkpoint folder of the policy with this key (made by its learner as needed).
+    pub fn checkpoint_dir(&self, key: &Key) -> PathBuf {
+        self.root.join(CHECKPOINTS).join(key.to_string())
+    }
+
     fn dir_of(&self, kind: &str, key: &Key) -> PathBuf {
         self.root.join(kind).join(key.to_string())
     }
@@ -106,6 +115,18 @@ impl Store {
         Ok(kinds)
     }
 
+    /// Folders under a kind that are no artifact: no manifest, or one that does not parse
+    /// (an interrupted copy, a deleted manifest). The next maker of the key moves one aside
+    /// and makes the artifact again; `gc` removes them.
+    pub fn strays(&self) -> Result<Vec<PathBuf>> {
+        Ok(self
+            .artifact_dirs()?
+            .into_iter()
+            .filter(|(_, dir)| read_manifest(dir).is_err())
+            .map(|(_, dir)| dir)
+            .collect())
+    }
+
     /// Every artifact's manifest (unverified, for listing), sorted by kind then time.
     pub fn list(&self) -> Result<Vec<Manifest>> {
         let mut out = Vec::new();
@@ -138,6 +159,24 @@ impl Store {
             return Ok(None);
         }
         let manifest = read_manifest(dir)?;
+        // The folder is <kind>/<key>: a manifest naming another is not this artifact's.
+        let name = |p: Option<&Path>| {
+            p.and_then(Path::file_name)
+                .map(|n| n.to_string_lossy().to_string())
+        };
+        let (kind, key) = (name(dir.parent()), name(Some(dir)));
+        if key.as_deref() != Some(manifest.key.to_string().as_str())
+            || kind.as_deref() != Some(manifest.kind.as_str())
+        {
+            return Err(crate::error::StoreError::Corrupt {
+                key: key.unwrap_or_default(),
+                path: dir.join(crate::manifest::MANIFEST),
+                what: format!(
+                    "the manifest names {}/{}, not this folder",
+                    manifest.kind, manifest.key
+                ),
+            });
+        }
         check_files(dir, &manifest)?;
         Ok(Some(Artifact {
             dir: dir.to_path_buf(),

@@ -49,6 +49,7 @@ impl Store {
             schema: spec.schema,
             config: spec.config.clone(),
             inputs: spec.inputs.clone(),
+            made_from: spec.made_from.clone(),
             seed: spec.seed,
             files,
             crate_version: env!("CARGO_PKG_VERSION").to_string(),
@@ -121,7 +122,7 @@ impl Store {
     pub(super) fn lookup_or_quarantine(&self, dest: &Path) -> Result<Option<Artifact>> {
         match self.read_at(dest) {
             Ok(a) => Ok(a),
-            Err(e @ (StoreError::Corrupt { .. } | StoreError::Manifest { .. })) => {
+            Err(e) if e.is_damage() => {
                 tracing::warn!("{e}; moving it aside and making it again");
                 self.quarantine(dest)?;
                 Ok(None)
