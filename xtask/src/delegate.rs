@@ -50,19 +50,68 @@ pub fn script(name: &str, args: &[String]) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The property tests over hostile input, release-built, with `cases` cases each.
-pub fn fuzz(cases: u32) -> anyhow::Result<()> {
+/// The property tests over hostile input, release-built, with `cases` cases each; then,
+/// given `libfuzzer` seconds, each libFuzzer target of fuzz/ for that long.
+pub fn fuzz(cases: u32, libfuzzer: Option<u64>) -> anyhow::Result<()> {
+    let root = crate::wheels::root();
     let status = Command::new(env!("CARGO"))
-        .current_dir(crate::wheels::root())
+        .current_dir(&root)
         .env("PROPTEST_CASES", cases.to_string())
         .args(["test", "--release"])
         .args(["-p", "cobimo-data", "--test", "damaged_files"])
         .args(["-p", "cobimo-store", "--test", "damage"])
         .args(["-p", "cobimo-pipeline", "--test", "hostile_config"])
+        .args(["-p", "cobimo-pipeline", "--test", "damaged_models"])
         .status()
         .context("cargo test")?;
     if !status.success() {
         bail!("a hostile-input property failed (proptest prints the smallest input)");
+    }
+    let Some(secs) = libfuzzer else {
+        return Ok(());
+    };
+    let has_fuzz = Command::new(env!("CARGO"))
+        .args(["fuzz", "--version"])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if !has_fuzz {
+        bail!("--libfuzzer needs cargo-fuzz: cargo install cargo-fuzz");
+    }
+    // A seed corpus: one valid file to mutate from.
+    let corpus = root.join("fuzz/corpus/parquet_reader");
+    std::fs::create_dir_all(&corpus).context("fuzz/corpus")?;
+    let seed = corpus.join("seed.parquet");
+    if !seed.exists() {
+        let exe = build_release()?;
+        let status = Command::new(exe)
+            .args([
+                "data",
+                "collect",
+                "--env",
+                "pointmaze-umaze",
+                "--steps",
+                "60",
+                "--out",
+            ])
+            .arg(&seed)
+            .status()
+            .context("cobimo data collect")?;
+        if !status.success() {
+            bail!("writing the seed corpus failed");
+        }
+    }
+    // cargo-fuzz passes unstable compiler flags; RUSTC_BOOTSTRAP lets this stable toolchain
+    // take them (no nightly can be fetched here), and `--sanitizer none` needs no sanitizer
+    // runtime. The coverage instrumentation is libFuzzer's all the same.
+    let status = Command::new(env!("CARGO"))
+        .current_dir(root.join("fuzz"))
+        .env("RUSTC_BOOTSTRAP", "1")
+        .args(["fuzz", "run", "parquet_reader", "--sanitizer", "none", "--"])
+        .arg(format!("-max_total_time={secs}"))
+        .status()
+        .context("cargo fuzz run")?;
+    if !status.success() {
+        bail!("parquet_reader found a crash: its input is in fuzz/artifacts/parquet_reader/");
     }
     Ok(())
 }

@@ -11,7 +11,8 @@
 //! - `slurm-up`, `slurm-down`: a single-node Slurm for trying the Slurm backend.
 //! - `setup-mujoco`: MuJoCo's C library and Gymnasium's model files for the `mujoco` feature.
 //! - `fuzz`: the damaged-file and random-config properties for many more cases than CI
-//!   runs (`--cases N`, default 20000), release-built.
+//!   runs (`--cases N`, default 20000), release-built; `--libfuzzer SECS` adds the
+//!   coverage-guided targets of `fuzz/` (cargo-fuzz).
 //! - `setup-cuda`, `check-cuda`, `device-bench`: the CUDA build from PyPI's toolkit, its
 //!   check, and the GPU machine's benchmark script (`cuda.rs`).
 
@@ -58,11 +59,15 @@ enum Command {
     CheckCuda(cuda::CheckCuda),
     /// Run scripts/device-bench.sh (GPU benchmarks, PyTorch on the GPU, a paper-scale run).
     DeviceBench(cuda::DeviceBench),
-    /// The hostile-input properties (damaged Parquet files and artifacts, random config
-    /// overrides) for `--cases` cases each, release-built; not part of CI.
+    /// The hostile-input properties (damaged Parquet files, artifacts and models, random
+    /// config overrides) for `--cases` cases each, release-built; with `--libfuzzer SECS`,
+    /// then the libFuzzer targets of fuzz/ for that long each (needs `cargo install
+    /// cargo-fuzz`). Not part of CI.
     Fuzz {
         #[arg(long, default_value_t = 20_000)]
         cases: u32,
+        #[arg(long, value_name = "SECS")]
+        libfuzzer: Option<u64>,
     },
     /// `cobimo report SWEEP.toml [--out DIR]` on the release build.
     Report {
@@ -81,7 +86,7 @@ fn main() -> anyhow::Result<()> {
         Command::CheckCuda(cmd) => cmd.run(),
         Command::DeviceBench(cmd) => cmd.run(),
         Command::Report { args } => delegate::release_cobimo("report", &args),
-        Command::Fuzz { cases } => delegate::fuzz(cases),
+        Command::Fuzz { cases, libfuzzer } => delegate::fuzz(cases, libfuzzer),
         Command::SlurmUp { dir, port } => {
             let mut args = vec![dir];
             args.extend(port.map(|p| p.to_string()));

@@ -3,7 +3,9 @@
 /// The flags every training stage shares.
 #[derive(clap::Args, Debug, Clone)]
 pub struct StageArgs {
-    /// Override a config field (a dot-separated path): `--set hidden=[64,64]`.
+    /// Override a field of the stage's config by its dot path: `train dynamics --set
+    /// hidden=[64,64]`, `learn --set cql.batch_size=128`. Values are TOML; `null` is the
+    /// field's default.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
     /// Run seed; each component's own seed is derived from it.

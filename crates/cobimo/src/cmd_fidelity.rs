@@ -12,8 +12,10 @@ use cobimo_store::Store;
 pub struct FidelityCmd {
     /// The run config whose dataset and components to measure (they are trained or fetched).
     config: PathBuf,
+    /// Override a field of the run config: `--set rollout.candidates=3`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
+    /// The run seed (default: the config's `seed`).
     #[arg(long)]
     seed: Option<u64>,
     /// Start states drawn from the dataset.

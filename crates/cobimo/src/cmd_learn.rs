@@ -30,6 +30,7 @@ pub struct LearnCmd {
     /// A model buffer B to add to D.
     #[arg(long)]
     buffer: Option<PathBuf>,
+    /// Gradient steps (default: the learner config's `steps`, 1M).
     #[arg(long)]
     steps: Option<usize>,
     #[command(flatten)]
@@ -78,12 +79,16 @@ pub struct EvalCmd {
     /// A policy artifact key (or prefix), or a folder with learner.json and
     /// learner.safetensors.
     policy: String,
+    /// The environment to evaluate in (an id `cobimo data collect --env` knows).
     #[arg(long)]
     env: String,
+    /// Episodes, at least 1.
     #[arg(long, default_value_t = 10)]
     episodes: usize,
+    /// Seed of the first episode's reset (episode i resets with seed + i).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Print the evaluation as JSON on stdout instead of a line on stderr.
     #[arg(long)]
     json: bool,
     /// Where the policy's network runs: cpu or cuda:N (one observation per step: the CPU

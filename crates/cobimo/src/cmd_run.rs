@@ -17,6 +17,7 @@ pub struct RunCmd {
     /// Override any field: `--set rollout.k1=3 --set learner.steps=1000`.
     #[arg(long = "set", value_name = "KEY=VALUE")]
     sets: Vec<String>,
+    /// The run seed (default: the config's `seed`); every component's seed derives from it.
     #[arg(long)]
     seed: Option<u64>,
     /// Print which artifacts are cached and which would be made, and stop.

@@ -31,8 +31,10 @@ pub struct SweepCmd {
     /// Slurm: the partition, generic resources (e.g. gpu:1) and time limit per task.
     #[arg(long)]
     partition: Option<String>,
+    /// Slurm: generic resources per task, e.g. `gpu:1`.
     #[arg(long)]
     gres: Option<String>,
+    /// Slurm: time limit per task, e.g. `24:00:00`.
     #[arg(long)]
     time: Option<String>,
     /// Slurm: at most this many tasks of the array at once (`--array=…%N`).
