@@ -77,11 +77,11 @@ pub fn fuzz(cases: u32, libfuzzer: Option<u64>) -> anyhow::Result<()> {
     if !has_fuzz {
         bail!("--libfuzzer needs cargo-fuzz: cargo install cargo-fuzz");
     }
-    // A seed corpus: one valid file to mutate from.
-    let corpus = root.join("fuzz/corpus/parquet_reader");
-    std::fs::create_dir_all(&corpus).context("fuzz/corpus")?;
-    let seed = corpus.join("seed.parquet");
-    if !seed.exists() {
+    // Seed corpora: one valid file per target to mutate from.
+    let corpus = |target: &str| root.join("fuzz/corpus").join(target);
+    let parquet = corpus("parquet_reader").join("seed.parquet");
+    if !parquet.exists() {
+        std::fs::create_dir_all(corpus("parquet_reader")).context("fuzz/corpus")?;
         let exe = build_release()?;
         let status = Command::new(exe)
             .args([
@@ -93,25 +93,41 @@ pub fn fuzz(cases: u32, libfuzzer: Option<u64>) -> anyhow::Result<()> {
                 "60",
                 "--out",
             ])
-            .arg(&seed)
+            .arg(&parquet)
             .status()
             .context("cobimo data collect")?;
         if !status.success() {
-            bail!("writing the seed corpus failed");
+            bail!("writing the Parquet seed failed");
+        }
+    }
+    let hdf5 = corpus("d4rl_hdf5").join("seed.hdf5");
+    if !hdf5.exists() {
+        std::fs::create_dir_all(corpus("d4rl_hdf5")).context("fuzz/corpus")?;
+        let expected = std::env::temp_dir().join("cobimo-fuzz-expected.json");
+        let status = Command::new("python3")
+            .arg(root.join("tests/py/make_d4rl.py"))
+            .arg(&hdf5)
+            .arg(&expected)
+            .status()
+            .context("python3 tests/py/make_d4rl.py (h5py: cargo xtask setup)")?;
+        if !status.success() {
+            bail!("writing the HDF5 seed failed (h5py: cargo xtask setup)");
         }
     }
     // cargo-fuzz passes unstable compiler flags; RUSTC_BOOTSTRAP lets this stable toolchain
     // take them (no nightly can be fetched here), and `--sanitizer none` needs no sanitizer
     // runtime. The coverage instrumentation is libFuzzer's all the same.
-    let status = Command::new(env!("CARGO"))
-        .current_dir(root.join("fuzz"))
-        .env("RUSTC_BOOTSTRAP", "1")
-        .args(["fuzz", "run", "parquet_reader", "--sanitizer", "none", "--"])
-        .arg(format!("-max_total_time={secs}"))
-        .status()
-        .context("cargo fuzz run")?;
-    if !status.success() {
-        bail!("parquet_reader found a crash: its input is in fuzz/artifacts/parquet_reader/");
+    for target in ["parquet_reader", "d4rl_hdf5"] {
+        let status = Command::new(env!("CARGO"))
+            .current_dir(root.join("fuzz"))
+            .env("RUSTC_BOOTSTRAP", "1")
+            .args(["fuzz", "run", target, "--sanitizer", "none", "--"])
+            .arg(format!("-max_total_time={secs}"))
+            .status()
+            .context("cargo fuzz run")?;
+        if !status.success() {
+            bail!("{target} found a crash: its input is in fuzz/artifacts/{target}/");
+        }
     }
     Ok(())
 }

@@ -1,6 +1,6 @@
 //! Decoders that panic on damaged input (parquet's byte-stream-split decoder indexes past
-//! the end of a corrupted page) are called under a guard, so a damaged file is an error
-//! that names it. The process's panic hook asks [`panic_is_guarded`] to stay quiet for
+//! the end of a corrupted page) are called under a guard, as are the HDF5 importers, so a
+//! damaged file is an error that names it. The process's panic hook asks [`panic_is_guarded`] to stay quiet for
 //! these.
 
 use std::cell::Cell;
@@ -27,7 +27,7 @@ pub(crate) fn guarded<T>(path: &Path, read: impl FnOnce() -> Result<T>) -> Resul
     out.unwrap_or_else(|_| {
         Err(DataError::NotOurs {
             path: path.to_path_buf(),
-            what: "the file is damaged: its Parquet decoder failed on it".into(),
+            what: "the file is damaged: its decoder failed on it".into(),
         })
     })
 }

@@ -233,7 +233,7 @@ pub fn minari_data_dir(dir: &Path) -> Result<PathBuf> {
 pub fn import_d4rl(path: &Path, opts: &D4rlOptions) -> Result<Dataset> {
     #[cfg(feature = "hdf5")]
     {
-        hdf5_import::d4rl(path, opts)
+        crate::guard::guarded(path, || hdf5_import::d4rl(path, opts))
     }
     #[cfg(not(feature = "hdf5"))]
     {
@@ -251,7 +251,7 @@ pub fn import_d4rl(path: &Path, opts: &D4rlOptions) -> Result<Dataset> {
 pub fn import_minari(dir: &Path, opts: &MinariOptions) -> Result<Dataset> {
     #[cfg(feature = "hdf5")]
     {
-        hdf5_import::minari(dir, opts)
+        crate::guard::guarded(dir, || hdf5_import::minari(dir, opts))
     }
     #[cfg(not(feature = "hdf5"))]
     {

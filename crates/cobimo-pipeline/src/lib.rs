@@ -18,9 +18,11 @@
 //! - [`report`] — a sweep's tables, statistics ([`stats`]) and SVG plots ([`charts`]).
 //! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,
 //!   measured).
+//! - [`bench`] — the throughput of each stage, tagged with the machine it ran on.
 
 pub mod artifacts;
 pub mod behaviour;
+pub mod bench;
 pub mod buffer;
 pub mod charts;
 pub mod components;

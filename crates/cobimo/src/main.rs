@@ -12,8 +12,7 @@
 //! - `cobimo sweep`, `cobimo report` — grids of runs on one store, and their tables and
 //!   plots (cmd_sweep.rs, cmd_report.rs; `cargo xtask sweep | report`)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
-//! - `cobimo bench` — throughput of each stage (cmd_bench.rs, machine.rs; `cargo xtask
-//!   bench`)
+//! - `cobimo bench` — throughput of each stage (cmd_bench.rs; `cargo xtask bench`)
 //!
 //! args.rs holds the flags several commands share. Every failure is one line on stderr
 //! (`error: …` with its causes) and a non-zero exit.
@@ -30,7 +29,6 @@ mod cmd_runs;
 mod cmd_store;
 mod cmd_sweep;
 mod cmd_train;
-mod machine;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
