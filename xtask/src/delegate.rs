@@ -123,6 +123,9 @@ pub fn fuzz(cases: u32, libfuzzer: Option<u64>) -> anyhow::Result<()> {
             .env("RUSTC_BOOTSTRAP", "1")
             .args(["fuzz", "run", target, "--sanitizer", "none", "--"])
             .arg(format!("-max_total_time={secs}"))
+            // A damaged file may declare any size up to the machine's memory (cobimo
+            // refuses more itself); libFuzzer's 2 GB malloc limit would call that a crash.
+            .arg("-rss_limit_mb=0")
             .status()
             .context("cargo fuzz run")?;
         if !status.success() {

@@ -28,12 +28,39 @@ pub(crate) fn field_err(path: &Path, field: &str, what: impl Into<String>) -> Da
     }
 }
 
+/// Refuses an array whose declared size this machine cannot hold: a damaged header can
+/// declare terabytes, and the allocation would abort the process. (A compressed file may
+/// hold more than its own size, so the bound is the memory, not the file.)
+fn check_size(path: &Path, name: &str, shape: &[usize], bytes_per_value: u64) -> Result<()> {
+    let values = shape.iter().try_fold(1u64, |n, &d| n.checked_mul(d as u64));
+    let bytes = values.and_then(|v| v.checked_mul(bytes_per_value));
+    let have = crate::memory::available();
+    match (bytes, have) {
+        (None, _) => Err(field_err(
+            path,
+            name,
+            format!("declares shape {shape:?}, too large to count"),
+        )),
+        (Some(b), Some(h)) if b > h => Err(field_err(
+            path,
+            name,
+            format!(
+                "declares shape {shape:?} ({}), more than this machine has available ({}): a damaged file?",
+                crate::memory::gib(b),
+                crate::memory::gib(h)
+            ),
+        )),
+        _ => Ok(()),
+    }
+}
+
 /// A float (or integer) array, converted to `f32`, with its shape.
 pub(crate) fn floats(path: &Path, group: &Group, name: &str) -> Result<(Vec<f32>, Vec<usize>)> {
     let ds = group
         .dataset(name)
         .map_err(|_| field_err(path, name, "missing (no such dataset in the file)"))?;
     let shape = ds.shape();
+    check_size(path, name, &shape, 4)?;
     let values = ds
         .read_raw::<f32>()
         .map_err(|e| field_err(path, name, format!("cannot be read as numbers: {e}")))?;
@@ -46,6 +73,7 @@ pub(crate) fn flags(path: &Path, group: &Group, name: &str) -> Result<(Vec<bool>
         .dataset(name)
         .map_err(|_| field_err(path, name, "missing (no such dataset in the file)"))?;
     let shape = ds.shape();
+    check_size(path, name, &shape, 4)?;
     if let Ok(v) = ds.read_raw::<bool>() {
         return Ok((v, shape));
     }

@@ -29,6 +29,7 @@ mod guard;
 #[cfg(feature = "hdf5")]
 mod h5;
 pub mod import;
+pub mod memory;
 pub mod parquet_io;
 pub mod python_json;
 pub mod scores;

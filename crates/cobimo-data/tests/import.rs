@@ -96,7 +96,7 @@ fn bad_d4rl_files_are_clear_errors() {
     let dir = tempfile::tempdir().unwrap();
     let p = |n: &str| dir.path().join(n);
     let base = "f['observations'] = np.zeros((5, 3))\nf['actions'] = np.zeros((5, 2))\nf['rewards'] = np.zeros(5)\nf['terminals'] = np.zeros(5, bool)\nf['timeouts'] = np.zeros(5, bool)";
-    let cases: [(&str, String, &[&str]); 6] = [
+    let cases: [(&str, String, &[&str]); 7] = [
         (
             "no-actions.hdf5",
             base.replace("f['actions'] = np.zeros((5, 2))\n", ""),
@@ -128,6 +128,16 @@ fn bad_d4rl_files_are_clear_errors() {
             "flat-obs.hdf5",
             base.replace("np.zeros((5, 3))", "np.zeros(5)"),
             &["'observations'", "shape"],
+        ),
+        (
+            // A declared size no machine holds (chunked, so h5py writes none of it): refused
+            // before the allocation that would abort.
+            "huge.hdf5",
+            base.replace(
+                "f['actions'] = np.zeros((5, 2))",
+                "f.create_dataset('actions', shape=(2**40, 1024), dtype='f4', chunks=(1, 1024))",
+            ),
+            &["'actions'", "more than this machine has available"],
         ),
     ];
     for (name, arrays, needles) in cases {

@@ -1,6 +1,7 @@
 //! The rollout configuration and the ablation variants.
 
 use cobimo_check::{Validate, rule};
+use cobimo_data::memory::gib;
 use serde::{Deserialize, Serialize};
 
 /// The most transitions a config may ask for (4.3e9, hundreds of GB at any dimension): a
@@ -162,7 +163,7 @@ pub fn check_buffer_fits(
 ) -> Result<(), String> {
     let rows = cfg.size.unwrap_or(data_rows);
     let need = buffer_bytes(rows, obs_dim, act_dim);
-    match available_memory() {
+    match cobimo_data::memory::available() {
         Some(have) if need > have => Err(format!(
             "rollout.size: a buffer of {rows} rows needs about {} and this machine has {} available",
             gib(need),
@@ -170,16 +171,4 @@ pub fn check_buffer_fits(
         )),
         _ => Ok(()),
     }
-}
-
-fn gib(bytes: u64) -> String {
-    format!("{:.1} GiB", bytes as f64 / (1u64 << 30) as f64)
-}
-
-/// `MemAvailable` of /proc/meminfo in bytes, where there is one.
-fn available_memory() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
 }
