@@ -127,20 +127,6 @@ pub fn not_empty<T>(v: &[T], _: &()) -> garde::Result {
     }
 }
 
-/// One of the `known` names.
-pub fn one_of(known: &'static [&'static str]) -> impl FnOnce(&str, &()) -> garde::Result {
-    move |v, _| {
-        if known.contains(&v) {
-            Ok(())
-        } else {
-            Err(Error::new(format!(
-                "unknown '{v}' (known: {})",
-                known.join(", ")
-            )))
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -171,7 +157,6 @@ mod tests {
         assert!(above(-10.0f32, "min")(&0.5, &()).is_ok());
         assert!(len_is::<f64>(2, "two".into())(&[1.0], &()).is_err());
         assert!(not_empty::<usize>(&[], &()).is_err());
-        assert!(one_of(&["a", "b"])("c", &()).is_err() && one_of(&["a", "b"])("b", &()).is_ok());
     }
 
     #[test]

@@ -9,6 +9,8 @@
 //!   step; each is scored by its reconstruction error under the other direction's model;
 //!   the best per direction are joined at s0. Forward candidates stop at terminal states;
 //!   backward candidates end at states the environment could not be in.
+//! - [`stats`]: what a rollout reports (per direction: transitions, reconstruction
+//!   errors, how candidates ended), recorded in the buffer's manifest.
 //! - [`Dynamics`] and [`Policy`]: what a rollout needs of the models (implemented by
 //!   `Ensemble` and `Cvae`, and by exact models in the tests).
 //!
@@ -18,9 +20,8 @@
 
 pub mod config;
 pub mod rollout;
+pub mod stats;
 
 pub use config::{RolloutConfig, Variant, buffer_bytes, check_buffer_fits};
-pub use rollout::{
-    Components, DirectionStats, Dynamics, Endings, MAX_EMPTY_BATCHES, Policy, RolloutStats,
-    rollout, select,
-};
+pub use rollout::{Components, Dynamics, MAX_EMPTY_BATCHES, Policy, rollout, select};
+pub use stats::{DirectionStats, Endings, RolloutStats};
