@@ -24,11 +24,16 @@ code computes, on the same shapes, threads and repeat scheme.
 
 --device cuda runs the same workloads on a GPU (`scripts/device-bench.sh`).
 
+Each learner is timed in every formulation PyTorch offers for it (`NAME@FORM`: the batched
+layer as baddbmm, bmm + add or einsum; Adam's default multi-tensor step or its fused CPU
+kernel), and `cargo xtask bench` takes each ratio against the fastest of them.
+
 Prints one line per figure and, with --json FILE, writes the figures as objects with
 name, value, unit, median, min, max, repeats (names prefixed "torch/").
 """
 
 import argparse
+import contextlib
 import json
 import math
 import sys
@@ -38,6 +43,35 @@ import torch
 import torch.nn.functional as F
 
 OBS, ACT = 11, 3
+
+# How Adam steps: PyTorch's default (`foreach`, on the CPU a loop of multi-tensor ops) or
+# its fused CPU kernel (`fused=True`, PyTorch ≥ 2.4). Each learner is timed both ways and
+# the ratios are taken against the faster.
+ADAM = {}
+
+
+def adam(params, lr):
+    return torch.optim.Adam(params, lr=lr, **ADAM)
+
+
+ADAM_FORMS = ("foreach", "fused-adam")
+
+
+@contextlib.contextmanager
+def adam_form(form):
+    """Optimisers made inside step the `form` way."""
+    ADAM.clear()
+    if form == "fused-adam":
+        ADAM["fused"] = True
+    try:
+        yield
+    finally:
+        ADAM.clear()
+
+
+# The ways a batched layer can be written: `baddbmm` (one fused call, MBPO's layout), `bmm`
+# then a broadcast add, and `einsum` then the add (OfflineRL-Kit's `EnsembleLinear`).
+LAYER_FORMS = ("baddbmm", "bmm", "einsum")
 
 
 def measure(name, unit, units, repeats, work):
@@ -71,8 +105,9 @@ class Ensemble(torch.nn.Module):
     """E members as one batched matmul per layer ([E, in, out] weights), MBPO's layout."""
 
     def __init__(self, members, din, dout, hidden=(200, 200, 200, 200),
-                 weight_decay=(2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4)):
+                 weight_decay=(2.5e-5, 5e-5, 7.5e-5, 7.5e-5, 1e-4), form="baddbmm"):
         super().__init__()
+        self.form = form
         sizes = [din, *hidden, 2 * dout]
         self.w = torch.nn.ParameterList()
         self.b = torch.nn.ParameterList()
@@ -90,7 +125,12 @@ class Ensemble(torch.nn.Module):
     def forward(self, x):
         h = x
         for i, (w, b) in enumerate(zip(self.w, self.b)):
-            h = torch.baddbmm(b, h, w)
+            if self.form == "baddbmm":
+                h = torch.baddbmm(b, h, w)
+            elif self.form == "bmm":
+                h = torch.bmm(h, w) + b
+            else:
+                h = torch.einsum("eni,eio->eno", h, w) + b
             if i + 1 < len(self.w):
                 h = F.silu(h)
         mean, raw = h[..., :self.dout], h[..., self.dout:]
@@ -175,9 +215,9 @@ class Cql:
             t.load_state_dict(q.state_dict())
             t.requires_grad_(False)
         self.log_alpha = torch.zeros(1, requires_grad=True)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-4)
-        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=1e-4)
+        self.actor_opt = adam(self.actor.parameters(), lr=1e-4)
+        self.critic_opt = adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.alpha_opt = adam([self.log_alpha], lr=1e-4)
 
     def policy(self, s):
         h = self.actor(s)
@@ -260,8 +300,8 @@ class Td3Bc:
         self.actor_t = copy_of(self.actor)
         self.q = [mlp([od + ad, *hidden, 1]) for _ in range(2)]
         self.q_t = [copy_of(q) for q in self.q]
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
-        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.actor_opt = adam(self.actor.parameters(), lr=3e-4)
+        self.critic_opt = adam([p for q in self.q for p in q.parameters()], lr=3e-4)
         self.it = 0
 
     def update(self, s, a, r, s2, d, gamma=0.99, tau=0.005, alpha=2.5):
@@ -300,9 +340,9 @@ class Iql:
         self.v = mlp([od, *hidden, 1])
         self.actor = torch.nn.Sequential(mlp([od, *hidden, ad]), torch.nn.Tanh())
         self.log_std = torch.zeros(ad, requires_grad=True)
-        self.q_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
-        self.v_opt = torch.optim.Adam(self.v.parameters(), lr=3e-4)
-        self.actor_opt = torch.optim.Adam([*self.actor.parameters(), self.log_std], lr=3e-4)
+        self.q_opt = adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.v_opt = adam(self.v.parameters(), lr=3e-4)
+        self.actor_opt = adam([*self.actor.parameters(), self.log_std], lr=3e-4)
         self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, steps)
 
     def update(self, s, a, r, s2, d, gamma=0.99, tau=0.005, expectile=0.7, beta=3.0):
@@ -369,9 +409,9 @@ class Bcq:
         self.q = [mlp([od + ad, 400, 300, 1]) for _ in range(2)]
         self.q_t = [copy_of(q) for q in self.q]
         self.vae = Vae(od, ad)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-3)
-        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=1e-3)
-        self.vae_opt = torch.optim.Adam(self.vae.parameters(), lr=1e-3)
+        self.actor_opt = adam(self.actor.parameters(), lr=1e-3)
+        self.critic_opt = adam([p for q in self.q for p in q.parameters()], lr=1e-3)
+        self.vae_opt = adam(self.vae.parameters(), lr=1e-3)
 
     def perturb(self, net, s, a, phi=0.05):
         return (a + phi * torch.tanh(net(torch.cat([s, a], 1)))).clamp(-1, 1)
@@ -419,11 +459,11 @@ class Bear:
         self.vae = Vae(od, ad)
         self.log_temp = torch.zeros(1, requires_grad=True)
         self.log_mult = torch.zeros(1, requires_grad=True)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=1e-4)
-        self.critic_opt = torch.optim.Adam([p for q in self.q for p in q.parameters()], lr=3e-4)
-        self.vae_opt = torch.optim.Adam(self.vae.parameters(), lr=3e-4)
-        self.temp_opt = torch.optim.Adam([self.log_temp], lr=1e-4)
-        self.mult_opt = torch.optim.Adam([self.log_mult], lr=1e-3)
+        self.actor_opt = adam(self.actor.parameters(), lr=1e-4)
+        self.critic_opt = adam([p for q in self.q for p in q.parameters()], lr=3e-4)
+        self.vae_opt = adam(self.vae.parameters(), lr=3e-4)
+        self.temp_opt = adam([self.log_temp], lr=1e-4)
+        self.mult_opt = adam([self.log_mult], lr=1e-3)
 
     def sample(self, s):
         h = self.actor(s)
@@ -514,26 +554,31 @@ def main():
     e, bs = 7, 256
 
     if want("ensemble_train_steps_per_s"):
-        model = Ensemble(e, OBS + ACT, OBS + 1)
-        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
         x, y = torch.randn(e, bs, OBS + ACT), torch.randn(e, bs, OBS + 1)
+        for form, optim in ((f, o) for f in LAYER_FORMS for o in ADAM_FORMS):
+            with adam_form(optim):
+                model = Ensemble(e, OBS + ACT, OBS + 1, form=form)
+                opt = adam(model.parameters(), lr=1e-3)
 
-        def work():
-            for _ in range(20):
-                opt.zero_grad()
-                model.loss(x, y).backward()
-                opt.step()
-        figs.append(measure("ensemble_train_steps_per_s", "steps/s", 20, r, work))
+            def work():
+                for _ in range(20):
+                    opt.zero_grad()
+                    model.loss(x, y).backward()
+                    opt.step()
+            figs.append(measure(f"ensemble_train_steps_per_s@{form}+{optim}", "steps/s", 20, r,
+                                work))
 
     if want("ensemble_forward_rows_per_s"):
-        model = Ensemble(e, OBS + ACT, OBS + 1)
         rows = 50_000
         x = torch.rand(rows, OBS + ACT) * 2 - 1
+        for form in LAYER_FORMS:
+            model = Ensemble(e, OBS + ACT, OBS + 1, form=form)
 
-        def work():
-            with torch.no_grad():
-                model(x.unsqueeze(0).expand(e, -1, -1))
-        figs.append(measure("ensemble_forward_rows_per_s", "rows·members/s", rows * e, r, work))
+            def work():
+                with torch.no_grad():
+                    model(x.unsqueeze(0).expand(e, -1, -1))
+            figs.append(measure(f"ensemble_forward_rows_per_s@{form}", "rows·members/s",
+                                rows * e, r, work))
 
     if want("rollout_transitions_per_s"):
         fm, bm = Ensemble(e, OBS + ACT, OBS + 1), Ensemble(e, OBS + ACT, OBS + 1)
@@ -552,17 +597,19 @@ def main():
                          ("cql_updates_per_s/2x128", (128, 128))):
         if not want(name):
             continue
-        cql = Cql(OBS, ACT, hidden)
         n_data = 10_000
         data = (torch.rand(n_data, OBS) * 2 - 1, torch.rand(n_data, ACT) * 2 - 1,
                 torch.rand(n_data), torch.zeros(n_data))
+        for optim in ADAM_FORMS:
+            with adam_form(optim):
+                cql = Cql(OBS, ACT, hidden)
 
-        def work():
-            for _ in range(5):
-                idx = torch.randint(n_data, (256,))
-                s, a, rew, d = (t[idx] for t in data)
-                cql.update(s, a, rew, s, d)
-        figs.append(measure(name, "updates/s", 5, r, work))
+            def work():
+                for _ in range(5):
+                    idx = torch.randint(n_data, (256,))
+                    s, a, rew, d = (t[idx] for t in data)
+                    cql.update(s, a, rew, s, d)
+            figs.append(measure(f"{name}@{optim}", "updates/s", 5, r, work))
 
     for name, make, batch in (("td3bc_updates_per_s", lambda: Td3Bc(OBS, ACT), 256),
                               ("iql_updates_per_s", lambda: Iql(OBS, ACT), 256),
@@ -570,17 +617,19 @@ def main():
                               ("bear_updates_per_s", lambda: Bear(OBS, ACT), 256)):
         if not want(name):
             continue
-        learner = make()
         n_data = 10_000
         data = (torch.rand(n_data, OBS) * 2 - 1, torch.rand(n_data, ACT) * 2 - 1,
                 torch.rand(n_data), torch.zeros(n_data))
+        for optim in ADAM_FORMS:
+            with adam_form(optim):
+                learner = make()
 
-        def work():
-            for _ in range(20):
-                idx = torch.randint(n_data, (batch,))
-                s, a, rew, d = (t[idx] for t in data)
-                learner.update(s, a, rew, s, d)
-        figs.append(measure(name, "updates/s", 20, r, work))
+            def work():
+                for _ in range(20):
+                    idx = torch.randint(n_data, (batch,))
+                    s, a, rew, d = (t[idx] for t in data)
+                    learner.update(s, a, rew, s, d)
+            figs.append(measure(f"{name}@{optim}", "updates/s", 20, r, work))
 
     return 0
 

@@ -95,7 +95,12 @@ def load(name):
     except (OSError, ValueError):
         return None
 ours = {f["name"]: f for f in load("cobimo.json") or []}
-theirs = {f["name"].removeprefix("torch/"): f for f in load("torch.json") or []}
+# Per workload the fastest of the reference's forms (NAME@FORM).
+theirs = {}
+for f in load("torch.json") or []:
+    name = f["name"].removeprefix("torch/").split("@")[0]
+    if name not in theirs or f["median"] > theirs[name]["median"]:
+        theirs[name] = f
 print(f"\n{'figure':<36} {'cobimo':>12} {'PyTorch':>12} {'ratio':>8}")
 for name, f in ours.items():
     t = theirs.get(name)

@@ -418,3 +418,63 @@ fn d4rl_recipes_share_one_behaviour_run() {
         &["[data]", "recipe"],
     );
 }
+
+/// A D4RL-style table saved by pandas (no cobimo metadata) or np.savez is refused by the
+/// readers with a pointer to the importer, imports with `--from parquet` / `--from npz`
+/// to the rows it was made from, and trains a policy with `cobimo run`.
+#[test]
+fn a_pandas_table_imports_and_trains_a_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let o = common::collect_umaze(1500, &p("ours.parquet"));
+    assert!(o.status.success(), "{}", stderr(&o));
+    common::py_fixture(
+        "to_pandas.py",
+        &[
+            &dir.path().join("ours.parquet"),
+            &dir.path().join("pandas.parquet"),
+            &dir.path().join("numpy.npz"),
+        ],
+    );
+    let o = cobimo(&["data", "info", &p("pandas.parquet")]);
+    assert_clean_failure(&o, &["pandas.parquet", "--from parquet"]);
+    let info = |file: &str| -> Value {
+        let o = cobimo(&["data", "info", file, "--json"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_str(&stdout(&o)).unwrap()
+    };
+    let ours = info(&p("ours.parquet"));
+    for (format, file) in [("parquet", "pandas.parquet"), ("npz", "numpy.npz")] {
+        let out = p(&format!("{format}.imported.parquet"));
+        let o = cobimo(&[
+            "data",
+            "import",
+            "--from",
+            format,
+            &p(file),
+            "--env",
+            "pointmaze-umaze",
+            "--out",
+            &out,
+        ]);
+        assert!(o.status.success(), "{format}: {}", stderr(&o));
+        let got = info(&out);
+        for field in ["rows", "obs_dim", "act_dim", "env", "terminals", "episodes"] {
+            assert_eq!(got[field], ours[field], "{format}: {field}");
+        }
+    }
+    let data = format!("data.path=\"{}\"", p("parquet.imported.parquet"));
+    let o = in_store(
+        &p("store"),
+        &[
+            "run",
+            &common::smoke_config(),
+            "--set",
+            "data.collect=null",
+            "--set",
+            &data,
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("normalised score"), "{}", stderr(&o));
+}

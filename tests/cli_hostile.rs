@@ -208,6 +208,16 @@ fn damage_is_repaired_and_gc_keeps_what_made_the_data() {
         ],
     );
     assert_clean_failure(&o, &["episodes: must be at least 1"]);
+
+    // A policy folder outside the store that records no environment needs --env.
+    let bare = dir.path().join("bare-policy");
+    std::fs::create_dir(&bare).unwrap();
+    let from = folder("policy");
+    for file in ["learner.json", "learner.safetensors"] {
+        std::fs::copy(from.join(file), bare.join(file)).unwrap();
+    }
+    let o = in_store(s, &["eval", bare.to_str().unwrap(), "--episodes", "1"]);
+    assert_clean_failure(&o, &["bare-policy", "records no environment", "--env"]);
 }
 
 #[test]

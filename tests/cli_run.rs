@@ -354,3 +354,37 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     assert!(!bad.status.success());
     assert!(!dir.path().join("runs").join("a").exists());
 }
+
+/// The hand-vectorised loops give the same bits at every vector level (`COBIMO_SIMD`), so a
+/// run capped at the baseline makes the same artifacts, byte for byte, as one at the widest
+/// level this CPU has (gemm, which does not read the variable, picks the same kernels in
+/// both); a level that is not one is refused before anything runs.
+#[test]
+fn every_vector_level_makes_the_same_bytes() {
+    let dir = tempfile::tempdir().unwrap();
+    let config = smoke_config();
+    let run = |name: &str, level: Option<&str>| {
+        let store = dir.path().join(name);
+        let mut cmd = Command::new(env!("CARGO_BIN_EXE_cobimo"));
+        cmd.args(["--store", store.to_str().unwrap(), "run", &config])
+            .env_remove("COBIMO_STORE")
+            .env_remove("COBIMO_SIMD");
+        if let Some(l) = level {
+            cmd.env("COBIMO_SIMD", l);
+        }
+        let o = cmd.output().unwrap();
+        (o, store)
+    };
+    let (o, widest) = run("widest", None);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (o, baseline) = run("baseline", Some("baseline"));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        artifact_hashes(&widest),
+        artifact_hashes(&baseline),
+        "the baseline level made other bytes"
+    );
+    let (o, bad) = run("bad", Some("sse9"));
+    assert_clean_failure(&o, &["COBIMO_SIMD=sse9: not a level"]);
+    assert!(!bad.exists(), "a refused run made its store");
+}

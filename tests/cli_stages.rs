@@ -291,21 +291,12 @@ fn every_learner_runs_on_the_same_components() {
         let result: Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
         assert_eq!(result["algo"], algo);
         let key = result["policy"].as_str().unwrap().to_string();
-        let e = in_store(
-            s,
-            &[
-                "eval",
-                &key,
-                "--env",
-                "pointmaze-umaze",
-                "--episodes",
-                "2",
-                "--json",
-            ],
-        );
+        // No --env: the policy's own evaluation names it.
+        let e = in_store(s, &["eval", &key, "--episodes", "2", "--json"]);
         assert!(e.status.success(), "{algo}: {}", stderr(&e));
         let e: Value = serde_json::from_str(&stdout(&e)).unwrap();
         assert_eq!(e["episodes"], 2, "{algo}");
+        assert_eq!(e["env"], "pointmaze-umaze", "{algo}");
     }
     assert_clean_failure(
         &in_store(s, &["run", &config, "--set", "learner.algo=sac"]),

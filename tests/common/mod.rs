@@ -2,9 +2,7 @@
 //! shape of a clean failure. Each test file uses some of it.
 #![allow(dead_code)]
 
-#[cfg(feature = "hdf5")]
-use std::path::Path;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 pub fn cobimo(args: &[&str]) -> Output {
@@ -69,7 +67,6 @@ pub fn assert_clean_failure(o: &Output, needles: &[&str]) {
     }
 }
 
-#[cfg(feature = "hdf5")]
 pub fn py_fixture(script: &str, args: &[&Path]) {
     let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../../tests/py")

@@ -85,15 +85,10 @@ impl Bench {
         }
         let mut out = theirs.clone();
         println!(
-            "\n{:<36} {:>12} {:>12} {:>8}",
+            "\n{:<36} {:>12} {:>12} {:>8}  strongest reference form",
             "figure", "cobimo", "reference", "ratio"
         );
-        for t in &theirs {
-            let full = t["name"].as_str().unwrap_or("");
-            let name = full
-                .strip_prefix("torch/")
-                .or_else(|| full.strip_prefix("gym/"))
-                .unwrap_or(full);
+        for (name, t, form) in strongest(&theirs) {
             let Some(o) = ours.iter().find(|o| o["name"] == name) else {
                 continue;
             };
@@ -101,11 +96,12 @@ impl Bench {
                 o["median"].as_f64().unwrap_or(0.0),
                 t["median"].as_f64().unwrap_or(1.0),
             );
-            println!("{name:<36} {a:>12.1} {b:>12.1} {:>7.2}×", a / b);
+            println!("{name:<36} {a:>12.1} {b:>12.1} {:>7.2}×  {form}", a / b);
             out.push(serde_json::json!({
                 "name": format!("ratio/{name}"),
                 "value": a / b,
-                "unit": "cobimo ÷ PyTorch",
+                "unit": "cobimo ÷ PyTorch (its fastest form)",
+                "reference_form": form,
                 "median": a / b,
                 "min": o["min"].as_f64().unwrap_or(0.0) / t["max"].as_f64().unwrap_or(1.0),
                 "max": o["max"].as_f64().unwrap_or(0.0) / t["min"].as_f64().unwrap_or(1.0),
@@ -148,4 +144,59 @@ fn tempfile_dir() -> anyhow::Result<PathBuf> {
         .join(format!("bench-{}", std::process::id()));
     std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
     Ok(dir)
+}
+
+/// Per workload the reference figure with the highest median among its forms
+/// (`torch/NAME@FORM`, or `torch/NAME` / `gym/NAME` with one form), in first-seen order:
+/// (NAME, the figure, FORM or "-").
+fn strongest(theirs: &[Value]) -> Vec<(String, &Value, String)> {
+    let mut best: Vec<(String, &Value, String)> = Vec::new();
+    for t in theirs {
+        let full = t["name"].as_str().unwrap_or("");
+        let bare = full
+            .strip_prefix("torch/")
+            .or_else(|| full.strip_prefix("gym/"))
+            .unwrap_or(full);
+        let (name, form) = bare.split_once('@').unwrap_or((bare, "-"));
+        let median = |v: &Value| v["median"].as_f64().unwrap_or(0.0);
+        match best.iter_mut().find(|(n, _, _)| n == name) {
+            Some(slot) if median(t) > median(slot.1) => *slot = (name.into(), t, form.into()),
+            Some(_) => {}
+            None => best.push((name.into(), t, form.into())),
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn each_workload_is_compared_with_its_fastest_form() {
+        let fig = |n: &str, m: f64| serde_json::json!({"name": n, "median": m});
+        let theirs = [
+            fig("torch/ensemble_train_steps_per_s@baddbmm+foreach", 30.0),
+            fig("torch/ensemble_train_steps_per_s@einsum+fused-adam", 34.0),
+            fig("torch/ensemble_train_steps_per_s@bmm+foreach", 31.0),
+            fig("torch/cql_updates_per_s/2x128@foreach", 19.0),
+            fig("gym/env_steps_per_s/hopper", 4300.0),
+        ];
+        let got: Vec<(String, f64, String)> = strongest(&theirs)
+            .into_iter()
+            .map(|(n, t, f)| (n, t["median"].as_f64().unwrap(), f))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                (
+                    "ensemble_train_steps_per_s".into(),
+                    34.0,
+                    "einsum+fused-adam".into()
+                ),
+                ("cql_updates_per_s/2x128".into(), 19.0, "foreach".into()),
+                ("env_steps_per_s/hopper".into(), 4300.0, "-".into()),
+            ]
+        );
+    }
 }

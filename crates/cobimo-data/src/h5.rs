@@ -32,26 +32,7 @@ pub(crate) fn field_err(path: &Path, field: &str, what: impl Into<String>) -> Da
 /// declare terabytes, and the allocation would abort the process. (A compressed file may
 /// hold more than its own size, so the bound is the memory, not the file.)
 fn check_size(path: &Path, name: &str, shape: &[usize], bytes_per_value: u64) -> Result<()> {
-    let values = shape.iter().try_fold(1u64, |n, &d| n.checked_mul(d as u64));
-    let bytes = values.and_then(|v| v.checked_mul(bytes_per_value));
-    let have = crate::memory::available();
-    match (bytes, have) {
-        (None, _) => Err(field_err(
-            path,
-            name,
-            format!("declares shape {shape:?}, too large to count"),
-        )),
-        (Some(b), Some(h)) if b > h => Err(field_err(
-            path,
-            name,
-            format!(
-                "declares shape {shape:?} ({}), more than this machine has available ({}): a damaged file?",
-                crate::memory::gib(b),
-                crate::memory::gib(h)
-            ),
-        )),
-        _ => Ok(()),
-    }
+    crate::memory::check_declared(path, name, shape, bytes_per_value)
 }
 
 /// A float (or integer) array, converted to `f32`, with its shape.

@@ -266,7 +266,8 @@ pub fn import_minari(dir: &Path, opts: &MinariOptions) -> Result<Dataset> {
 #[cfg(feature = "hdf5")]
 mod hdf5_import {
     use super::*;
-    use crate::dataset::{Column, DatasetMeta};
+    use crate::dataset::DatasetMeta;
+    use crate::tabular::{D4rlArrays, dataset_from_d4rl};
 
     fn file_stem(path: &Path) -> String {
         path.file_stem()
@@ -324,68 +325,14 @@ mod hdf5_import {
         } else {
             None
         };
-        let horizon = match (
-            &timeouts,
-            opts.max_episode_steps.or_else(|| d4rl_horizon(&env)),
-        ) {
-            (Some(_), h) => h.unwrap_or(usize::MAX),
-            (None, Some(h)) => h,
-            (None, None) => {
-                return Err(field_err(
-                    path,
-                    "timeouts",
-                    format!(
-                        "missing, and the horizon of '{env}' is unknown: pass --max-episode-steps"
-                    ),
-                ));
-            }
-        };
-        let kept = qlearning_rows(&term, timeouts.as_deref(), horizon);
-        if kept.is_empty() {
-            return Err(DataError::Empty {
-                path: path.to_path_buf(),
-            });
-        }
-
-        let mut meta = DatasetMeta::new(
-            &env,
-            od,
-            ad,
-            &format!(
-                "d4rl:{}",
-                path.file_name().unwrap_or_default().to_string_lossy()
-            ),
-        );
-        meta.extra.insert(
-            "importer".into(),
-            "d4rl.qlearning_dataset(terminate_on_end=False)".into(),
-        );
-        meta.extra.insert("source_rows".into(), n.to_string());
-        if timeouts.is_none() {
-            meta.extra
-                .insert("max_episode_steps".into(), horizon.to_string());
-        }
-        let mut ds = Dataset::empty(meta);
-        for k in &kept {
-            let i = k.row;
-            ds.push(
-                &obs[i * od..(i + 1) * od],
-                &act[i * ad..(i + 1) * ad],
-                rew[i],
-                &obs[(i + 1) * od..(i + 2) * od],
-                term[i],
-                false,
-            );
-        }
-        ds.episode = Some(kept.iter().map(|k| k.episode).collect());
-        ds.step = Some(kept.iter().map(|k| k.step).collect());
-        if let Ok(infos) = file.group("infos") {
+        let mut infos = Vec::new();
+        if let Ok(group) = file.group("infos") {
             for name in ["qpos", "qvel", "goal"] {
-                if !infos.link_exists(name) {
+                if !group.link_exists(name) {
                     continue;
                 }
                 let field = format!("infos/{name}");
-                let (values, shape) = floats(path, &infos, name)?;
+                let (values, shape) = floats(path, &group, name)?;
                 let (rows, width) = rows_and_width(path, &field, &shape)?;
                 if rows != n {
                     return Err(field_err(
@@ -394,21 +341,26 @@ mod hdf5_import {
                         format!("has {rows} rows, observations have {n}"),
                     ));
                 }
-                let taken: Vec<f32> = kept
-                    .iter()
-                    .flat_map(|k| values[k.row * width..(k.row + 1) * width].iter().copied())
-                    .collect();
-                ds.extra.insert(
-                    name.to_string(),
-                    Column::F32 {
-                        dim: width,
-                        values: taken,
-                    },
-                );
+                infos.push((name.to_string(), width, values));
             }
         }
-        ds.validate().map_err(|e| e.in_file(path))?;
-        Ok(ds)
+        let arrays = D4rlArrays {
+            rows: n,
+            obs_dim: od,
+            act_dim: ad,
+            observations: obs,
+            actions: act,
+            rewards: rew,
+            terminals: term,
+            timeouts,
+            next_observations: None,
+            infos,
+        };
+        let source = format!(
+            "d4rl:{}",
+            path.file_name().unwrap_or_default().to_string_lossy()
+        );
+        dataset_from_d4rl(path, arrays, &env, source, opts.max_episode_steps)
     }
 
     /// Reads an observation (or action) entry that is either an array or a group of arrays

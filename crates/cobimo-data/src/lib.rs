@@ -7,11 +7,14 @@
 //!
 //! - [`import_d4rl`]: D4RL HDF5 files with the semantics of `d4rl.qlearning_dataset`.
 //! - [`import_minari`]: Minari dataset folders (`data/metadata.json`, `data/main_data.hdf5`).
+//! - [`import_parquet_table`], [`import_npz`] ([`tabular`]): tables other tools wrote
+//!   (pandas, pyarrow, polars, `np.savez`) with D4RL's names, with or without cobimo's
+//!   metadata.
 //! - [`scores`]: D4RL reference returns and the normalised score.
 //! - [`panic_is_guarded`]: Parquet decoding runs under a guard, so a damaged file that makes
 //!   the decoder panic is an error naming the file.
 //!
-//! Both importers read HDF5 through Debian's libhdf5 and need the `hdf5` feature; without
+//! The D4RL and Minari importers read HDF5 through Debian's libhdf5 and need the `hdf5` feature; without
 //! it they return an error that says so.
 //!
 //! ```no_run
@@ -33,6 +36,7 @@ pub mod memory;
 pub mod parquet_io;
 pub mod python_json;
 pub mod scores;
+pub mod tabular;
 
 pub use dataset::{Column, Dataset, DatasetMeta, EpisodeSummary, TableKind};
 pub use error::{DataError, Result};
@@ -40,3 +44,4 @@ pub use guard::panic_is_guarded;
 pub use import::{D4rlOptions, MinariOptions, import_d4rl, import_minari};
 pub use parquet_io::{SCHEMA_VERSION, read_parquet, read_parquet_meta, schema, write_parquet};
 pub use scores::{RefScores, normalize, normalized_score, reference_scores};
+pub use tabular::{TableOptions, import_npz, import_parquet_table};

@@ -184,6 +184,14 @@ pub fn read_parquet_meta(path: &Path) -> Result<(DatasetMeta, usize)> {
     crate::guard::guarded(path, || read_meta_unguarded(path))
 }
 
+/// Whether a Parquet file carries cobimo's metadata (`cobimo.schema_version`), i.e. was
+/// written by cobimo rather than by another tool.
+pub fn has_cobimo_metadata(path: &Path) -> Result<bool> {
+    let builder = open_builder(path)?;
+    let kv = builder.metadata().file_metadata().key_value_metadata();
+    Ok(kv.is_some_and(|v| v.iter().any(|e| e.key == format!("{PREFIX}schema_version"))))
+}
+
 fn read_meta_unguarded(path: &Path) -> Result<(DatasetMeta, usize)> {
     let builder = open_builder(path)?;
     let meta = parse_metadata(path, &builder)?;
@@ -212,7 +220,7 @@ fn parse_metadata(
     let version: u32 = kv
         .get("schema_version")
         .ok_or_else(|| {
-            not_ours("not a cobimo table: its metadata has no 'cobimo.schema_version' (import it with `cobimo data import`)".into())
+            not_ours("not a cobimo table: its metadata has no 'cobimo.schema_version' (import it with `cobimo data import --from parquet`)".into())
         })?
         .parse()
         .map_err(|_| not_ours("metadata 'cobimo.schema_version' is not a number".into()))?;

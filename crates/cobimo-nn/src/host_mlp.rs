@@ -27,7 +27,7 @@ use rayon::prelude::*;
 
 use crate::activation::Activation;
 use crate::cpu::{Mat, Ptr, gemm_into, uninit};
-use crate::ops::{act_backward, bias_act_forward};
+use crate::elementwise::{act_backward, bias_act_forward};
 
 /// One layer's parameters per member: weight `[in, out]` and bias `[out]`, row-major.
 pub struct HostLayer<'a> {

@@ -8,6 +8,7 @@ use crate::activation::Activation;
 use crate::error::Result;
 use crate::init::{truncated_normal, uniform};
 use crate::ops::affine;
+use crate::simd::{Level, multiversion};
 
 /// E independent affine maps run as one batched matmul: weight `[E, in, out]`, bias
 /// `[E, 1, out]`.
@@ -278,10 +279,19 @@ impl candle_core::InplaceOp2 for Polyak {
         };
         let src = &s2.as_slice::<f32>()?[a2..b2];
         let (keep, take) = ((1.0 - self.tau) as f32, self.tau as f32);
-        t[a1..b1]
-            .iter_mut()
-            .zip(src)
-            .for_each(|(t, &s)| *t = (*t * keep + 0.0) + (s * take + 0.0));
+        polyak(Level::active(), &mut t[a1..b1], src, keep, take);
         Ok(())
     }
+}
+
+#[inline(always)]
+fn polyak_block(t: &mut [f32], s: &[f32], keep: f32, take: f32) {
+    t.iter_mut()
+        .zip(s)
+        .for_each(|(t, &s)| *t = (*t * keep + 0.0) + (s * take + 0.0));
+}
+
+multiversion! {
+    /// t ← t·keep + s·take, at a vector level (the same bits on every level).
+    fn polyak(t: &mut [f32], s: &[f32], keep: f32, take: f32) = polyak_block;
 }

@@ -16,6 +16,9 @@
 //!   from [`Mlp`]s; `cpu.rs` holds the raw-pointer primitives they and [`ops`] share.
 //! - [`Adam`]: the optimiser (one in-place pass per parameter on the CPU), with
 //!   inspectable moments; [`Progress`]: a terminal progress bar.
+//! - [`simd`]: the vector [`simd::Level`] (baseline, AVX2, AVX-512) picked at run time, and
+//!   the macro that compiles a loop once per level; `elementwise.rs` holds the loops
+//!   (activations, bias + activation, e^x) built with it.
 //! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
 //!
 //! ```
@@ -31,6 +34,7 @@
 pub mod activation;
 mod cpu;
 pub mod device;
+mod elementwise;
 pub mod error;
 pub mod host_mlp;
 pub mod host_nets;
@@ -41,6 +45,7 @@ pub mod normalizer;
 pub mod ops;
 pub mod optim;
 pub mod progress;
+pub mod simd;
 
 pub use activation::Activation;
 pub use device::device;

@@ -14,7 +14,9 @@ use rayon::prelude::*;
 
 use crate::activation::Activation;
 use crate::cpu::{Mat, gemm_into, uninit};
+use crate::elementwise;
 use crate::error::Result;
+use crate::simd::Level;
 
 /// `act(x)·w + b`, where `act` (if any) is the previous layer's activation applied to this
 /// layer's input. Shapes: `x` `[N, in]`, `w` `[in, out]`, `b` `[out]` → `[N, out]`, or
@@ -81,180 +83,6 @@ fn slice<'a>(s: &'a CpuStorage, l: &Layout) -> candle_core::Result<&'a [f32]> {
     }
 }
 
-/// e^x to about 2e-7 relative, branch-free so that loops over it vectorise: x = n·ln 2 + r
-/// with |r| ≤ ln 2 / 2, a degree-6 Taylor polynomial for e^r, 2^n from the exponent bits.
-/// (glibc's `expf` is scalar, and was a tenth of an ensemble forward pass.)
-#[inline(always)]
-fn exp_approx(x: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_145_75;
-    const LN2_LO: f32 = 1.428_606_8e-6;
-    let x = x.clamp(-87.0, 88.0);
-    let n = x.mul_add(std::f32::consts::LOG2_E, 0.5).floor();
-    let r = (-n).mul_add(LN2_LO, (-n).mul_add(LN2_HI, x));
-    // Horner with fused multiply-adds: one rounding per step, and the same bits with or
-    // without FMA hardware (a correctly rounded fma is what both compute).
-    let mut p: f32 = 1.0 / 720.0;
-    for c in [1.0 / 120.0, 1.0 / 24.0, 1.0 / 6.0, 0.5, 1.0, 1.0] {
-        p = p.mul_add(r, c);
-    }
-    // SAFETY: after the clamp n lies in [−126, 127], well inside i32.
-    let n: i32 = unsafe { n.to_int_unchecked() };
-    p * f32::from_bits(((n + 127) as u32) << 23)
-}
-
-#[inline(always)]
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + exp_approx(-x))
-}
-
-#[inline(always)]
-fn activate_block(act: Activation, h: &mut [f32], x: &[f32]) {
-    match act {
-        Activation::Relu => h.iter_mut().zip(x).for_each(|(h, v)| *h = v.max(0.0)),
-        Activation::Swish => h.iter_mut().zip(x).for_each(|(h, &v)| *h = v * sigmoid(v)),
-    }
-}
-
-/// g ⊙ act'(x) on one block.
-#[inline(always)]
-fn derivative_block(act: Activation, g: &mut [f32], x: &[f32]) {
-    match act {
-        // A select, not a branch: the signs are random, and it vectorises.
-        Activation::Relu => g
-            .iter_mut()
-            .zip(x)
-            .for_each(|(g, &x)| *g = if x > 0.0 { *g } else { 0.0 }),
-        Activation::Swish => g.iter_mut().zip(x).for_each(|(g, &x)| {
-            let s = sigmoid(x);
-            *g *= s * (1.0 + x * (1.0 - s));
-        }),
-    }
-}
-
-/// z ← act(z + b) row by row (`b` one row), keeping σ for Swish; no activation for `None`.
-#[inline(always)]
-fn bias_forward_block(act: Option<Activation>, z: &mut [f32], sig: &mut [f32], b: &[f32]) {
-    let w = b.len();
-    match act {
-        None => z
-            .chunks_exact_mut(w)
-            .for_each(|row| row.iter_mut().zip(b).for_each(|(v, b)| *v += b)),
-        Some(Activation::Relu) => z.chunks_exact_mut(w).for_each(|row| {
-            row.iter_mut()
-                .zip(b)
-                .for_each(|(v, b)| *v = (*v + b).max(0.0))
-        }),
-        Some(Activation::Swish) => {
-            z.chunks_exact_mut(w)
-                .zip(sig.chunks_exact_mut(w))
-                .for_each(|(row, srow)| {
-                    row.iter_mut().zip(srow).zip(b).for_each(|((v, s), b)| {
-                        let x = *v + b;
-                        *s = sigmoid(x);
-                        *v = x * *s;
-                    })
-                })
-        }
-    }
-}
-
-/// g ⊙ act'(z) on one block, from h = act(z) (and σ(z) for Swish):
-/// relu' = [h > 0]; swish' = σ + zσ(1 − σ) = σ + h(1 − σ).
-#[inline(always)]
-fn backward_block(act: Activation, g: &mut [f32], sig: &[f32], h: &[f32]) {
-    match act {
-        Activation::Relu => g
-            .iter_mut()
-            .zip(h)
-            .for_each(|(g, &h)| *g = if h > 0.0 { *g } else { 0.0 }),
-        Activation::Swish => g.iter_mut().zip(sig).zip(h).for_each(|((g, &s), &h)| {
-            *g *= s + h * (1.0 - s);
-        }),
-    }
-}
-
-/// The element-wise blocks compiled for AVX2 + FMA, chosen at run time.
-#[cfg(target_arch = "x86_64")]
-mod avx2 {
-    use super::Activation;
-
-    #[target_feature(enable = "avx2,fma")]
-    pub fn activate(act: Activation, h: &mut [f32], x: &[f32]) {
-        super::activate_block(act, h, x)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub fn derivative(act: Activation, g: &mut [f32], x: &[f32]) {
-        super::derivative_block(act, g, x)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub fn bias_forward(act: Option<Activation>, z: &mut [f32], sig: &mut [f32], b: &[f32]) {
-        super::bias_forward_block(act, z, sig, b)
-    }
-
-    #[target_feature(enable = "avx2,fma")]
-    pub fn backward(act: Activation, g: &mut [f32], sig: &[f32], h: &[f32]) {
-        super::backward_block(act, g, sig, h)
-    }
-}
-
-/// Elsewhere the plain blocks serve as the "fast" ones.
-#[cfg(not(target_arch = "x86_64"))]
-mod avx2 {
-    pub use super::activate_block as activate;
-    pub use super::backward_block as backward;
-    pub use super::bias_forward_block as bias_forward;
-    pub use super::derivative_block as derivative;
-}
-
-/// Runs `plain` or, where the CPU has AVX2 and FMA, its AVX2 build `fast`.
-fn dispatch(
-    act: Activation,
-    out: &mut [f32],
-    x: &[f32],
-    plain: fn(Activation, &mut [f32], &[f32]),
-    #[allow(unused_variables)] fast: unsafe fn(Activation, &mut [f32], &[f32]),
-) {
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the features `fast` was compiled for are present.
-        return unsafe { fast(act, out, x) };
-    }
-    plain(act, out, x)
-}
-
-fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    false
-}
-
-/// z ← act(z + b) in place, row by row (`b` is one row; σ into `sig` for Swish), on the
-/// calling thread.
-pub(crate) fn bias_act_forward(act: Option<Activation>, z: &mut [f32], sig: &mut [f32], b: &[f32]) {
-    if has_avx2_fma() {
-        // SAFETY: the features the function was compiled for are present.
-        #[allow(unused_unsafe)]
-        return unsafe { avx2::bias_forward(act, z, sig, b) };
-    }
-    bias_forward_block(act, z, sig, b)
-}
-
-/// g ⊙ act'(z) in place, from h = act(z) and the σ(z) [`bias_act_forward`] kept, on the
-/// calling thread.
-pub(crate) fn act_backward(act: Activation, g: &mut [f32], sig: &[f32], h: &[f32]) {
-    if has_avx2_fma() {
-        // SAFETY: as above.
-        #[allow(unused_unsafe)]
-        return unsafe { avx2::backward(act, g, sig, h) };
-    }
-    backward_block(act, g, sig, h)
-}
-
 /// Element-wise work is split into blocks of this many values across the rayon pool.
 const BLOCK: usize = 1 << 14;
 
@@ -262,18 +90,19 @@ fn activate(act: Option<Activation>, x: &[f32]) -> std::borrow::Cow<'_, [f32]> {
     let Some(act) = act else {
         return std::borrow::Cow::Borrowed(x);
     };
-    let mut h = uninit(x.len());
+    let (mut h, level) = (uninit(x.len()), Level::active());
     h.par_chunks_mut(BLOCK)
         .zip(x.par_chunks(BLOCK))
-        .for_each(|(h, x)| dispatch(act, h, x, activate_block, avx2::activate));
+        .for_each(|(h, x)| elementwise::activate(level, act, h, x));
     std::borrow::Cow::Owned(h)
 }
 
 /// g ⊙ act'(x), in place on `g`.
 fn times_derivative(act: Activation, g: &mut [f32], x: &[f32]) {
+    let level = Level::active();
     g.par_chunks_mut(BLOCK)
         .zip(x.par_chunks(BLOCK))
-        .for_each(|(g, x)| dispatch(act, g, x, derivative_block, avx2::derivative));
+        .for_each(|(g, x)| elementwise::times_derivative(level, act, g, x));
 }
 
 /// dst[m×n] (row-major) = (accumulate ? dst : 0) + lhs[m×k]·rhs[k×n] for each member, as

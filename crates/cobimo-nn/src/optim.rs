@@ -15,6 +15,7 @@ use rayon::prelude::*;
 use crate::cpu::Ptr;
 use crate::error::Result;
 use crate::host_mlp::with_host_slices;
+use crate::simd::{Level, multiversion};
 
 /// A parameter's first and second moments.
 #[derive(Debug)]
@@ -309,7 +310,7 @@ impl InplaceOp1 for Pass<'_> {
             lr,
             decay: s.decay,
         };
-        let decay = k.decay;
+        let (decay, level) = (k.decay, Level::active());
         let chunk = |c: usize, p: &mut [f32], g: &[f32]| {
             let at = c * CHUNK;
             // SAFETY: chunk c of the moments, as long as p's chunk; no other task touches
@@ -321,9 +322,9 @@ impl InplaceOp1 for Pass<'_> {
                 )
             };
             let sq = if decay != 0.0 {
-                adam_chunk_dispatch::<true>(p, g, m, v, &k)
+                adam_decayed(level, p, g, m, v, &k)
             } else {
-                adam_chunk_dispatch::<false>(p, g, m, v, &k)
+                adam_plain(level, p, g, m, v, &k)
             };
             self.squares
                 .lock()
@@ -368,33 +369,15 @@ fn adam_one<const DECAY: bool>(p: &mut f32, g: f32, m: &mut f32, v: &mut f32, k:
     sq
 }
 
-/// [`adam_chunk`], built for AVX2 where the CPU has it (no FMA contraction: the same
-/// bits either way).
-fn adam_chunk_dispatch<const DECAY: bool>(
-    p: &mut [f32],
-    g: &[f32],
-    m: &mut [f32],
-    v: &mut [f32],
-    k: &Consts,
-) -> f32 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        #[target_feature(enable = "avx2")]
-        fn avx2<const DECAY: bool>(
-            p: &mut [f32],
-            g: &[f32],
-            m: &mut [f32],
-            v: &mut [f32],
-            k: &Consts,
-        ) -> f32 {
-            adam_chunk::<DECAY>(p, g, m, v, k)
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has the feature `avx2` was built for.
-            return unsafe { avx2::<DECAY>(p, g, m, v, k) };
-        }
-    }
-    adam_chunk::<DECAY>(p, g, m, v, k)
+multiversion! {
+    /// [`adam_chunk`] with weight decay, at a vector level (no FMA contraction: the same
+    /// bits on every level).
+    fn adam_decayed(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &Consts) -> f32 = adam_chunk::<true>;
+}
+
+multiversion! {
+    /// [`adam_chunk`] without weight decay, at a vector level.
+    fn adam_plain(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], k: &Consts) -> f32 = adam_chunk::<false>;
 }
 
 /// A chunk's updates, eight lanes at a time so that the loop (and its Σθ², kept per

@@ -79,9 +79,10 @@ pub struct EvalCmd {
     /// A policy artifact key (or prefix), or a folder with learner.json and
     /// learner.safetensors.
     policy: String,
-    /// The environment to evaluate in (an id `cobimo data collect --env` knows).
+    /// The environment to evaluate in (an id `cobimo data collect --env` knows); default:
+    /// the one the policy was evaluated in when trained, else its dataset's.
     #[arg(long)]
-    env: String,
+    env: Option<String>,
     /// Episodes, at least 1.
     #[arg(long, default_value_t = 10)]
     episodes: usize,
@@ -99,18 +100,30 @@ pub struct EvalCmd {
 
 impl EvalCmd {
     pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
-        let dir = if Path::new(&self.policy).join(cobimo_cql::META_FILE).exists() {
-            PathBuf::from(&self.policy)
+        let (dir, dataset_env) = if Path::new(&self.policy).join(cobimo_cql::META_FILE).exists() {
+            (PathBuf::from(&self.policy), None)
         } else {
             let store = Store::open(root)?;
             let key = resolve(&store, &self.policy)?;
-            store
+            let artifact = store
                 .get(&key)?
-                .with_context(|| format!("no artifact {key}"))?
-                .dir
+                .with_context(|| format!("no artifact {key}"))?;
+            let dataset_env = artifact.manifest.inputs.first().and_then(|k| {
+                let m = store.get(k).ok()??.manifest;
+                Some(m.metrics.get("env")?.as_str()?.to_string())
+            });
+            (artifact.dir, dataset_env)
+        };
+        let env = match self.env.or_else(|| trained_env(&dir)).or(dataset_env) {
+            Some(env) => env,
+            None => anyhow::bail!(
+                "{}: the policy records no environment (no evaluation in its summary.json, \
+                 no dataset in the store): pass --env",
+                dir.display()
+            ),
         };
         let mut learner = cobimo_cql::load(&dir, &cobimo_nn::device(&self.device)?)?;
-        let e = evaluate(learner.as_mut(), &self.env, self.episodes, self.seed)?;
+        let e = evaluate(learner.as_mut(), &env, self.episodes, self.seed)?;
         if self.json {
             println!("{}", serde_json::to_string_pretty(&e)?);
         } else {
@@ -120,4 +133,11 @@ impl EvalCmd {
         }
         Ok(ExitCode::SUCCESS)
     }
+}
+
+/// The environment a policy folder's `summary.json` says it was evaluated in.
+fn trained_env(dir: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
+    let summary: serde_json::Value = serde_json::from_str(&text).ok()?;
+    Some(summary["final"]["env"].as_str()?.to_string())
 }

@@ -132,6 +132,11 @@ fn main() -> ExitCode {
         )
         .with_target(false)
         .init();
+    // A typo in the level would silently leave the detected one: refuse it instead.
+    if let Err(e) = cobimo_nn::simd::Level::requested() {
+        eprintln!("error: {e}");
+        return ExitCode::FAILURE;
+    }
     let result = match cli.command {
         Command::Data(cmd) => cmd.run(),
         Command::Train(cmd) => cmd.run(&cli.store),

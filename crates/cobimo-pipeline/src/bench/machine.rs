@@ -13,7 +13,8 @@ pub struct Machine {
     pub features: Vec<&'static str>,
     /// gemm's kernels here: `avx512f`, `fma` (AVX2 + FMA), `neon` or `scalar`.
     pub gemm_kernels: &'static str,
-    /// The element-wise loops (exp, swish, the NLL head, Adam, Polyak): `avx2` or `scalar`.
+    /// The level the hand-vectorised loops (activations, e^x, Adam, Polyak) run at:
+    /// `avx512`, `avx2` or `baseline` (`COBIMO_SIMD` caps it).
     pub loop_kernels: &'static str,
 }
 
@@ -31,7 +32,7 @@ impl Machine {
         let features = detected_features();
         let has = |f: &str| features.contains(&f);
         // gemm is built with its AVX-512 kernels (the workspace's `x86-v4`) and picks by
-        // these same tests; the element-wise loops are built for AVX2 + FMA.
+        // these same tests; it does not read COBIMO_SIMD.
         let gemm_kernels = if has("avx512f") {
             "avx512f"
         } else if has("fma") {
@@ -41,11 +42,7 @@ impl Machine {
         } else {
             "scalar"
         };
-        let loop_kernels = if has("avx2") && has("fma") {
-            "avx2"
-        } else {
-            "scalar"
-        };
+        let loop_kernels = cobimo_nn::simd::Level::active().as_str();
         Machine {
             cpu,
             features,
@@ -112,7 +109,9 @@ mod tests {
             "neon" => assert!(has("neon")),
             other => assert_eq!(other, "scalar"),
         }
-        assert_eq!(m.loop_kernels == "avx2", has("avx2") && has("fma"));
+        let level = cobimo_nn::simd::Level::active();
+        assert_eq!(m.loop_kernels, level.as_str());
+        assert!(level <= cobimo_nn::simd::Level::detected());
         let line = m.to_string();
         assert!(
             line.contains(&m.cpu) && line.contains(m.gemm_kernels),

@@ -8,28 +8,31 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Subcommand, ValueEnum};
 use cobimo_data::{
-    D4rlOptions, Dataset, DatasetMeta, MinariOptions, RefScores, normalize, read_parquet,
-    write_parquet,
+    D4rlOptions, Dataset, DatasetMeta, MinariOptions, RefScores, TableOptions, normalize,
+    read_parquet, write_parquet,
 };
 use cobimo_pipeline::stats::mean_std;
 use serde_json::json;
 
 #[derive(Subcommand)]
 pub enum DataCmd {
-    /// Import a D4RL HDF5 file or a Minari dataset folder into a Parquet dataset.
+    /// Import a D4RL HDF5 file, a Minari dataset folder, or a Parquet / NumPy `.npz` table
+    /// with D4RL's names (from pandas, pyarrow, polars, `np.savez`) into a Parquet dataset.
     Import {
         /// Source format.
         #[arg(long = "from", value_enum)]
         format: Format,
-        /// The D4RL `.hdf5` file, or the Minari dataset folder.
+        /// The D4RL `.hdf5` file, the Minari dataset folder, or the `.parquet` / `.npz` file.
         path: PathBuf,
         /// Output Parquet file (written atomically).
         #[arg(long)]
         out: PathBuf,
-        /// Environment id (default: the D4RL file name, or the Minari dataset id).
+        /// Environment id (default: the file name without extension, or the Minari dataset
+        /// id; a cobimo table keeps its own).
         #[arg(long)]
         env: Option<String>,
-        /// D4RL files without `timeouts`: the episode horizon (default: D4RL's for the env).
+        /// Files without `timeouts` (and, for tables, without `next_observations`): the
+        /// episode horizon (default: D4RL's for the env).
         #[arg(long)]
         max_episode_steps: Option<usize>,
     },
@@ -87,8 +90,14 @@ pub enum DataCmd {
 
 #[derive(Clone, Copy, ValueEnum)]
 pub enum Format {
+    /// D4RL's HDF5 layout (`qlearning_dataset`'s rows).
     D4rl,
+    /// A Minari dataset folder.
     Minari,
+    /// A Parquet table with D4RL's column names (docs/data-format.md).
+    Parquet,
+    /// A NumPy `.npz` archive with D4RL's array names.
+    Npz,
 }
 
 impl DataCmd {
@@ -110,6 +119,20 @@ impl DataCmd {
                         },
                     )?,
                     Format::Minari => cobimo_data::import_minari(&path, &MinariOptions { env })?,
+                    Format::Parquet => cobimo_data::import_parquet_table(
+                        &path,
+                        &TableOptions {
+                            env,
+                            max_episode_steps,
+                        },
+                    )?,
+                    Format::Npz => cobimo_data::import_npz(
+                        &path,
+                        &TableOptions {
+                            env,
+                            max_episode_steps,
+                        },
+                    )?,
                 };
                 write_parquet(&ds, &out).with_context(|| format!("writing {}", out.display()))?;
                 tracing::info!(
