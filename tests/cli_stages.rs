@@ -4,7 +4,7 @@
 mod common;
 
 use cobimo_store::Store;
-use serde_json::Value;
+use serde_json::{Value, json};
 
 use common::{assert_clean_failure, cobimo, collect_umaze, in_store, smoke_config, stderr, stdout};
 
@@ -297,6 +297,27 @@ fn every_learner_runs_on_the_same_components() {
         let e: Value = serde_json::from_str(&stdout(&e)).unwrap();
         assert_eq!(e["episodes"], 2, "{algo}");
         assert_eq!(e["env"], "pointmaze-umaze", "{algo}");
+
+        // Out as ONNX where the action is one network; onnxruntime runs it.
+        let model = dir.path().join(format!("{algo}.onnx"));
+        let o = in_store(
+            s,
+            &["policy", "export", &key, "--onnx", model.to_str().unwrap()],
+        );
+        if matches!(algo, "bcq" | "bear") {
+            assert_clean_failure(&o, &[algo, "not by one network"]);
+            assert!(!model.exists());
+            continue;
+        }
+        assert!(o.status.success(), "{algo}: {}", stderr(&o));
+        let (obs, out) = (dir.path().join("obs.json"), dir.path().join("actions.json"));
+        let rows: Vec<f32> = (0..40).map(|i| i as f32 * 0.1 - 2.0).collect();
+        std::fs::write(&obs, json!({"obs_dim": 4, "obs": rows}).to_string()).unwrap();
+        common::py_fixture("run_onnx.py", &[&model, &obs, &out]);
+        let ran: Value = serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        assert_eq!(ran["action"].as_array().unwrap().len(), 20, "{algo}");
+        assert_eq!(ran["metadata"]["cobimo.algo"], algo);
+        assert_eq!(ran["metadata"]["cobimo.env"], "pointmaze-umaze");
     }
     assert_clean_failure(
         &in_store(s, &["run", &config, "--set", "learner.algo=sac"]),

@@ -171,6 +171,15 @@ impl OfflineLearner for Bc {
         Ok(a.flatten_all()?.to_vec1()?)
     }
 
+    fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {
+        Ok(Some(crate::acting::ActingGraph::from_mlp(
+            &self.net,
+            self.core.act_dim,
+            None,
+            &self.max_action,
+        )?))
+    }
+
     fn state(&mut self) -> LearnerState<'_> {
         LearnerState {
             params: self.net.named_vars("policy"),

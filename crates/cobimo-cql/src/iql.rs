@@ -497,6 +497,15 @@ impl OfflineLearner for Iql {
         Ok(a.flatten_all()?.to_vec1()?)
     }
 
+    fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {
+        Ok(Some(crate::acting::ActingGraph::from_mlp(
+            &self.actor,
+            self.core.act_dim,
+            self.norm.clone(),
+            &self.max_action,
+        )?))
+    }
+
     fn state(&mut self) -> LearnerState<'_> {
         let mut params = self.actor.named_vars("actor");
         params.push(("actor_log_std".into(), self.log_std.clone()));

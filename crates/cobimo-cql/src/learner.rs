@@ -158,6 +158,11 @@ pub trait OfflineLearner {
         &mut self.core_mut().rng
     }
     fn state(&mut self) -> LearnerState<'_>;
+    /// The deterministic action as one network ([`crate::acting::ActingGraph`]), for
+    /// export; `None` where the action is not one network's output (BCQ, BEAR).
+    fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {
+        Ok(None)
+    }
 }
 
 /// Checks a config's action bounds against the action dimension; none means 1 everywhere

@@ -18,6 +18,8 @@
 //! - [`Td3Bc`], [`Iql`]: the modern model-free baselines, a fraction of CQL's cost per
 //!   update (what a study of many seeds can afford).
 //! - [`nets`]: the tanh-Gaussian actor and twin critics they share.
+//! - [`ActingGraph`] ([`acting`]): a policy's deterministic action as plain layers, for
+//!   export (CQL/SAC, TD3+BC, IQL, BC).
 //! - [`train_online`] ([`online`]): online SAC (CQL with `cql_weight = 0`) in an
 //!   environment the caller supplies, with a replay buffer and evaluated checkpoints — the
 //!   behaviour policies of D4RL-style datasets.
@@ -34,6 +36,7 @@
 //! }
 //! ```
 
+pub mod acting;
 pub mod bc;
 pub mod bcq;
 pub mod bear;
@@ -50,6 +53,7 @@ pub mod sampler;
 pub mod td3bc;
 pub mod train;
 
+pub use acting::{ActingGraph, DenseLayer};
 pub use bc::{Bc, BcConfig, BcPolicy};
 pub use bcq::{Bcq, BcqConfig};
 pub use bear::{Bear, BearConfig, MmdKernel, mmd};

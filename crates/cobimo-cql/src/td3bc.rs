@@ -420,6 +420,15 @@ impl OfflineLearner for Td3Bc {
         Ok(a.flatten_all()?.to_vec1()?)
     }
 
+    fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {
+        Ok(Some(crate::acting::ActingGraph::from_mlp(
+            &self.actor.net,
+            self.core.act_dim,
+            self.norm.clone(),
+            &self.max_action,
+        )?))
+    }
+
     fn state(&mut self) -> LearnerState<'_> {
         let mut params = self.actor.net.named_vars("actor");
         params.extend(self.actor_target.named_vars("actor_target"));

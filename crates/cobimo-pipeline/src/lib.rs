@@ -11,7 +11,8 @@
 //!   behaviour runs they collect from.
 //! - [`components`] — forward and backward dynamics ensembles and CVAEs of a dataset.
 //! - [`buffer`] — the model buffer from the four components (Algorithm 4).
-//! - [`policy`] — the offline learner on D ∪ B and its evaluation.
+//! - [`policy`] — the offline learner on D ∪ B and its evaluation; [`policy_files`] —
+//!   policy folders found by key or path, and exported as ONNX.
 //! - [`run`] — the stages of a run, its plan, and the whole run with its `RunSummary`;
 //!   [`runs`] — the named folder a finished run leaves (config, summary, metrics as CSV).
 //! - [`sweep`] — grids of runs: expansion, the local runner, Slurm, the results table.
@@ -30,6 +31,7 @@ pub mod config;
 pub mod fidelity;
 pub mod overrides;
 pub mod policy;
+pub mod policy_files;
 pub mod recipe;
 pub mod report;
 pub mod run;

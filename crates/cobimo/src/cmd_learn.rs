@@ -4,11 +4,11 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::Context;
 use cobimo_cql::Algo;
-use cobimo_pipeline::artifacts::{dataset_artifact, resolve};
+use cobimo_pipeline::artifacts::dataset_artifact;
 use cobimo_pipeline::overrides::with_overrides;
 use cobimo_pipeline::policy::{LearnerConfig, eval_line, evaluate, learn_policy};
+use cobimo_pipeline::policy_files::locate_policy;
 use cobimo_store::Store;
 use serde_json::Value;
 
@@ -100,28 +100,15 @@ pub struct EvalCmd {
 
 impl EvalCmd {
     pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
-        let (dir, dataset_env) = if Path::new(&self.policy).join(cobimo_cql::META_FILE).exists() {
-            (PathBuf::from(&self.policy), None)
-        } else {
-            let store = Store::open(root)?;
-            let key = resolve(&store, &self.policy)?;
-            let artifact = store
-                .get(&key)?
-                .with_context(|| format!("no artifact {key}"))?;
-            let dataset_env = artifact.manifest.inputs.first().and_then(|k| {
-                let m = store.get(k).ok()??.manifest;
-                Some(m.metrics.get("env")?.as_str()?.to_string())
-            });
-            (artifact.dir, dataset_env)
-        };
-        let env = match self.env.or_else(|| trained_env(&dir)).or(dataset_env) {
-            Some(env) => env,
-            None => anyhow::bail!(
+        let policy = locate_policy(root, &self.policy)?;
+        let Some(env) = self.env.or(policy.env) else {
+            anyhow::bail!(
                 "{}: the policy records no environment (no evaluation in its summary.json, \
                  no dataset in the store): pass --env",
-                dir.display()
-            ),
+                policy.dir.display()
+            );
         };
+        let dir = policy.dir;
         let mut learner = cobimo_cql::load(&dir, &cobimo_nn::device(&self.device)?)?;
         let e = evaluate(learner.as_mut(), &env, self.episodes, self.seed)?;
         if self.json {
@@ -133,11 +120,4 @@ impl EvalCmd {
         }
         Ok(ExitCode::SUCCESS)
     }
-}
-
-/// The environment a policy folder's `summary.json` says it was evaluated in.
-fn trained_env(dir: &Path) -> Option<String> {
-    let text = std::fs::read_to_string(dir.join("summary.json")).ok()?;
-    let summary: serde_json::Value = serde_json::from_str(&text).ok()?;
-    Some(summary["final"]["env"].as_str()?.to_string())
 }

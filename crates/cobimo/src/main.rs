@@ -8,6 +8,7 @@
 //! - `cobimo train dynamics | cvae` — the learned components, into the store (cmd_train.rs)
 //! - `cobimo rollout` — the four components and a model buffer (cmd_rollout.rs)
 //! - `cobimo learn`, `cobimo eval` — the offline learner and its evaluation (cmd_learn.rs)
+//! - `cobimo policy export --onnx` — a policy out of cobimo (cmd_policy.rs)
 //! - `cobimo fidelity` — model rollouts replayed in the simulator (cmd_fidelity.rs)
 //! - `cobimo sweep`, `cobimo report` — grids of runs on one store, and their tables and
 //!   plots (cmd_sweep.rs, cmd_report.rs; `cargo xtask sweep | report`)
@@ -22,6 +23,7 @@ mod cmd_bench;
 mod cmd_data;
 mod cmd_fidelity;
 mod cmd_learn;
+mod cmd_policy;
 mod cmd_report;
 mod cmd_rollout;
 mod cmd_run;
@@ -87,6 +89,9 @@ enum Command {
     Learn(cmd_learn::LearnCmd),
     /// Evaluate a policy in its environment.
     Eval(cmd_learn::EvalCmd),
+    /// Take a trained policy out of cobimo (ONNX).
+    #[command(subcommand)]
+    Policy(cmd_policy::PolicyCmd),
     /// Measure the throughput of each stage on synthetic data.
     Bench(cmd_bench::BenchCmd),
     /// Replay model rollouts in the simulator: error per step for each rollout kind.
@@ -147,6 +152,7 @@ fn main() -> ExitCode {
         Command::Runs(cmd) => cmd.run(&cli.store),
         Command::Learn(cmd) => cmd.run(&cli.store),
         Command::Eval(cmd) => cmd.run(&cli.store),
+        Command::Policy(cmd) => cmd.run(&cli.store),
         Command::Fidelity(cmd) => cmd.run(&cli.store),
         Command::Sweep(cmd) => cmd.run(&cli.store),
         Command::Report(cmd) => cmd.run(&cli.store),

@@ -154,6 +154,15 @@ impl OfflineLearner for Cql {
         Ok(a.flatten_all()?.to_vec1()?)
     }
 
+    fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {
+        Ok(Some(crate::acting::ActingGraph::from_mlp(
+            &self.actor.net,
+            self.core.act_dim,
+            None,
+            &self.actor.max_action,
+        )?))
+    }
+
     fn state(&mut self) -> LearnerState<'_> {
         let mut params = self.actor.net.named_vars("actor");
         params.extend(self.critic.named_vars());
