@@ -478,3 +478,118 @@ fn a_pandas_table_imports_and_trains_a_policy() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("normalised score"), "{}", stderr(&o));
 }
+
+/// `data export` of a collected dataset (D4RL's layout, its MuJoCo-style state split into
+/// qpos and qvel) and of a model buffer by its store key (Minari, loaded by minari itself);
+/// `data import` reads both back to the same transitions.
+#[cfg(feature = "hdf5")]
+#[test]
+fn export_then_import_gives_the_same_transitions() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |name: &str| dir.path().join(name).to_str().unwrap().to_string();
+    let o = common::collect_umaze(1500, &p("d.parquet"));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cobimo(&[
+        "data",
+        "export",
+        &p("d.parquet"),
+        "--to",
+        "d4rl",
+        &p("d.hdf5"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = cobimo(&[
+        "data",
+        "import",
+        "--from",
+        "d4rl",
+        &p("d.hdf5"),
+        "--env",
+        "pointmaze-umaze",
+        "--out",
+        &p("back.parquet"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (a, b) = (
+        cobimo_data::read_parquet(&dir.path().join("d.parquet")).unwrap(),
+        cobimo_data::read_parquet(&dir.path().join("back.parquet")).unwrap(),
+    );
+    assert_eq!(a.observations, b.observations);
+    assert_eq!(a.next_observations, b.next_observations);
+    assert_eq!((&a.actions, &a.rewards), (&b.actions, &b.rewards));
+    assert_eq!(
+        (&a.terminals, &a.timeouts, &a.episode),
+        (&b.terminals, &b.timeouts, &b.episode)
+    );
+    let (state, qpos) = match (&a.extra["state"], &b.extra["qpos"]) {
+        (
+            cobimo_data::Column::F32 { dim: 4, values: s },
+            cobimo_data::Column::F32 { dim: 2, values: q },
+        ) => (s, q),
+        other => panic!("state and qpos: {other:?}"),
+    };
+    assert!(
+        state
+            .chunks_exact(4)
+            .zip(qpos.chunks_exact(2))
+            .all(|(s, q)| s[..2] == *q)
+    );
+
+    // A buffer by its key, to Minari.
+    let store = p("store");
+    let o = in_store(&store, &["run", &common::smoke_config()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let run: Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
+    let buffer = run["keys"]["buffer"].as_str().unwrap();
+    let root = dir.path().join("minari");
+    std::fs::create_dir_all(root.join("cobimo")).unwrap();
+    let folder = root.join("cobimo/buffer-v0");
+    let o = in_store(
+        &store,
+        &[
+            "data",
+            "export",
+            &buffer[..12],
+            "--to",
+            "minari",
+            folder.to_str().unwrap(),
+            "--id",
+            "cobimo/buffer-v0",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let loaded = dir.path().join("loaded.json");
+    py_fixture(
+        "load_minari.py",
+        &[&root, Path::new("cobimo/buffer-v0"), &loaded],
+    );
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&loaded).unwrap()).unwrap();
+    let rows = cobimo_data::read_parquet(
+        &Store::open(Path::new(&store))
+            .unwrap()
+            .get(&buffer.parse().unwrap())
+            .unwrap()
+            .unwrap()
+            .dir
+            .join("buffer.parquet"),
+    )
+    .unwrap()
+    .len();
+    assert_eq!(got["total_steps"], rows as u64);
+    let o = cobimo(&[
+        "data",
+        "import",
+        "--from",
+        "minari",
+        folder.to_str().unwrap(),
+        "--out",
+        &p("b.parquet"),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(
+        cobimo_data::read_parquet(&dir.path().join("b.parquet"))
+            .unwrap()
+            .len(),
+        rows
+    );
+}

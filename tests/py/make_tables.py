@@ -52,7 +52,10 @@ np.savez_compressed(os.path.join(out, "raw.npz"), observations=observations, act
                     **{"infos/qpos": qpos})
 
 # qlearning_dataset's output layout: every row a transition.
-next_observations = rng.normal(size=(N, OBS)).astype(np.float32)
+# Each row's successor is the next row's observation but after a terminal (rows 6, 21) and
+# at the end, where it is a state of its own.
+next_observations = np.concatenate([observations[1:], rng.normal(size=(1, OBS))]).astype(np.float32)
+next_observations[[6, 21]] = rng.normal(size=(2, OBS))
 
 
 def fixed(rows):

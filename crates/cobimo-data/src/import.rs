@@ -229,7 +229,8 @@ pub fn minari_data_dir(dir: &Path) -> Result<PathBuf> {
 
 /// Imports a D4RL HDF5 file (`observations`, `actions`, `rewards`, `terminals`, optional
 /// `timeouts`, optional `infos/qpos`, `infos/qvel`, `infos/goal`) with `qlearning_dataset`'s
-/// row selection; see [`qlearning_rows`].
+/// row selection (see [`qlearning_rows`]); a file with `next_observations` (cobimo's own
+/// export) keeps every row as it is.
 pub fn import_d4rl(path: &Path, opts: &D4rlOptions) -> Result<Dataset> {
     #[cfg(feature = "hdf5")]
     {
@@ -325,6 +326,20 @@ mod hdf5_import {
         } else {
             None
         };
+        // cobimo's own D4RL export keeps every transition's successor here.
+        let next_observations = if file.link_exists("next_observations") {
+            let (v, shape) = floats(path, &file, "next_observations")?;
+            if rows_and_width(path, "next_observations", &shape)? != (n, od) {
+                return Err(field_err(
+                    path,
+                    "next_observations",
+                    format!("has shape {shape:?}, observations ({n}, {od})"),
+                ));
+            }
+            Some(v)
+        } else {
+            None
+        };
         let mut infos = Vec::new();
         if let Ok(group) = file.group("infos") {
             for name in ["qpos", "qvel", "goal"] {
@@ -353,7 +368,7 @@ mod hdf5_import {
             rewards: rew,
             terminals: term,
             timeouts,
-            next_observations: None,
+            next_observations,
             infos,
         };
         let source = format!(

@@ -10,6 +10,8 @@
 //! - [`import_parquet_table`], [`import_npz`] ([`tabular`]): tables other tools wrote
 //!   (pandas, pyarrow, polars, `np.savez`) with D4RL's names, with or without cobimo's
 //!   metadata.
+//! - [`export_d4rl`], [`export_minari`] ([`export`]): the way back out, read by the
+//!   importers to the same rows.
 //! - [`scores`]: D4RL reference returns and the normalised score.
 //! - [`panic_is_guarded`]: Parquet decoding runs under a guard, so a damaged file that makes
 //!   the decoder panic is an error naming the file.
@@ -28,6 +30,7 @@
 
 pub mod dataset;
 pub mod error;
+pub mod export;
 mod guard;
 #[cfg(feature = "hdf5")]
 mod h5;
@@ -40,6 +43,7 @@ pub mod tabular;
 
 pub use dataset::{Column, Dataset, DatasetMeta, EpisodeSummary, TableKind};
 pub use error::{DataError, Result};
+pub use export::{D4rlExport, MinariExport, export_d4rl, export_minari};
 pub use guard::panic_is_guarded;
 pub use import::{D4rlOptions, MinariOptions, import_d4rl, import_minari};
 pub use parquet_io::{SCHEMA_VERSION, read_parquet, read_parquet_meta, schema, write_parquet};

@@ -5,7 +5,8 @@
 //! float32 or float64; flags may be booleans or 0/1 numbers.
 //!
 //! With `next_observations` every row is a transition, kept as it is (the layout of
-//! `d4rl.qlearning_dataset`'s output); without it the arrays are D4RL's raw layout and the
+//! `d4rl.qlearning_dataset`'s output; an episode ends at a terminal, a timeout, or where a
+//! row's successor is not the next row's observation); without it the arrays are D4RL's raw layout and the
 //! rows are chosen as `qlearning_dataset` chooses them ([`crate::qlearning_rows`]).
 
 use std::fs::File;
@@ -84,12 +85,17 @@ pub(crate) fn dataset_from_d4rl(
             "rows as given (next_observations)".into(),
         );
         let timeouts = a.timeouts.clone().unwrap_or_else(|| vec![false; n]);
+        let next = a.next_observations.as_deref().expect("this branch");
         let (mut episode, mut step) = (0i64, 0i64);
         (0..n)
             .map(|i| {
                 let row = (i, episode, step, timeouts[i]);
                 step += 1;
-                if a.terminals[i] || timeouts[i] {
+                // An episode ends at a terminal, a timeout, or where the next row does not
+                // start at this row's successor (a dropped time-limit row, say).
+                let cut = i + 1 < n
+                    && next[i * od..(i + 1) * od] != a.observations[(i + 1) * od..(i + 2) * od];
+                if a.terminals[i] || timeouts[i] || cut {
                     (episode, step) = (episode + 1, 0);
                 }
                 row

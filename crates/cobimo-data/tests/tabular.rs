@@ -6,31 +6,15 @@
 mod common;
 
 use cobimo_data::{
-    D4rlOptions, DataError, Dataset, TableOptions, import_d4rl, import_npz, import_parquet_table,
+    D4rlOptions, DataError, TableOptions, import_d4rl, import_npz, import_parquet_table,
 };
-use common::{bools, f32s, python, read_json};
+use common::{bools, f32s, python, read_json, same_rows};
 
 fn opts() -> TableOptions {
     TableOptions {
         env: Some("hopper-medium-v2".into()),
         max_episode_steps: None,
     }
-}
-
-/// Everything but where the rows came from.
-fn same_rows(a: &Dataset, b: &Dataset) {
-    assert_eq!(a.len(), b.len());
-    assert_eq!(a.observations, b.observations);
-    assert_eq!(a.actions, b.actions);
-    assert_eq!(a.rewards, b.rewards);
-    assert_eq!(a.next_observations, b.next_observations);
-    assert_eq!((&a.terminals, &a.timeouts), (&b.terminals, &b.timeouts));
-    assert_eq!((&a.episode, &a.step), (&b.episode, &b.step));
-    assert_eq!(a.extra, b.extra);
-    assert_eq!(
-        (&a.meta.env, a.meta.obs_dim, a.meta.act_dim),
-        (&b.meta.env, b.meta.obs_dim, b.meta.act_dim)
-    );
 }
 
 #[test]

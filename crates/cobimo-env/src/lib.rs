@@ -53,6 +53,8 @@ pub use maze2d::Maze2d;
 pub use mujoco_env::MujocoEnv;
 pub use pendulum::Pendulum;
 pub use pointmaze::{MazeMap, PointMaze, Reward};
-pub use registry::{check_id, known_ids, make, make_pointmaze, native_ids, termination_rule};
+pub use registry::{
+    check_id, known_ids, make, make_pointmaze, native_ids, qpos_width, termination_rule,
+};
 pub use scores::{measure_reference_scores, native_reference_scores, reference_scores};
 pub use synthetic::{SYNTHETIC_ENV, SyntheticConfig, synthetic_dataset};

@@ -78,6 +78,21 @@ pub fn check_id(id: &str, _: &()) -> garde::Result {
     }
 }
 
+/// How many of the values of `id`'s simulator state ([`crate::Env::state`]) are positions
+/// (qpos; the rest are velocities): D4RL's `infos/qpos` width, for exports.
+pub fn qpos_width(id: &str) -> Option<usize> {
+    if let Some(task) = Locomotion::parse(id) {
+        return Some(task.state_dims().0);
+    }
+    let maze =
+        (id.starts_with("pointmaze-") && make_pointmaze(id).is_some()) || maze2d_id(id).is_some();
+    match (id, maze) {
+        (_, true) => Some(2),
+        ("pendulum", _) => Some(1),
+        _ => None,
+    }
+}
+
 /// A new environment by id.
 pub fn make(id: &str) -> Result<Box<dyn Env>> {
     if id == "pendulum" {

@@ -143,7 +143,7 @@ fn main() -> ExitCode {
         return ExitCode::FAILURE;
     }
     let result = match cli.command {
-        Command::Data(cmd) => cmd.run(),
+        Command::Data(cmd) => cmd.run(&cli.store),
         Command::Train(cmd) => cmd.run(&cli.store),
         Command::Store(cmd) => cmd.run(&cli.store),
         Command::Bench(cmd) => cmd.run(),

@@ -102,3 +102,19 @@ pub fn sample(rows: usize) -> Dataset {
     );
     ds
 }
+
+/// Everything but where the rows came from.
+pub fn same_rows(a: &cobimo_data::Dataset, b: &cobimo_data::Dataset) {
+    assert_eq!(a.len(), b.len());
+    assert_eq!(a.observations, b.observations);
+    assert_eq!(a.actions, b.actions);
+    assert_eq!(a.rewards, b.rewards);
+    assert_eq!(a.next_observations, b.next_observations);
+    assert_eq!((&a.terminals, &a.timeouts), (&b.terminals, &b.timeouts));
+    assert_eq!((&a.episode, &a.step), (&b.episode, &b.step));
+    assert_eq!(a.extra, b.extra);
+    assert_eq!(
+        (&a.meta.env, a.meta.obs_dim, a.meta.act_dim),
+        (&b.meta.env, b.meta.obs_dim, b.meta.act_dim)
+    );
+}

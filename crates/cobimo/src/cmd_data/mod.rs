@@ -8,8 +8,8 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Subcommand, ValueEnum};
 use cobimo_data::{
-    D4rlOptions, Dataset, DatasetMeta, MinariOptions, RefScores, TableOptions, normalize,
-    read_parquet, write_parquet,
+    D4rlExport, D4rlOptions, Dataset, DatasetMeta, MinariExport, MinariOptions, RefScores,
+    TableOptions, normalize, read_parquet, write_parquet,
 };
 use cobimo_pipeline::stats::mean_std;
 use serde_json::json;
@@ -35,6 +35,20 @@ pub enum DataCmd {
         /// episode horizon (default: D4RL's for the env).
         #[arg(long)]
         max_episode_steps: Option<usize>,
+    },
+    /// Export a dataset or buffer (a Parquet file or a store key) to D4RL's HDF5 layout or
+    /// a Minari dataset folder; `data import` reads either back to the same rows.
+    Export {
+        /// A Parquet dataset or buffer, or a dataset / buffer key (or prefix) in the store.
+        source: String,
+        /// Target format.
+        #[arg(long = "to", value_enum)]
+        format: ExportFormat,
+        /// The `.hdf5` file (d4rl) or the new dataset folder (minari), written atomically.
+        out: PathBuf,
+        /// Minari's `dataset_id` (default `cobimo/<env>-v0`).
+        #[arg(long)]
+        id: Option<String>,
     },
     /// Collect a dataset in a native environment with a behaviour policy.
     Collect {
@@ -100,9 +114,44 @@ pub enum Format {
     Npz,
 }
 
+#[derive(Clone, Copy, ValueEnum)]
+pub enum ExportFormat {
+    /// D4RL's HDF5 layout, with `next_observations` and MuJoCo states as `infos/qpos`,
+    /// `infos/qvel`.
+    D4rl,
+    /// A Minari dataset folder (`data/main_data.hdf5`, `data/metadata.json`).
+    Minari,
+}
+
 impl DataCmd {
-    pub fn run(self) -> anyhow::Result<ExitCode> {
+    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
         match self {
+            DataCmd::Export {
+                source,
+                format,
+                out,
+                id,
+            } => {
+                let path = table_path(root, &source)?;
+                let ds = read_parquet(&path)?;
+                match format {
+                    ExportFormat::D4rl => {
+                        let opts = D4rlExport {
+                            qpos_width: cobimo_env::qpos_width(&ds.meta.env),
+                        };
+                        cobimo_data::export_d4rl(&ds, &out, &opts)?
+                    }
+                    ExportFormat::Minari => {
+                        cobimo_data::export_minari(&ds, &out, &MinariExport { dataset_id: id })?
+                    }
+                }
+                tracing::info!(
+                    "exported {} transitions of {} to {}",
+                    ds.len(),
+                    ds.meta.env,
+                    out.display()
+                );
+            }
             DataCmd::Import {
                 format,
                 path,
@@ -334,4 +383,26 @@ fn print_summary(s: &serde_json::Value) {
             .collect();
         println!("  extra       {}", cols.join(", "));
     }
+}
+
+/// The Parquet file `source` names: a path, else a dataset or buffer key (or prefix) in the
+/// store at `root`.
+fn table_path(root: &Path, source: &str) -> anyhow::Result<PathBuf> {
+    if Path::new(source).exists() {
+        return Ok(PathBuf::from(source));
+    }
+    let store = cobimo_store::Store::open(root)?;
+    let key = cobimo_pipeline::artifacts::resolve(&store, source)?;
+    let dir = store
+        .get(&key)?
+        .with_context(|| format!("no artifact {key}"))?
+        .dir;
+    [
+        cobimo_pipeline::artifacts::BUFFER_FILE,
+        cobimo_pipeline::artifacts::DATASET_FILE,
+    ]
+    .iter()
+    .map(|f| dir.join(f))
+    .find(|p| p.exists())
+    .with_context(|| format!("{}: neither a dataset nor a buffer", dir.display()))
 }
