@@ -127,7 +127,7 @@ pub(crate) use core_field;
 /// An offline learner: gradient steps on minibatches of D ∪ B, and a policy to act with.
 /// The training loop, sampling, checkpoints and evaluation are written once, outside it
 /// ([`crate::train`]).
-pub trait OfflineLearner {
+pub trait OfflineLearner: Send {
     fn core(&self) -> &LearnerCore;
     fn core_mut(&mut self) -> &mut LearnerCore;
     fn algo(&self) -> Algo {

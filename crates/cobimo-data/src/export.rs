@@ -87,6 +87,7 @@ pub fn export_minari(ds: &Dataset, dir: &Path, opts: &MinariExport) -> Result<()
     }
 }
 
+#[cfg(feature = "hdf5")]
 /// A JSON list of the same number `n` times (Python's `Infinity` where infinite, as
 /// Minari's own metadata has it).
 fn repeated(value: f64, n: usize) -> String {
@@ -99,6 +100,7 @@ fn repeated(value: f64, n: usize) -> String {
 }
 
 /// A gymnasium `Box` space as Minari serialises it.
+#[cfg(feature = "hdf5")]
 fn box_space(shape: usize, low: &[f64], high: &[f64]) -> String {
     let list = |v: &[f64]| {
         let items: Vec<String> = v
@@ -285,7 +287,7 @@ mod hdf5_export {
     }
 }
 
-#[cfg(test)]
+#[cfg(all(test, feature = "hdf5"))]
 mod tests {
     use super::*;
 

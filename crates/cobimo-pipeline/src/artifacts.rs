@@ -194,3 +194,22 @@ pub fn resolve(store: &Store, text: &str) -> anyhow::Result<Key> {
         ),
     }
 }
+
+/// The Parquet table `source` names: a path, else a dataset or buffer key (or prefix) in the
+/// store at `root`.
+pub fn table_path(root: &Path, source: &str) -> anyhow::Result<std::path::PathBuf> {
+    if Path::new(source).exists() {
+        return Ok(source.into());
+    }
+    let store = Store::open(root)?;
+    let key = resolve(&store, source)?;
+    let dir = store
+        .get(&key)?
+        .with_context(|| format!("no artifact {key}"))?
+        .dir;
+    [BUFFER_FILE, DATASET_FILE]
+        .iter()
+        .map(|f| dir.join(f))
+        .find(|p| p.exists())
+        .with_context(|| format!("{}: neither a dataset nor a buffer", dir.display()))
+}

@@ -132,7 +132,7 @@ impl DataCmd {
                 out,
                 id,
             } => {
-                let path = table_path(root, &source)?;
+                let path = cobimo_pipeline::artifacts::table_path(root, &source)?;
                 let ds = read_parquet(&path)?;
                 match format {
                     ExportFormat::D4rl => {
@@ -383,26 +383,4 @@ fn print_summary(s: &serde_json::Value) {
             .collect();
         println!("  extra       {}", cols.join(", "));
     }
-}
-
-/// The Parquet file `source` names: a path, else a dataset or buffer key (or prefix) in the
-/// store at `root`.
-fn table_path(root: &Path, source: &str) -> anyhow::Result<PathBuf> {
-    if Path::new(source).exists() {
-        return Ok(PathBuf::from(source));
-    }
-    let store = cobimo_store::Store::open(root)?;
-    let key = cobimo_pipeline::artifacts::resolve(&store, source)?;
-    let dir = store
-        .get(&key)?
-        .with_context(|| format!("no artifact {key}"))?
-        .dir;
-    [
-        cobimo_pipeline::artifacts::BUFFER_FILE,
-        cobimo_pipeline::artifacts::DATASET_FILE,
-    ]
-    .iter()
-    .map(|f| dir.join(f))
-    .find(|p| p.exists())
-    .with_context(|| format!("{}: neither a dataset nor a buffer", dir.display()))
 }
