@@ -322,6 +322,27 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     let jsonl = std::fs::read_to_string(folder.join("metrics.jsonl")).unwrap();
     assert!(csv.starts_with("step,"), "{csv}");
     assert_eq!(csv.lines().count(), jsonl.lines().count() + 1);
+    // And as a TensorBoard event file that TensorBoard's own reader takes.
+    let scalars = dir.path().join("scalars.json");
+    common::py_fixture("read_tensorboard.py", &[&folder, &scalars]);
+    let scalars: Value = serde_json::from_str(&std::fs::read_to_string(&scalars).unwrap()).unwrap();
+    let lines: Vec<Value> = jsonl
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let loss = scalars["train/critic_loss"].as_array().unwrap();
+    assert_eq!(loss.len(), lines.len());
+    for (point, line) in loss.iter().zip(&lines) {
+        assert_eq!(point[0], line["step"]);
+        let (tb, ours) = (
+            point[1].as_f64().unwrap(),
+            line["critic_loss"].as_f64().unwrap(),
+        );
+        assert!(
+            (tb - ours).abs() <= 1e-6 * ours.abs().max(1.0),
+            "{tb} vs {ours}"
+        );
+    }
     // A second run under the default name; `runs ls` lists both, oldest first.
     let second = in_store(s, &["run", &config]);
     assert!(second.status.success(), "{}", stderr(&second));

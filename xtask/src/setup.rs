@@ -19,7 +19,7 @@ const APT: &[&str] = &[
 
 /// Python packages the tests use to write reference inputs with the real tools, each with
 /// the Python statement that proves it is there: h5py for D4RL-layout files, minari for
-/// Minari datasets, pyarrow to read our Parquet back, pandas to write tables as its users do, onnx and onnxruntime to check and run exported policies, pytest for the Python package's suite (minari's HDF5 storage imports PIL, so
+/// Minari datasets, pyarrow to read our Parquet back, pandas to write tables as its users do, onnx and onnxruntime to check and run exported policies, pytest for the Python package's suite, tensorboard to read the event files back (minari's HDF5 storage imports PIL, so
 /// pillow comes along); gymnasium and mujoco 3.17.0 (the C library our `mujoco` feature
 /// links) for the MuJoCo conformance test, and imageio, which Gymnasium's MuJoCo classes
 /// import.
@@ -30,6 +30,10 @@ const PIP: &[(&str, &str)] = &[
     ("onnx", "import onnx"),
     ("onnxruntime", "import onnxruntime"),
     ("pytest", "import pytest"),
+    (
+        "tensorboard",
+        "from tensorboard.backend.event_processing import event_accumulator",
+    ),
     ("minari", "import minari"),
     ("pillow", "import PIL"),
     (

@@ -14,7 +14,8 @@
 //! - [`policy`] — the offline learner on D ∪ B and its evaluation; [`policy_files`] —
 //!   policy folders found by key or path, and exported as ONNX.
 //! - [`run`] — the stages of a run, its plan, and the whole run with its `RunSummary`;
-//!   [`runs`] — the named folder a finished run leaves (config, summary, metrics as CSV).
+//!   [`runs`] — the named folder a finished run leaves (config, summary, metrics as CSV
+//!   and as a TensorBoard event file, [`tensorboard`]).
 //! - [`sweep`] — grids of runs: expansion, the local runner, Slurm, the results table.
 //! - [`report`] — a sweep's tables, statistics ([`stats`]) and SVG plots ([`charts`]).
 //! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,
@@ -38,3 +39,4 @@ pub mod run;
 pub mod runs;
 pub mod stats;
 pub mod sweep;
+pub mod tensorboard;

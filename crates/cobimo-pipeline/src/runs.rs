@@ -1,6 +1,7 @@
 //! Named run folders: what a finished run leaves for a person to find, beside the store's
 //! hashes — `runs/<name>/` with the resolved config, the summary, every stage's artifact
-//! (key and folder), and the learner's metrics as JSON lines and CSV. A folder is written
+//! (key and folder), and the learner's metrics as JSON lines, CSV and a TensorBoard event
+//! file. A folder is written
 //! whole or not at all (into a scratch folder, then renamed).
 
 use std::collections::BTreeSet;
@@ -168,6 +169,17 @@ pub fn write_run_folder(
             std::fs::read_to_string(&metrics).with_context(|| format!("{}", metrics.display()))?;
         std::fs::write(scratch.join(METRICS_FILE), &text)?;
         std::fs::write(scratch.join(METRICS_CSV), jsonl_to_csv(&text)?)?;
+        let now = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0.0, |d| d.as_secs_f64());
+        std::fs::write(
+            scratch.join(format!(
+                "{}.{}.cobimo",
+                crate::tensorboard::EVENTS_PREFIX,
+                now as u64
+            )),
+            crate::tensorboard::events_from_jsonl(&text, now)?,
+        )?;
         Ok(())
     })();
     if let Err(e) = written {
