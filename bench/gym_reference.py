@@ -2,7 +2,7 @@
 """Gymnasium's step rate for the MuJoCo tasks, for `cargo xtask bench --torch`: the same
 loop as `cobimo bench`'s env_steps_per_s (100k steps of the same action pattern, a reset
 whenever an episode ends), through Gymnasium's v4 classes on MuJoCo 3.17's Python bindings.
-Figures are named "gym/env_steps_per_s/<task>"; --json FILE writes them."""
+Figures are named "gym/env_steps_per_s/<task>"; --out FILE writes them."""
 
 import argparse
 import json
@@ -18,7 +18,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--only")
-    ap.add_argument("--json")
+    ap.add_argument("--out")
     ap.add_argument("--steps", type=int, default=100_000)
     args = ap.parse_args()
     figs = []
@@ -50,8 +50,8 @@ def main():
         print(f"{fig['name']:<42} {med:>12.1f} steps/s          "
               f"(min {rates[0]:.1f}, max {rates[-1]:.1f}, {len(rates)} repeats)", flush=True)
         figs.append(fig)
-        if args.json:
-            with open(args.json, "w") as f:
+        if args.out:
+            with open(args.out, "w") as f:
                 json.dump(figs, f, indent=2)
 
 

@@ -28,7 +28,7 @@ Each learner is timed in every formulation PyTorch offers for it (`NAME@FORM`: t
 layer as baddbmm, bmm + add or einsum; Adam's default multi-tensor step or its fused CPU
 kernel), and `cargo xtask bench` takes each ratio against the fastest of them.
 
-Prints one line per figure and, with --json FILE, writes the figures as objects with
+Prints one line per figure and, with --out FILE, writes the figures as objects with
 name, value, unit, median, min, max, repeats (names prefixed "torch/").
 """
 
@@ -529,7 +529,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--only")
-    ap.add_argument("--json")
+    ap.add_argument("--out", help="write the figures as JSON to this file")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     args = ap.parse_args()
@@ -541,13 +541,13 @@ def main():
     r = max(1, args.repeats)
 
     class Figures(list):
-        """Rewrites --json after every figure, so a run stopped by a time limit keeps the
+        """Rewrites --out after every figure, so a run stopped by a time limit keeps the
         figures it finished."""
 
         def append(self, fig):
             super().append(fig)
-            if args.json:
-                with open(args.json, "w") as f:
+            if args.out:
+                with open(args.out, "w") as f:
                     json.dump(self, f, indent=2)
 
     figs = Figures()

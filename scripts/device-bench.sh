@@ -73,11 +73,11 @@ stage() { # name, seconds, command…: runs with a time limit, keeps going if it
 }
 
 stage "cobimo bench on $DEVICE" 200 \
-    "$BIN" --log-level warn bench --device "$DEVICE" --repeats "$REPEATS" --json "$OUT/cobimo.json"
+    "$BIN" --log-level warn bench --device "$DEVICE" --repeats "$REPEATS" --out "$OUT/cobimo.json"
 TORCH_DEVICE=${DEVICE%%:*}
 [ "$TORCH_DEVICE" = cuda ] && TORCH_DEVICE=$DEVICE
 stage "PyTorch reference on $TORCH_DEVICE" 150 \
-    python3 bench/torch_reference.py --device "$TORCH_DEVICE" --threads "$(nproc)" --repeats "$REPEATS" --json "$OUT/torch.json"
+    python3 bench/torch_reference.py --device "$TORCH_DEVICE" --threads "$(nproc)" --repeats "$REPEATS" --out "$OUT/torch.json"
 stage "synthetic hopper data ($SCALE_ROWS rows)" 60 \
     "$BIN" --log-level warn data synth --rows "$SCALE_ROWS" --out target/device-run/hopper-synthetic.parquet
 rm -rf target/device-run/store

@@ -13,7 +13,7 @@ out=experiments/results/study
 cargo xtask setup-mujoco
 cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
-for s in variants real-ratio iql large large-iql bcq hopper hopper-cql; do
+for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --out "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --out "$out/$s"
 done
@@ -24,5 +24,5 @@ done
 "$bin" --store "$store" fidelity experiments/study/hopper-base.toml \
   --seed 0 --starts 500 --horizon 10 --max-horizon 10 --out "$out/fidelity-hopper"
 python3 experiments/study/diagnostics.py "$store" "$out/variants" "$out/real-ratio" "$out/iql" \
-  "$out/large" "$out/large-iql" "$out/bcq" "$out/hopper" "$out/hopper-cql" \
+  "$out/large" "$out/large-iql" "$out/bcq" "$out/bcq-medium" "$out/hopper" "$out/hopper-cql" \
   > "$out/diagnostics.md"

@@ -1,4 +1,4 @@
-//! `cargo xtask bench [--json FILE] [--only NAME] [--repeats N] [--torch]`: builds the release
+//! `cargo xtask bench [--out FILE] [--only NAME] [--repeats N] [--torch]`: builds the release
 //! `cobimo` binary and runs `cobimo bench`, so benchmarks always measure optimised code;
 //! with `--torch`, then runs the PyTorch reference (`bench/torch_reference.py`) on the same
 //! workloads — and, for a build with the MuJoCo tasks, Gymnasium's step rate of them
@@ -14,7 +14,7 @@ use serde_json::Value;
 pub struct Bench {
     /// Write the figures as JSON (one object per figure) here.
     #[arg(long)]
-    json: Option<PathBuf>,
+    out: Option<PathBuf>,
     /// Only figures whose name contains this.
     #[arg(long)]
     only: Option<String>,
@@ -39,7 +39,7 @@ impl Bench {
         let mut cmd = Command::new(exe);
         cmd.args(["--log-level", "warn", "bench", "--repeats"])
             .arg(self.repeats.to_string())
-            .arg("--json")
+            .arg("--out")
             .arg(&ours_json);
         if let Some(o) = &self.only {
             cmd.args(["--only", o]);
@@ -52,7 +52,7 @@ impl Bench {
         if self.torch {
             figures.extend(self.torch_figures(&root, &tmp, &figures)?);
         }
-        if let Some(j) = &self.json {
+        if let Some(j) = &self.out {
             std::fs::write(j, serde_json::to_string_pretty(&figures)?)
                 .with_context(|| format!("{}", j.display()))?;
         }
@@ -116,7 +116,7 @@ impl Bench {
         let json = tmp.join("reference.json");
         let mut cmd = Command::new(python);
         cmd.arg(script)
-            .args(["--repeats", &self.repeats.to_string(), "--json"])
+            .args(["--repeats", &self.repeats.to_string(), "--out"])
             .arg(&json);
         if let Some(o) = &self.only {
             cmd.args(["--only", o]);

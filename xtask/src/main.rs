@@ -36,7 +36,7 @@ struct Cli {
 enum Command {
     /// Install system and Python packages the tests need (idempotent).
     Setup(setup::Setup),
-    /// Benchmark every stage (release build): `--json FILE`, `--only NAME`, `--repeats N`,
+    /// Benchmark every stage (release build): `--out FILE`, `--only NAME`, `--repeats N`,
     /// `--torch`.
     Bench(bench::Bench),
     /// `cobimo sweep SWEEP.toml [--jobs N] [--out DIR] [--dry-run]` on the release build

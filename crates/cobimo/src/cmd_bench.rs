@@ -13,9 +13,12 @@ pub struct BenchCmd {
     /// Only figures whose name contains this.
     #[arg(long)]
     only: Option<String>,
-    /// Also write the figures as JSON here.
+    /// Also write the figures as JSON to this file (rewritten after each figure).
     #[arg(long)]
-    json: Option<PathBuf>,
+    out: Option<PathBuf>,
+    /// Print the figures as one JSON array on stdout (each figure's line goes to stderr).
+    #[arg(long)]
+    json: bool,
     /// Where the networks run: `cpu` or `cuda:N` (a build with the `cuda` feature).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -32,6 +35,7 @@ impl BenchCmd {
             BenchOptions {
                 repeats: self.repeats,
                 only: self.only,
+                out: self.out,
                 json: self.json,
                 device: self.device,
             }

@@ -3,7 +3,7 @@
 //! tagged with the machine ([`machine`]). `cargo xtask bench` runs it in release.
 //!
 //! The concurrency figures start the running executable again as
-//! `<exe> --log-level warn bench --only STAGE --repeats N --json FILE` (with
+//! `<exe> --log-level warn bench --only STAGE --repeats N --out FILE` (with
 //! `COBIMO_BENCH_CHILD` set): a front end that offers the bench takes those flags.
 
 pub mod machine;
@@ -35,8 +35,11 @@ pub struct BenchOptions {
     pub repeats: usize,
     /// Only figures whose name contains this.
     pub only: Option<String>,
-    /// Also write the figures as JSON here.
-    pub json: Option<PathBuf>,
+    /// Also write the figures as JSON here (rewritten after each figure).
+    pub out: Option<PathBuf>,
+    /// Print the figures as one JSON array on stdout at the end (the lines for people go
+    /// to stderr either way).
+    pub json: bool,
     /// Where the networks run: `cpu` or `cuda:N`.
     pub device: String,
 }
@@ -76,11 +79,11 @@ fn cql_memory_workload() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The figures so far, rewritten to `--json` after each one, so that a run stopped by a time
+/// The figures so far, rewritten to `--out` after each one, so that a run stopped by a time
 /// limit (the GPU script's) keeps what it finished.
 struct Figures {
     list: Vec<Figure>,
-    json: Option<PathBuf>,
+    out: Option<PathBuf>,
     machine: Machine,
 }
 
@@ -92,7 +95,7 @@ impl Figures {
     }
 
     fn write(&self) -> anyhow::Result<()> {
-        if let Some(path) = &self.json {
+        if let Some(path) = &self.out {
             std::fs::write(path, serde_json::to_string_pretty(&self.list)?)?;
         }
         Ok(())
@@ -164,7 +167,7 @@ fn measure(
         repeats,
         machine: None,
     };
-    println!(
+    eprintln!(
         "{:<36} {:>12.1} {unit:<16} (min {:.1}, max {:.1}, {repeats} repeats)",
         fig.name, fig.median, fig.min, fig.max
     );
@@ -182,7 +185,7 @@ fn child_figure(stage: &str, threads: usize, repeats: usize, tag: &str) -> anyho
     let out = std::process::Command::new(std::env::current_exe()?)
         .args(["--log-level", "warn", "bench", "--only", stage, "--repeats"])
         .arg(repeats.to_string())
-        .arg("--json")
+        .arg("--out")
         .arg(&json)
         .env("RAYON_NUM_THREADS", threads.to_string())
         .env(BENCH_CHILD, "1")
@@ -236,10 +239,10 @@ impl BenchOptions {
         let r = self.repeats.max(1);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
         let machine = Machine::detect();
-        println!("{machine}");
+        eprintln!("{machine}");
         let mut figures = Figures {
             list: Vec::new(),
-            json: self.json.clone(),
+            out: self.out.clone(),
             machine,
         };
         figures.write()?;
@@ -420,7 +423,7 @@ impl BenchOptions {
                     continue;
                 }
                 let eff = concurrent_efficiency(stage, r.min(3), shared)?;
-                println!(
+                eprintln!(
                     "{name:<36} {eff:>12.3} {:<16} (two runs side by side / one alone)",
                     "ratio"
                 );
@@ -436,7 +439,7 @@ impl BenchOptions {
             if let Ok(mb) = text.trim().parse::<f64>()
                 && mb.is_finite()
             {
-                println!(
+                eprintln!(
                     "{:<36} {mb:>12.1} {:<16} (CQL 3 × 256 on 100k transitions, 200 updates)",
                     "cql_peak_rss_mb", "MB"
                 );
@@ -462,6 +465,9 @@ impl BenchOptions {
                 }
                 Ok(())
             })?)?;
+        }
+        if self.json {
+            println!("{}", serde_json::to_string_pretty(&figures.list)?);
         }
         Ok(())
     }
