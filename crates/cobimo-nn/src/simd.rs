@@ -1,5 +1,5 @@
 //! Which vector unit the hand-vectorised loops run on. Each loop is written once as plain
-//! Rust and compiled once per [`Level`] (the [`multiversion!`] macro); the widest level the
+//! Rust and compiled once per [`Level`] (the crate's `multiversion!` macro); the widest level the
 //! CPU has is picked at run time, so one binary serves every x86-64 CPU.
 //!
 //! The loops use no reassociation and round every step as IEEE f32 does (their `mul_add`s
