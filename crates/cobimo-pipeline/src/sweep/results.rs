@@ -48,31 +48,37 @@ pub struct RunResult {
 }
 
 /// The results recorded so far: one file per run under `results.d/` (written atomically
-/// by whichever process ran it, on this host or a Slurm node), in the order they finished.
+/// by whichever process ran it, on this host or a Slurm node), and for runs without a file
+/// (a sweep resumed where only the log was kept, as a committed results folder is) the
+/// log's last line; in the order they finished.
 pub fn read_results(dir: &Path) -> anyhow::Result<Vec<RunResult>> {
+    let mut by_id: BTreeMap<String, RunResult> = results_from_log(dir)?
+        .into_iter()
+        .map(|r| (r.run_id.clone(), r))
+        .collect();
     let d = dir.join("results.d");
     let entries = match std::fs::read_dir(&d) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return results_from_log(dir),
+        Ok(e) => Some(e),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
         Err(e) => return Err(e).with_context(|| format!("{}", d.display())),
     };
-    let mut rows = Vec::new();
-    for e in entries {
+    for e in entries.into_iter().flatten() {
         let path = e?.path();
         if path.extension().is_some_and(|x| x == "json") {
             let text =
                 std::fs::read_to_string(&path).with_context(|| format!("{}", path.display()))?;
             let r: RunResult = serde_json::from_str(&text)
                 .with_context(|| format!("{}: not a run result", path.display()))?;
-            rows.push(r);
+            by_id.insert(r.run_id.clone(), r);
         }
     }
+    let mut rows: Vec<RunResult> = by_id.into_values().collect();
     rows.sort_by(|a, b| (a.finished_unix_s, &a.run_id).cmp(&(b.finished_unix_s, &b.run_id)));
     Ok(rows)
 }
 
-/// The results of a sweep that has only the `results.jsonl` log (made before result files
-/// existed): the last line per run wins; a line cut short by a kill is skipped.
+/// The results in the `results.jsonl` log: the last line per run wins; a line cut short by
+/// a kill is skipped.
 fn results_from_log(dir: &Path) -> anyhow::Result<Vec<RunResult>> {
     let path = dir.join("results.jsonl");
     let text = match std::fs::read_to_string(&path) {
@@ -184,4 +190,50 @@ pub fn write_table(path: &Path, rows: &[RunResult]) -> anyhow::Result<()> {
         Ok(())
     })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(id: &str, score: f64, at: u64) -> RunResult {
+        RunResult {
+            run_id: id.into(),
+            status: RunStatus::Ok,
+            error: None,
+            axes: BTreeMap::new(),
+            seed: 0,
+            score: Some(score),
+            score_std: None,
+            best_score: None,
+            mean_return: None,
+            wall_s: 1.0,
+            stage_seconds: BTreeMap::new(),
+            keys: BTreeMap::new(),
+            finished_unix_s: at,
+        }
+    }
+
+    /// A resumed sweep whose folder kept only the log (result files are not committed):
+    /// the table holds the log's runs and the new ones, a run's own file winning.
+    #[test]
+    fn results_merge_the_log_and_the_result_files() {
+        let dir = tempfile::tempdir().unwrap();
+        let log: String = [result("a", 1.0, 10), result("b", 2.0, 20)]
+            .iter()
+            .map(|r| serde_json::to_string(r).unwrap() + "\n")
+            .collect();
+        std::fs::write(dir.path().join("results.jsonl"), log).unwrap();
+        record(dir.path(), &result("c", 3.0, 30)).unwrap();
+        record(dir.path(), &result("b", 2.5, 40)).unwrap();
+        let got: Vec<(String, f64)> = read_results(dir.path())
+            .unwrap()
+            .into_iter()
+            .map(|r| (r.run_id, r.score.unwrap()))
+            .collect();
+        assert_eq!(
+            got,
+            [("a".into(), 1.0), ("c".into(), 3.0), ("b".into(), 2.5)]
+        );
+    }
 }
