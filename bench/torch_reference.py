@@ -14,7 +14,8 @@ code computes, on the same shapes, threads and repeat scheme.
 - cql_updates_per_s: one CQL(H) update at batch 256 on hopper dimensions with 3 x 256
   actor and twin critics, 10 actions per group, in the order and batching of cobimo-cql
   (actor and temperature first, one no-grad actor pass for the target and both penalty
-  groups, one critic pass per critic over data + uniform + current + next actions).
+  groups, one critic pass per critic over data + uniform + current + next actions), and
+  in CORL's order (`@corl`: a call per group, eight critic calls).
 
 - td3bc_updates_per_s, iql_updates_per_s: one update as CORL's `td3_bc.py` and `iql.py`
   write it, at their defaults (256-256, batch 256).
@@ -268,6 +269,56 @@ class Cql:
             q_curr = q[b + b * n:b + 2 * b * n].view(b, n)
             q_nxt = q[b + 2 * b * n:].view(b, n)
             cat = torch.cat([q_rand - log_u, q_nxt - logp_next, q_curr - logp_curr], 1)
+            pen = torch.logsumexp(cat, 1).mean() - q_data.mean()
+            loss = loss + F.mse_loss(q_data, y) + weight * pen
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        with torch.no_grad():
+            for t, q in zip(self.q_t, self.q):
+                for pt, pq in zip(t.parameters(), q.parameters()):
+                    pt.mul_(1 - tau).add_(pq, alpha=tau)
+
+
+class CqlCorl(Cql):
+    """The same CQL(H) update in CORL's `cql.py` order: a separate actor call for each of
+    the state, the next state and the two repeated groups, and a separate critic call for
+    the data actions and each of the three penalty groups (each critic, eight in all), where
+    `Cql.update` batches them into one pass per critic."""
+
+    def update(self, s, a, r, s2, d, n=10, gamma=0.99, tau=0.005, weight=5.0):
+        b = s.shape[0]
+        a_pi, logp_pi = self.policy(s)
+        alpha = self.log_alpha.exp().detach()
+        q_pi = torch.min(self.qv(self.q[0], s, a_pi), self.qv(self.q[1], s, a_pi))
+        actor_loss = (alpha * logp_pi - q_pi).mean()
+        self.actor_opt.zero_grad()
+        actor_loss.backward()
+        self.actor_opt.step()
+        alpha_loss = -(self.log_alpha * (logp_pi.detach() - self.ad)).mean()
+        self.alpha_opt.zero_grad()
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        alpha = self.log_alpha.exp().detach()
+
+        with torch.no_grad():
+            a2, logp2 = self.policy(s2)
+            q_next = torch.min(self.qv(self.q_t[0], s2, a2), self.qv(self.q_t[1], s2, a2))
+            y = r + gamma * (1 - d) * (q_next - alpha * logp2)
+        s_rep, s2_rep = s.repeat_interleave(n, 0), s2.repeat_interleave(n, 0)
+        a_rand = torch.empty(b * n, self.ad).uniform_(-1, 1)
+        with torch.no_grad():
+            a_curr, logp_curr = self.policy(s_rep)
+            a_next, logp_next = self.policy(s2_rep)
+        log_u = -self.ad * math.log(2.0)
+        loss = 0
+        for net in self.q:
+            q_data = self.qv(net, s, a)
+            q_rand = self.qv(net, s_rep, a_rand).view(b, n)
+            q_curr = self.qv(net, s_rep, a_curr).view(b, n)
+            q_nxt = self.qv(net, s_rep, a_next).view(b, n)
+            cat = torch.cat([q_rand - log_u, q_nxt - logp_next.view(b, n),
+                             q_curr - logp_curr.view(b, n)], 1)
             pen = torch.logsumexp(cat, 1).mean() - q_data.mean()
             loss = loss + F.mse_loss(q_data, y) + weight * pen
         self.critic_opt.zero_grad()
@@ -600,16 +651,17 @@ def main():
         n_data = 10_000
         data = (torch.rand(n_data, OBS) * 2 - 1, torch.rand(n_data, ACT) * 2 - 1,
                 torch.rand(n_data), torch.zeros(n_data))
-        for optim in ADAM_FORMS:
+        for (layout, make), optim in ((m, o) for m in (("batched", Cql), ("corl", CqlCorl))
+                                      for o in ADAM_FORMS):
             with adam_form(optim):
-                cql = Cql(OBS, ACT, hidden)
+                cql = make(OBS, ACT, hidden)
 
             def work():
                 for _ in range(5):
                     idx = torch.randint(n_data, (256,))
                     s, a, rew, d = (t[idx] for t in data)
                     cql.update(s, a, rew, s, d)
-            figs.append(measure(f"{name}@{optim}", "updates/s", 5, r, work))
+            figs.append(measure(f"{name}@{layout}+{optim}", "updates/s", 5, r, work))
 
     for name, make, batch in (("td3bc_updates_per_s", lambda: Td3Bc(OBS, ACT), 256),
                               ("iql_updates_per_s", lambda: Iql(OBS, ACT), 256),
