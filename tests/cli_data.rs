@@ -7,7 +7,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use cobimo_store::Store;
-use serde_json::Value;
+use serde_json::{Value, json};
 
 use common::{assert_clean_failure, cobimo, in_store, stderr, stdout};
 #[cfg(feature = "hdf5")]
@@ -498,6 +498,16 @@ fn export_then_import_gives_the_same_transitions() {
         &p("d.hdf5"),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
+    // As h5py sees it: D4RL's names, shapes and types.
+    let shapes = dir.path().join("shapes.json");
+    py_fixture("read_d4rl.py", &[&dir.path().join("d.hdf5"), &shapes]);
+    let shapes: Value = serde_json::from_str(&std::fs::read_to_string(&shapes).unwrap()).unwrap();
+    assert_eq!(shapes["observations"], json!([[1500, 4], "float32"]));
+    assert_eq!(shapes["actions"], json!([[1500, 2], "float32"]));
+    assert_eq!(shapes["rewards"], json!([[1500], "float32"]));
+    assert_eq!(shapes["terminals"], json!([[1500], "bool"]));
+    assert_eq!(shapes["infos/qpos"], json!([[1500, 2], "float32"]));
+    assert_eq!(shapes["infos/qvel"], json!([[1500, 2], "float32"]));
     let o = cobimo(&[
         "data",
         "import",

@@ -120,7 +120,7 @@ fn store_defaults_to_the_environment_variable() {
 
 #[test]
 fn output_into_a_closed_pipe_ends_quietly() {
-    // `cobimo bench … | head -0`: the reader is gone before the first line is printed.
+    // `cobimo bench --json … | head -0`: the reader is gone before the JSON is printed.
     use std::process::Stdio;
     let mut child = Command::new(env!("CARGO_BIN_EXE_cobimo"))
         .args([
@@ -130,7 +130,7 @@ fn output_into_a_closed_pipe_ends_quietly() {
             "--only",
             "env_steps_per_s/pendulum",
         ])
-        .args(["--repeats", "1"])
+        .args(["--repeats", "1", "--json"])
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
         .spawn()
