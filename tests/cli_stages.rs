@@ -404,3 +404,40 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
     assert!(again.status.success());
     assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
 }
+
+/// `learner.seed` gives the learner its own seed: only the policy is made again, the
+/// first run's key stays as pinned (the field is keyed only when set), and the same
+/// learner seed finds its policy cached.
+#[test]
+fn a_learner_seed_varies_the_learner_alone() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = smoke_config();
+    let keys = |o: &std::process::Output| -> Value {
+        assert!(o.status.success(), "{}", stderr(o));
+        serde_json::from_str::<Value>(stdout(o).lines().last().unwrap()).unwrap()["keys"].clone()
+    };
+    let first = keys(&in_store(s, &["run", &config]));
+    let seeded = in_store(s, &["run", &config, "--set", "learner.seed=5"]);
+    let err = stderr(&seeded);
+    let second = keys(&seeded);
+    assert!(err.contains("policy: made"), "{err}");
+    for stage in ["dataset", "dynamics", "cvae", "buffer"] {
+        assert!(
+            !err.contains(&format!("{stage}: made")),
+            "{stage} remade: {err}"
+        );
+    }
+    assert_ne!(first["policy"], second["policy"]);
+    for stage in ["dataset", "buffer", "dynamics (forward)", "cvae (backward)"] {
+        assert_eq!(first[stage], second[stage], "{stage}");
+    }
+    let again = in_store(s, &["run", &config, "--set", "learner.seed=5"]);
+    assert!(
+        stderr(&again).contains("policy: cached"),
+        "{}",
+        stderr(&again)
+    );
+    assert_eq!(keys(&again)["policy"], second["policy"]);
+}

@@ -28,6 +28,12 @@ pub struct LearnerConfig {
     /// Gradient steps (1M at paper scale, CQL).
     #[garde(custom(rule::at_least(1)))]
     pub steps: usize,
+    /// None: the learner's seed (its initial weights and its stream of minibatches) is
+    /// derived from the run seed; Some(s): from `s` instead, with the dataset, components,
+    /// buffer and evaluation episodes still the run seed's. Varies the learner alone over
+    /// one set of components (in the key only when set).
+    #[garde(skip)]
+    pub seed: Option<u64>,
     /// None: uniform over D ∪ B (Algorithm 1 adds B to D; the paper's setting); Some(f):
     /// that fraction of real rows in every batch. The peers fix it: ROMI 0.9 real on
     /// MuJoCo and 0.5–0.7 on maze2d, CABI 0.7, MOPO and COMBO 0.05 and 0.5.
@@ -62,6 +68,7 @@ impl Default for LearnerConfig {
         LearnerConfig {
             algo: Algo::Cql,
             steps: 1_000_000,
+            seed: None,
             real_ratio: None,
             eval_every: 0,
             eval_episodes: 10,
@@ -97,6 +104,10 @@ impl LearnerConfig {
         let obj = v.as_object_mut().expect("a struct");
         for field in ["checkpoint_every", "log_every"] {
             obj.remove(field);
+        }
+        // Unset, the learner's seed is the run's: keys stay what they were without it.
+        if self.seed.is_none() {
+            obj.remove("seed");
         }
         for algo in Algo::ALL {
             if algo != self.algo {
@@ -169,7 +180,7 @@ pub fn policy_spec(
         ArtifactKind::Policy.as_str(),
         POLICY_SCHEMA,
         &json!({ "learner": cfg.keyed(), "eval_env": env }),
-        derive_seed(seed, seed_label::LEARNER),
+        derive_seed(cfg.seed.unwrap_or(seed), seed_label::LEARNER),
     )?
     .input(data);
     if let Some(b) = buffer {
@@ -192,6 +203,8 @@ pub fn learn_policy(
 ) -> anyhow::Result<Artifact> {
     let spec = policy_spec(cfg, env, seed, data.key(), buffer.map(|b| b.key()))?;
     let lseed = spec.seed;
+    // The evaluation episodes follow the run seed, whatever the learner's own seed.
+    let eval_base = derive_seed(seed, seed_label::LEARNER);
     let key = spec.key();
     let dev = cobimo_nn::device(device)?;
     let (artifact, outcome) = store
@@ -207,7 +220,7 @@ pub fn learn_policy(
                 &d,
                 b.as_ref(),
                 cfg,
-                lseed,
+                (lseed, eval_base),
                 &dev,
                 env.as_deref(),
                 dir,
@@ -237,7 +250,7 @@ fn train(
     d: &cobimo_data::Dataset,
     b: Option<&cobimo_data::Dataset>,
     cfg: &LearnerConfig,
-    seed: u64,
+    (seed, eval_base): (u64, u64),
     dev: &Device,
     env: Option<&str>,
     out: &Path,
@@ -250,7 +263,7 @@ fn train(
         cfg.steps as u64,
     );
     let work = store.checkpoint_dir(key);
-    let eval_seed = derive_seed(seed, seed_label::EVAL) % 1_000_000;
+    let eval_seed = derive_seed(eval_base, seed_label::EVAL) % 1_000_000;
     let episodes = cfg.eval_episodes;
     let mut hook = |l: &mut dyn OfflineLearner| -> Result<EvalPoint, String> {
         let env = env.expect("hooked only with an environment");
