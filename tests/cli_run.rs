@@ -368,6 +368,36 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
         names.iter().any(|n| n.starts_with("smoke-s0-")),
         "{names:?}"
     );
+    // One metric of both runs as a chart; a metric no run logged names the ones they did.
+    let svg = dir.path().join("loss.svg");
+    let other = names.iter().find(|n| *n != "first").unwrap();
+    let o = in_store(
+        s,
+        &[
+            "runs",
+            "plot",
+            "first",
+            other,
+            "--metric",
+            "critic_loss",
+            "--out",
+            svg.to_str().unwrap(),
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let chart = std::fs::read_to_string(&svg).unwrap();
+    assert!(
+        chart.starts_with("<svg") && chart.matches("<polyline").count() >= 2,
+        "{chart}"
+    );
+    assert!(chart.contains("first"), "the legend names the runs");
+    let o = in_store(
+        s,
+        &[
+            "runs", "plot", "first", "--metric", "nope", "--out", "x.svg",
+        ],
+    );
+    assert_clean_failure(&o, &["no run logged 'nope'", "critic_loss"]);
     let table = in_store(s, &["runs", "ls"]);
     assert!(stdout(&table).lines().count() == 3, "{}", stdout(&table));
     // A name with a slash is refused before anything is written.

@@ -214,6 +214,40 @@ pub fn list_runs(runs: &Path) -> anyhow::Result<Vec<RunRecord>> {
     Ok(out)
 }
 
+/// A line chart (SVG) of one metric of the learner over its steps, one line per run
+/// folder named in `names` under `runs`; an unknown run or a metric no run logged is an
+/// error that names what there is.
+pub fn plot_runs(runs: &Path, names: &[String], metric: &str) -> anyhow::Result<String> {
+    let mut series = Vec::new();
+    let mut seen = BTreeSet::new();
+    for name in names {
+        let path = runs.join(name).join(METRICS_FILE);
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("run '{name}': {}", path.display()))?;
+        let mut points = Vec::new();
+        for line in text.lines().filter(|l| !l.trim().is_empty()) {
+            let row: serde_json::Map<String, Value> =
+                serde_json::from_str(line).context("a metrics line is not a JSON object")?;
+            seen.extend(row.keys().cloned());
+            if let (Some(x), Some(y)) = (
+                row.get("step").and_then(Value::as_f64),
+                row.get(metric).and_then(Value::as_f64),
+            ) {
+                points.push((x, y));
+            }
+        }
+        series.push((name.clone(), points));
+    }
+    if series.iter().all(|(_, p)| p.is_empty()) {
+        seen.remove("step");
+        anyhow::bail!(
+            "no run logged '{metric}' (they logged: {})",
+            seen.into_iter().collect::<Vec<_>>().join(", ")
+        );
+    }
+    Ok(crate::charts::line_chart(metric, "step", metric, &series))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -1,10 +1,12 @@
-//! `cobimo runs ls`: the named run folders, with their scores.
+//! `cobimo runs ls | plot`: the named run folders, with their scores, and their learners'
+//! metrics as a chart.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use anyhow::Context;
 use clap::Subcommand;
-use cobimo_pipeline::runs::{list_runs, runs_beside};
+use cobimo_pipeline::runs::{list_runs, plot_runs, runs_beside};
 
 #[derive(Subcommand)]
 pub enum RunsCmd {
@@ -17,11 +19,41 @@ pub enum RunsCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Plot one metric of the learner over its steps (eval_score, critic_loss, …), one line
+    /// per run, as SVG.
+    Plot {
+        /// Run folder names (as `runs ls` lists them).
+        #[arg(required = true)]
+        names: Vec<String>,
+        /// The metric, a field of the runs' metrics.jsonl.
+        #[arg(long, default_value = "eval_score")]
+        metric: String,
+        /// Where the run folders are (default: `runs/` beside the store).
+        #[arg(long)]
+        runs: Option<PathBuf>,
+        /// The SVG file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 impl RunsCmd {
     pub fn run(self, store: &Path) -> anyhow::Result<ExitCode> {
-        let RunsCmd::Ls { runs, json } = self;
+        let (runs, json) = match self {
+            RunsCmd::Ls { runs, json } => (runs, json),
+            RunsCmd::Plot {
+                names,
+                metric,
+                runs,
+                out,
+            } => {
+                let dir = runs.unwrap_or_else(|| runs_beside(store));
+                let svg = plot_runs(&dir, &names, &metric)?;
+                std::fs::write(&out, svg).with_context(|| format!("{}", out.display()))?;
+                eprintln!("{metric} of {} run(s): {}", names.len(), out.display());
+                return Ok(ExitCode::SUCCESS);
+            }
+        };
         let dir = runs.unwrap_or_else(|| runs_beside(store));
         let list = list_runs(&dir)?;
         if json {
