@@ -114,6 +114,7 @@ impl Ensemble {
         let mut bar = config
             .max_epochs
             .map(|m| cobimo_nn::Progress::new(m as u64, 0));
+        let started = std::time::Instant::now();
         loop {
             if config.max_epochs.is_some_and(|m| epoch >= m) {
                 break;
@@ -170,12 +171,23 @@ impl Ensemble {
             if let Some(b) = bar.as_mut() {
                 b.clear();
             }
+            // Of a cap, the epoch count and the time left if it is reached; of early stopping
+            // alone, how many epochs without improvement end it.
+            let (of, left) = match config.max_epochs {
+                Some(m) => {
+                    let per = started.elapsed().as_secs_f64() / (epoch + 1) as f64;
+                    let left = per * m.saturating_sub(epoch + 1) as f64;
+                    (format!("/{m}"), format!(", at most {left:.0}s left"))
+                }
+                None => (String::new(), String::new()),
+            };
             tracing::info!(
-                "{} ensemble epoch {}: train loss {:.4}, holdout nll {nll:.4}, best member mse {:.5}, {since_update} epochs without improvement",
+                "{} ensemble epoch {}{of}: train loss {:.4}, holdout nll {nll:.4}, best member mse {:.5}, {since_update}/{} epochs without improvement{left}",
                 direction.as_str(),
                 epoch + 1,
                 train_loss,
-                mse.iter().copied().fold(f64::INFINITY, f64::min)
+                mse.iter().copied().fold(f64::INFINITY, f64::min),
+                config.early_stop_epochs + 1
             );
             epoch += 1;
             if let Some(b) = bar.as_mut() {
