@@ -99,7 +99,7 @@ impl SweepCmd {
             );
             return Ok(ExitCode::SUCCESS);
         }
-        let (done, todo) = pending(points, &dir)?;
+        let (done, todo) = pending(points, &dir, self.jobs)?;
         let how = match self.backend {
             Backend::Local => format!("{} at a time", self.jobs.max(1)),
             Backend::Slurm => "as a Slurm job array".to_string(),

@@ -105,10 +105,12 @@ pub fn load_sweep(path: &Path) -> anyhow::Result<Sweep> {
     Ok(Sweep { file, base, points })
 }
 
-/// The runs of `points` recorded as done in `dir`, and the rest in the order to run them.
+/// The runs of `points` recorded as done in `dir`, and the rest in the order to run them
+/// `jobs` at a time.
 pub fn pending(
     points: &[RunPoint],
     dir: &Path,
+    jobs: usize,
 ) -> anyhow::Result<(BTreeSet<String>, VecDeque<RunPoint>)> {
     let done: BTreeSet<String> = read_results(dir)?
         .into_iter()
@@ -121,15 +123,18 @@ pub fn pending(
             .filter(|p| !done.contains(&p.run_id))
             .cloned()
             .collect(),
+        jobs,
     );
     Ok((done, todo))
 }
 
 /// The points that share their upstream artifacts (dataset, ensembles, CVAEs: every axis
-/// but the variant's, the rollout's and the learner's) form a group; the order takes one
-/// point of each group in turn, so that concurrent jobs make different groups' components
-/// instead of waiting on one another's locks. Order within a group is kept.
-fn interleave_upstream(points: Vec<RunPoint>) -> VecDeque<RunPoint> {
+/// but the variant's, the rollout's and the learner's) form a group. Groups are taken
+/// `jobs` at a time, and within those the order takes one point of each group in turn: so
+/// concurrent jobs make different groups' components instead of waiting on one another's
+/// locks, and a sweep stopped early has whole groups (every variant of a seed: its pairs)
+/// rather than one run of every group. Order within a group is kept.
+fn interleave_upstream(points: Vec<RunPoint>, jobs: usize) -> VecDeque<RunPoint> {
     let mut groups: Vec<(BTreeMap<String, Value>, VecDeque<RunPoint>)> = Vec::new();
     for p in points {
         let key: BTreeMap<String, Value> = p
@@ -146,10 +151,12 @@ fn interleave_upstream(points: Vec<RunPoint>) -> VecDeque<RunPoint> {
         }
     }
     let mut out = VecDeque::new();
-    while groups.iter().any(|(_, q)| !q.is_empty()) {
-        for (_, q) in groups.iter_mut() {
-            if let Some(p) = q.pop_front() {
-                out.push_back(p);
+    for wave in groups.chunks_mut(jobs.max(1)) {
+        while wave.iter().any(|(_, q)| !q.is_empty()) {
+            for (_, q) in wave.iter_mut() {
+                if let Some(p) = q.pop_front() {
+                    out.push_back(p);
+                }
             }
         }
     }
@@ -264,5 +271,45 @@ pub fn sweep_dir(sweep_path: &Path, store: &Path, out: Option<&Path>) -> PathBuf
                 .join("sweeps")
                 .join(stem)
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn point(seed: u64, variant: &str) -> RunPoint {
+        RunPoint {
+            run_id: format!("{seed}-{variant}"),
+            axes: BTreeMap::from([
+                ("seed".to_string(), Value::from(seed)),
+                ("variant".to_string(), Value::from(variant)),
+            ]),
+        }
+    }
+
+    /// Two at a time: two seeds' groups interleaved, both finished before the next two,
+    /// so a sweep stopped early has whole pairs.
+    #[test]
+    fn groups_run_jobs_at_a_time_each_finished_before_the_next() {
+        let points: Vec<RunPoint> = (0..5)
+            .flat_map(|s| [point(s, "cobimo"), point(s, "none")])
+            .collect();
+        let order: Vec<String> = interleave_upstream(points.clone(), 2)
+            .into_iter()
+            .map(|p| p.run_id)
+            .collect();
+        assert_eq!(
+            order,
+            [
+                "0-cobimo", "1-cobimo", "0-none", "1-none", "2-cobimo", "3-cobimo", "2-none",
+                "3-none", "4-cobimo", "4-none"
+            ]
+        );
+        let one: Vec<String> = interleave_upstream(points, 1)
+            .into_iter()
+            .map(|p| p.run_id)
+            .collect();
+        assert_eq!(&one[..4], ["0-cobimo", "0-none", "1-cobimo", "1-none"]);
     }
 }
