@@ -233,8 +233,8 @@ class Cql:
     def qv(self, net, s, a):
         return net(torch.cat([s, a], 1)).squeeze(1)
 
-    def update(self, s, a, r, s2, d, n=10, gamma=0.99, tau=0.005, weight=5.0):
-        b = s.shape[0]
+    def actor_and_alpha_step(self, s):
+        """The actor and temperature updates (both orders share them); returns the new α."""
         a_pi, logp_pi = self.policy(s)
         alpha = self.log_alpha.exp().detach()
         q_pi = torch.min(self.qv(self.q[0], s, a_pi), self.qv(self.q[1], s, a_pi))
@@ -246,7 +246,18 @@ class Cql:
         self.alpha_opt.zero_grad()
         alpha_loss.backward()
         self.alpha_opt.step()
-        alpha = self.log_alpha.exp().detach()
+        return self.log_alpha.exp().detach()
+
+    def critic_step(self, loss, tau):
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        for t, q in zip(self.q_t, self.q):
+            polyak(t, q, tau)
+
+    def update(self, s, a, r, s2, d, n=10, gamma=0.99, tau=0.005, weight=5.0):
+        b = s.shape[0]
+        alpha = self.actor_and_alpha_step(s)
 
         s_rep = s.repeat_interleave(n, 0)
         s2_rep = s2.repeat_interleave(n, 0)
@@ -271,13 +282,7 @@ class Cql:
             cat = torch.cat([q_rand - log_u, q_nxt - logp_next, q_curr - logp_curr], 1)
             pen = torch.logsumexp(cat, 1).mean() - q_data.mean()
             loss = loss + F.mse_loss(q_data, y) + weight * pen
-        self.critic_opt.zero_grad()
-        loss.backward()
-        self.critic_opt.step()
-        with torch.no_grad():
-            for t, q in zip(self.q_t, self.q):
-                for pt, pq in zip(t.parameters(), q.parameters()):
-                    pt.mul_(1 - tau).add_(pq, alpha=tau)
+        self.critic_step(loss, tau)
 
 
 class CqlCorl(Cql):
@@ -288,18 +293,7 @@ class CqlCorl(Cql):
 
     def update(self, s, a, r, s2, d, n=10, gamma=0.99, tau=0.005, weight=5.0):
         b = s.shape[0]
-        a_pi, logp_pi = self.policy(s)
-        alpha = self.log_alpha.exp().detach()
-        q_pi = torch.min(self.qv(self.q[0], s, a_pi), self.qv(self.q[1], s, a_pi))
-        actor_loss = (alpha * logp_pi - q_pi).mean()
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
-        alpha_loss = -(self.log_alpha * (logp_pi.detach() - self.ad)).mean()
-        self.alpha_opt.zero_grad()
-        alpha_loss.backward()
-        self.alpha_opt.step()
-        alpha = self.log_alpha.exp().detach()
+        alpha = self.actor_and_alpha_step(s)
 
         with torch.no_grad():
             a2, logp2 = self.policy(s2)
@@ -321,13 +315,7 @@ class CqlCorl(Cql):
                              q_curr - logp_curr.view(b, n)], 1)
             pen = torch.logsumexp(cat, 1).mean() - q_data.mean()
             loss = loss + F.mse_loss(q_data, y) + weight * pen
-        self.critic_opt.zero_grad()
-        loss.backward()
-        self.critic_opt.step()
-        with torch.no_grad():
-            for t, q in zip(self.q_t, self.q):
-                for pt, pq in zip(t.parameters(), q.parameters()):
-                    pt.mul_(1 - tau).add_(pq, alpha=tau)
+        self.critic_step(loss, tau)
 
 
 def polyak(target, source, tau):
