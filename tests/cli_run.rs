@@ -391,6 +391,33 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
         "{chart}"
     );
     assert!(chart.contains("first"), "the legend names the runs");
+    // The same chart as PNG, by the extension: a PNG of the SVG's size; any other
+    // extension is refused and writes nothing.
+    let png = dir.path().join("loss.png");
+    let run_plot = |out: &str| {
+        in_store(
+            s,
+            &[
+                "runs",
+                "plot",
+                "first",
+                "--metric",
+                "critic_loss",
+                "--out",
+                out,
+            ],
+        )
+    };
+    let o = run_plot(png.to_str().unwrap());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let bytes = std::fs::read(&png).unwrap();
+    assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
+    let dim = |at: usize| u32::from_be_bytes(bytes[at..at + 4].try_into().unwrap());
+    assert_eq!((dim(16), dim(20)), (820, 460), "IHDR width and height");
+    let txt = dir.path().join("loss.txt");
+    let o = run_plot(txt.to_str().unwrap());
+    assert_clean_failure(&o, &["loss.txt: a chart is written as .svg or .png"]);
+    assert!(!txt.exists());
     let o = in_store(
         s,
         &[

@@ -344,7 +344,7 @@ pub fn measure_fidelity(
         "step along the joined trajectory",
         "mean state error",
         &series,
-    );
+    )?;
     writeln!(md, "\n![rollout error along the trajectory](fidelity.svg)")?;
     intervals(&mut md, &table, k)?;
     let mut files = vec![("fidelity.svg", svg.into_bytes())];
@@ -396,7 +396,7 @@ pub fn measure_fidelity(
                 "total rollout length k",
                 "mean state error",
                 &series,
-            )
+            )?
             .into_bytes(),
         ));
         writeln!(md, "\n![state error against k](fidelity-by-k.svg)")?;

@@ -163,8 +163,9 @@ pub fn write_report(
     writeln!(
         md,
         "{} runs complete, {} failed. Final normalised score (D4RL formula, ×100), mean ± \
-             std over seeds (n); best score during training in the second table. The paper's \
-             names in the headers: forward-only is its COBiMO-bwd, backward-only its \
+             std over seeds (n); best score during training in the second table. Bold: the \
+             best mean, where its 95 % bootstrap interval lies above every other column's \
+             (none where they overlap). The paper's names in the headers: forward-only is its COBiMO-bwd, backward-only its \
              COBiMO-fwd.\n",
         ok.len(),
         failed.len()
@@ -191,15 +192,20 @@ pub fn write_report(
                     })
                 })
                 .collect();
-            let best = stats
+            let samples: Vec<Option<&[f64]>> = columns
                 .iter()
-                .flatten()
-                .map(|s| s.0)
-                .fold(f64::NEG_INFINITY, f64::max);
+                .map(|(v, _)| {
+                    cells.get(&((*row).clone(), v.to_string())).map(|c| {
+                        let xs = if pick == 0 { &c.0 } else { &c.1 };
+                        xs.as_slice()
+                    })
+                })
+                .collect();
+            let lead = stats::leader(&samples);
             let mut line = format!("| {row} |");
-            for s in &stats {
+            for (i, s) in stats.iter().enumerate() {
                 match s {
-                    Some((m, sd, n)) if *m == best => {
+                    Some((m, sd, n)) if lead == Some(i) => {
                         write!(line, " **{m:.1} ± {sd:.1}** ({n}) |")?
                     }
                     Some((m, sd, n)) => write!(line, " {m:.1} ± {sd:.1} ({n}) |")?,
@@ -296,7 +302,7 @@ pub fn write_report(
                 &k1s.iter().map(|a| format!("k1={a}")).collect::<Vec<_>>(),
                 &k2s.iter().map(|b| format!("k2={b}")).collect::<Vec<_>>(),
                 &values,
-            );
+            )?;
             plots.push((file, svg, format!("{name}, k1 × k2")));
         }
     }
@@ -343,7 +349,7 @@ pub fn write_report(
                 "rollout length (k1 forward, k2 backward)",
                 "mean reconstruction error",
                 &series,
-            ),
+            )?,
             "rollout error against horizon".to_string(),
         ));
     }
@@ -354,11 +360,14 @@ pub fn write_report(
         let mut series = Vec::new();
         for (v, name) in &columns {
             let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+            let mut runs = 0;
             for r in ok
                 .iter()
                 .filter(|r| variant_of(r, &base_variant) == *v && row_of(r, &base_dataset) == **row)
             {
-                for (step, s) in curve(&store, r)? {
+                let points = curve(&store, r)?;
+                runs += usize::from(!points.is_empty());
+                for (step, s) in points {
                     by_step.entry(step).or_default().push(s);
                 }
             }
@@ -371,7 +380,7 @@ pub fn write_report(
                         (s as f64, m, lo, hi)
                     })
                     .collect();
-                series.push((name.to_string(), pts));
+                series.push((format!("{name} (n = {runs})"), pts));
             }
         }
         if !series.is_empty() {
@@ -386,7 +395,7 @@ pub fn write_report(
                     "step",
                     "normalised score",
                     &series,
-                ),
+                )?,
                 format!("{row}, learning curves"),
             ));
         }

@@ -245,7 +245,7 @@ pub fn plot_runs(runs: &Path, names: &[String], metric: &str) -> anyhow::Result<
             seen.into_iter().collect::<Vec<_>>().join(", ")
         );
     }
-    Ok(crate::charts::line_chart(metric, "step", metric, &series))
+    crate::charts::line_chart(metric, "step", metric, &series)
 }
 
 #[cfg(test)]

@@ -43,6 +43,28 @@ pub fn mean_ci(xs: &[f64]) -> Option<(f64, f64)> {
     (xs.len() >= 2).then(|| interval(|rng| mean(&resample(xs, rng))))
 }
 
+/// Which of `cells` (a row of a results table; None where a column has no runs) leads it
+/// beyond the noise: the one of highest mean whose 95 % interval ([`mean_ci`]) lies above
+/// every other column's. None where two intervals overlap, where any column has fewer
+/// than two values, or with fewer than two columns.
+pub fn leader(cells: &[Option<&[f64]>]) -> Option<usize> {
+    let present: Vec<(usize, f64, (f64, f64))> = cells
+        .iter()
+        .enumerate()
+        .filter_map(|(i, c)| c.map(|xs| (i, xs)))
+        .filter(|(_, xs)| !xs.is_empty())
+        .map(|(i, xs)| mean_ci(xs).map(|ci| (i, mean(xs), ci)))
+        .collect::<Option<_>>()?;
+    if present.len() < 2 {
+        return None;
+    }
+    let (best, _, (low, _)) = *present.iter().max_by(|a, b| a.1.total_cmp(&b.1))?;
+    present
+        .iter()
+        .all(|&(i, _, (_, high))| i == best || high < low)
+        .then_some(best)
+}
+
 /// 95 % percentile bootstrap interval of mean(x) − mean(y) for independent samples
 /// (each resampled on its own); None unless both have two values or more.
 pub fn diff_ci(x: &[f64], y: &[f64]) -> Option<(f64, f64)> {
@@ -155,6 +177,19 @@ mod tests {
         assert_eq!(iqm(&[100.0, 1.0, 3.0, 4.0, 5.0, 6.0, 2.0, -50.0]), 3.5);
         // 5 values: ⌊5/4⌋ = 1 from each end, as scipy's trim_mean(x, 0.25).
         assert_eq!(iqm(&[1.0, 2.0, 3.0, 4.0, 100.0]), 3.0);
+    }
+
+    #[test]
+    fn only_a_lead_beyond_every_interval_is_marked() {
+        let (a, b, c) = ([10.0, 11.0, 12.0], [1.0, 2.0, 3.0], [0.0, 1.0, 2.0]);
+        // a's interval (10..12) lies above b's and c's (at most 3): a leads.
+        assert_eq!(leader(&[Some(&b), Some(&a), None, Some(&c)]), Some(1));
+        // A mean higher by 0.1 inside the spread leads nothing.
+        let close = [1.1, 2.1, 3.1];
+        assert_eq!(leader(&[Some(&b), Some(&close)]), None);
+        // One value has no interval, one column has nothing to lead.
+        assert_eq!(leader(&[Some(&a), Some(&[1.0][..])]), None);
+        assert_eq!(leader(&[Some(&a), None]), None);
     }
 
     #[test]

@@ -4,8 +4,8 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use anyhow::Context;
 use clap::Subcommand;
+use cobimo_pipeline::charts::write_chart;
 use cobimo_pipeline::runs::{list_runs, plot_runs, runs_beside};
 
 #[derive(Subcommand)]
@@ -20,7 +20,7 @@ pub enum RunsCmd {
         json: bool,
     },
     /// Plot one metric of the learner over its steps (eval_score, critic_loss, …), one line
-    /// per run, as SVG.
+    /// per run, as SVG or PNG (by the file's extension).
     Plot {
         /// Run folder names (as `runs ls` lists them).
         #[arg(required = true)]
@@ -31,7 +31,7 @@ pub enum RunsCmd {
         /// Where the run folders are (default: `runs/` beside the store).
         #[arg(long)]
         runs: Option<PathBuf>,
-        /// The SVG file to write.
+        /// The chart to write: `.svg`, or `.png` (rasterised with the system's fonts).
         #[arg(long)]
         out: PathBuf,
     },
@@ -49,7 +49,7 @@ impl RunsCmd {
             } => {
                 let dir = runs.unwrap_or_else(|| runs_beside(store));
                 let svg = plot_runs(&dir, &names, &metric)?;
-                std::fs::write(&out, svg).with_context(|| format!("{}", out.display()))?;
+                write_chart(&out, &svg)?;
                 eprintln!("{metric} of {} run(s): {}", names.len(), out.display());
                 return Ok(ExitCode::SUCCESS);
             }
