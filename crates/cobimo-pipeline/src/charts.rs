@@ -121,9 +121,9 @@ fn draw_bands<DB: DrawingBackend>(
         let xy: Vec<(f64, f64)> = p.iter().map(|&(x, y, _, _)| (x, y)).collect();
         // Past the palette, the dash tells the series apart.
         if i / PALETTE.len() % 2 == 1 {
-            chart.draw_series(DashedLineSeries::new(xy.clone(), 8, 5, line))?;
+            chart.draw_series(DashedLineSeries::new(xy.iter().copied(), 8, 5, line))?;
         } else {
-            chart.draw_series(LineSeries::new(xy.clone(), line))?;
+            chart.draw_series(LineSeries::new(xy.iter().copied(), line))?;
         }
         // Markers, a shape per series, so that a series of one point shows too; the
         // legend shows line and marker.

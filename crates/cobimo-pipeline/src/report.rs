@@ -165,8 +165,8 @@ pub fn write_report(
         "{} runs complete, {} failed. Final normalised score (D4RL formula, ×100), mean ± \
              std over seeds (n); best score during training in the second table. Bold: the \
              best mean, where its 95 % bootstrap interval lies above every other column's \
-             (none where they overlap). The paper's names in the headers: forward-only is its COBiMO-bwd, backward-only its \
-             COBiMO-fwd.\n",
+             (none where they overlap). The paper's names in the headers: forward-only is \
+             its COBiMO-bwd, backward-only its COBiMO-fwd.\n",
         ok.len(),
         failed.len()
     )?;
@@ -180,24 +180,21 @@ pub fn write_report(
         }
         writeln!(md, "{header}\n{rule}")?;
         for row in &rows {
-            let stats: Vec<Option<(f64, f64, usize)>> = columns
-                .iter()
-                .map(|(v, _)| {
-                    cells.get(&((*row).clone(), v.to_string())).and_then(|c| {
-                        let xs = if pick == 0 { &c.0 } else { &c.1 };
-                        (!xs.is_empty()).then(|| {
-                            let (m, s) = mean_std(xs);
-                            (m, s, xs.len())
-                        })
-                    })
-                })
-                .collect();
             let samples: Vec<Option<&[f64]>> = columns
                 .iter()
                 .map(|(v, _)| {
                     cells.get(&((*row).clone(), v.to_string())).map(|c| {
                         let xs = if pick == 0 { &c.0 } else { &c.1 };
                         xs.as_slice()
+                    })
+                })
+                .collect();
+            let stats: Vec<Option<(f64, f64, usize)>> = samples
+                .iter()
+                .map(|xs| {
+                    xs.filter(|xs| !xs.is_empty()).map(|xs| {
+                        let (m, s) = mean_std(xs);
+                        (m, s, xs.len())
                     })
                 })
                 .collect();
