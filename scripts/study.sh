@@ -13,9 +13,9 @@ out=experiments/results/study
 cargo xtask setup-mujoco
 cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
-for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql; do
-  "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --out "$out/$s" || true
-  "$bin" --store "$store" report "experiments/study/$s.toml" --out "$out/$s"
+for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream; do
+  "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
+  "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s"
 done
 for task in pointmaze-umaze pointmaze-medium pointmaze-large; do
   "$bin" --store "$store" fidelity experiments/study/base.toml --set "data.collect.env=$task" \
@@ -26,3 +26,4 @@ done
 python3 experiments/study/diagnostics.py "$store" "$out/variants" "$out/real-ratio" "$out/iql" \
   "$out/large" "$out/large-iql" "$out/bcq" "$out/bcq-medium" "$out/hopper" "$out/hopper-cql" \
   > "$out/diagnostics.md"
+python3 experiments/study/stream.py "$out/hopper-stream" > "$out/hopper-stream/stream.md"

@@ -335,7 +335,13 @@ fn d4rl_recipes_share_one_behaviour_run() {
     let run = |kind: &str| {
         let o = in_store(
             s,
-            &["run", &config, "--set", &format!("data.recipe.kind={kind}")],
+            &[
+                "--json",
+                "run",
+                &config,
+                "--set",
+                &format!("data.recipe.kind={kind}"),
+            ],
         );
         assert!(o.status.success(), "{kind}: {}", stderr(&o));
         let result: Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
@@ -347,7 +353,7 @@ fn d4rl_recipes_share_one_behaviour_run() {
     // The plan knows the behaviour run's and the recipe's keys (from their specs) before
     // anything is made, the dataset's only once its content exists.
     let plan = || {
-        let o = in_store(s, &["run", &config, "--plan"]);
+        let o = in_store(s, &["--json", "run", &config, "--plan"]);
         assert!(o.status.success(), "{}", stderr(&o));
         let to_make: Value = serde_json::from_str(stdout(&o).trim()).unwrap();
         (to_make["to_make"].as_u64().unwrap(), stderr(&o))
@@ -414,7 +420,10 @@ fn d4rl_recipes_share_one_behaviour_run() {
     );
     // A recipe and a path at once is refused, naming the section.
     assert_clean_failure(
-        &in_store(s, &["run", &config, "--set", "data.path=x.parquet"]),
+        &in_store(
+            s,
+            &["--json", "run", &config, "--set", "data.path=x.parquet"],
+        ),
         &["[data]", "recipe"],
     );
 }
@@ -547,7 +556,7 @@ fn export_then_import_gives_the_same_transitions() {
 
     // A buffer by its key, to Minari.
     let store = p("store");
-    let o = in_store(&store, &["run", &common::smoke_config()]);
+    let o = in_store(&store, &["--json", "run", &common::smoke_config()]);
     assert!(o.status.success(), "{}", stderr(&o));
     let run: Value = serde_json::from_str(stdout(&o).lines().last().unwrap()).unwrap();
     let buffer = run["keys"]["buffer"].as_str().unwrap();

@@ -36,7 +36,7 @@ fn invalid_config_values_are_refused_before_anything_runs() {
         .position(|l| l == "steps = 1500")
         .expect("the smoke config collects 1500 steps")
         + 1;
-    let o = in_store(s, &["run", bad.to_str().unwrap()]);
+    let o = in_store(s, &["--json", "run", bad.to_str().unwrap()]);
     assert_clean_failure(
         &o,
         &[
@@ -45,7 +45,7 @@ fn invalid_config_values_are_refused_before_anything_runs() {
         ],
     );
     std::fs::write(&bad, text.replace("noise = 0.5", "noise = nan")).unwrap();
-    let o = in_store(s, &["run", bad.to_str().unwrap()]);
+    let o = in_store(s, &["--json", "run", bad.to_str().unwrap()]);
     assert_clean_failure(&o, &["data.collect.noise: must be finite", "bad.toml:"]);
 
     // Each override: one line naming the field and the --set that gave it.
@@ -136,7 +136,7 @@ fn damage_is_repaired_and_gc_keeps_what_made_the_data() {
     let root = dir.path().join("store");
     let s = root.to_str().unwrap();
     let config = smoke_config();
-    let first = in_store(s, &["run", &config]);
+    let first = in_store(s, &["--json", "run", &config]);
     assert!(first.status.success(), "{}", stderr(&first));
     let summary: Value = serde_json::from_str(stdout(&first).lines().last().unwrap()).unwrap();
     let key = |stage: &str| summary["keys"][stage].as_str().unwrap().to_string();
@@ -170,7 +170,7 @@ fn damage_is_repaired_and_gc_keeps_what_made_the_data() {
     );
 
     // The next run moves both aside and makes them again, to the same keys.
-    let second = in_store(s, &["run", &config]);
+    let second = in_store(s, &["--json", "run", &config]);
     assert!(second.status.success(), "{}", stderr(&second));
     let again: Value = serde_json::from_str(stdout(&second).lines().last().unwrap()).unwrap();
     assert_eq!(again["keys"], summary["keys"]);
@@ -185,7 +185,7 @@ fn damage_is_repaired_and_gc_keeps_what_made_the_data() {
         left.contains(&"collect".to_string()) && left.contains(&"dataset".to_string()),
         "{left:?}"
     );
-    let third = in_store(s, &["run", &config, "--plan"]);
+    let third = in_store(s, &["--json", "run", &config, "--plan"]);
     assert!(third.status.success(), "{}", stderr(&third));
     let plan: Value = serde_json::from_str(stdout(&third).trim()).unwrap();
     assert_eq!(

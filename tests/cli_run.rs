@@ -20,7 +20,7 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
     let config = smoke_config();
     let metrics = dir.path().join("stages.jsonl");
     let m = metrics.to_str().unwrap();
-    let first = in_store(s, &["run", &config, "--metrics", m]);
+    let first = in_store(s, &["--json", "run", &config, "--metrics", m]);
     assert!(first.status.success(), "{}", stderr(&first));
     let stage_lines = |made: bool| {
         let text = std::fs::read_to_string(&metrics).unwrap();
@@ -68,12 +68,18 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
         }),
         "the smoke run's artifact keys moved"
     );
-    let second = in_store(s, &["run", &config, "--metrics", m]);
+    let second = in_store(s, &["--json", "run", &config, "--metrics", m]);
     assert!(second.status.success());
     stage_lines(false);
     // The plan: nothing to make now; a new k1 needs a buffer and a policy only.
     let plan = |extra: &[&str]| -> Value {
-        let o = cobimo(&[&["--store", s, "run", &config, "--plan"][..], extra].concat());
+        let o = cobimo(
+            &[
+                &["--store", s, "--json", "run", &config, "--plan"][..],
+                extra,
+            ]
+            .concat(),
+        );
         assert!(o.status.success(), "{}", stderr(&o));
         serde_json::from_str(stdout(&o).trim()).unwrap()
     };
@@ -86,7 +92,7 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
     );
     assert_eq!(stdout(&second), stdout(&first), "same score, same keys");
     // A new seed remakes everything downstream of the data recipe's seed.
-    let third = in_store(s, &["run", &config, "--seed", "1"]);
+    let third = in_store(s, &["--json", "run", &config, "--seed", "1"]);
     assert!(stderr(&third).contains("policy: made"));
     // Bad configs are one-line errors naming the field.
     let bad = dir.path().join("bad.toml");
@@ -97,9 +103,12 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
             .replace("[rollout]", "[rollout]\nk3 = 1"),
     )
     .unwrap();
-    assert_clean_failure(&in_store(s, &["run", bad.to_str().unwrap()]), &["k3"]);
     assert_clean_failure(
-        &in_store(s, &["run", &config, "--set", "learner.stepz=3"]),
+        &in_store(s, &["--json", "run", bad.to_str().unwrap()]),
+        &["k3"],
+    );
+    assert_clean_failure(
+        &in_store(s, &["--json", "run", &config, "--set", "learner.stepz=3"]),
         &["stepz"],
     );
 }
@@ -131,7 +140,7 @@ fn every_shipped_experiment_and_sweep_is_valid() {
                 "sweep",
                 path.to_str().unwrap(),
                 "--dry-run",
-                "--out",
+                "--results",
                 out.to_str().unwrap(),
             ],
         );
@@ -141,7 +150,10 @@ fn every_shipped_experiment_and_sweep_is_valid() {
     }
     assert!(sweeps >= 10, "{sweeps} sweep files");
     for name in ["quickstart.toml", "smoke.toml"] {
-        let o = in_store(s, &["run", root.join(name).to_str().unwrap(), "--plan"]);
+        let o = in_store(
+            s,
+            &["--json", "run", root.join(name).to_str().unwrap(), "--plan"],
+        );
         assert!(o.status.success(), "{name}: {}", stderr(&o));
     }
 }
@@ -159,7 +171,7 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
     let whole = dir.path().join("whole");
     let o = cobimo(
         &[
-            &["--store", whole.to_str().unwrap(), "run", &config][..],
+            &["--store", whole.to_str().unwrap(), "--json", "run", &config][..],
             &long[..],
         ]
         .concat(),
@@ -170,7 +182,13 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
     let mut child = Command::new(env!("CARGO_BIN_EXE_cobimo"))
         .args(
             [
-                &["--store", killed.to_str().unwrap(), "run", &config][..],
+                &[
+                    "--store",
+                    killed.to_str().unwrap(),
+                    "--json",
+                    "run",
+                    &config,
+                ][..],
                 &long[..],
             ]
             .concat(),
@@ -211,7 +229,13 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
 
     let o = cobimo(
         &[
-            &["--store", killed.to_str().unwrap(), "run", &config][..],
+            &[
+                "--store",
+                killed.to_str().unwrap(),
+                "--json",
+                "run",
+                &config,
+            ][..],
             &long[..],
         ]
         .concat(),
@@ -269,7 +293,7 @@ fn the_path_other_devices_take_is_seeded_too() {
     let run = |name: &str| {
         let store = dir.path().join(name);
         let o = Command::new(env!("CARGO_BIN_EXE_cobimo"))
-            .args(["--store", store.to_str().unwrap(), "run", &config])
+            .args(["--store", store.to_str().unwrap(), "--json", "run", &config])
             .env_remove("COBIMO_STORE")
             .env("COBIMO_UNFUSED", "1")
             .output()
@@ -294,7 +318,7 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     let s = dir.path().join("store");
     let s = s.to_str().unwrap();
     let config = smoke_config();
-    let first = in_store(s, &["run", &config, "--name", "first"]);
+    let first = in_store(s, &["--json", "run", &config, "--name", "first"]);
     assert!(first.status.success(), "{}", stderr(&first));
     let folder = dir.path().join("runs").join("first");
     let record: Value =
@@ -346,6 +370,12 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     // A second run under the default name; `runs ls` lists both, oldest first.
     let second = in_store(s, &["run", &config]);
     assert!(second.status.success(), "{}", stderr(&second));
+    // Without --json the result is a line of text: score, policy, folder.
+    let line = stdout(&second);
+    assert!(
+        line.starts_with("score ") && line.contains("policy ") && line.contains("run folder "),
+        "{line}"
+    );
     assert!(
         stderr(&second).contains("run folder:"),
         "{}",
@@ -374,7 +404,6 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     let o = in_store(
         s,
         &[
-            "runs",
             "plot",
             "first",
             other,
@@ -397,15 +426,7 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     let run_plot = |out: &str| {
         in_store(
             s,
-            &[
-                "runs",
-                "plot",
-                "first",
-                "--metric",
-                "critic_loss",
-                "--out",
-                out,
-            ],
+            &["plot", "first", "--metric", "critic_loss", "--out", out],
         )
     };
     let o = run_plot(png.to_str().unwrap());
@@ -418,17 +439,12 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     let o = run_plot(txt.to_str().unwrap());
     assert_clean_failure(&o, &["loss.txt: a chart is written as .svg or .png"]);
     assert!(!txt.exists());
-    let o = in_store(
-        s,
-        &[
-            "runs", "plot", "first", "--metric", "nope", "--out", "x.svg",
-        ],
-    );
+    let o = in_store(s, &["plot", "first", "--metric", "nope", "--out", "x.svg"]);
     assert_clean_failure(&o, &["no run logged 'nope'", "critic_loss"]);
     let table = in_store(s, &["runs", "ls"]);
     assert!(stdout(&table).lines().count() == 3, "{}", stdout(&table));
     // A name with a slash is refused before anything is written.
-    let bad = in_store(s, &["run", &config, "--name", "a/b"]);
+    let bad = in_store(s, &["--json", "run", &config, "--name", "a/b"]);
     assert!(!bad.status.success());
     assert!(!dir.path().join("runs").join("a").exists());
 }
@@ -444,7 +460,7 @@ fn every_vector_level_makes_the_same_bytes() {
     let run = |name: &str, level: Option<&str>| {
         let store = dir.path().join(name);
         let mut cmd = Command::new(env!("CARGO_BIN_EXE_cobimo"));
-        cmd.args(["--store", store.to_str().unwrap(), "run", &config])
+        cmd.args(["--store", store.to_str().unwrap(), "--json", "run", &config])
             .env_remove("COBIMO_STORE")
             .env_remove("COBIMO_SIMD");
         if let Some(l) = level {

@@ -50,6 +50,17 @@ fn train_components_once_then_cache_hits() {
         stderr(&second)
     );
     assert_eq!(stdout(&first), stdout(&second), "the same key both times");
+    // Human text by default; with --json the documented object.
+    assert!(
+        stdout(&first).starts_with("dynamics "),
+        "{}",
+        stdout(&first)
+    );
+    let json = cobimo(&[&dynamics[..], &["--json"]].concat());
+    let v: Value = serde_json::from_str(stdout(&json).trim()).unwrap();
+    assert_eq!(v["kind"], "dynamics");
+    assert!(stdout(&first).contains(v["key"].as_str().unwrap()));
+    assert!(std::path::Path::new(v["dir"].as_str().unwrap()).is_dir());
 
     let cvae = [
         "--store",
@@ -244,7 +255,7 @@ fn every_learner_runs_on_the_same_components() {
     let s = dir.path().join("store");
     let s = s.to_str().unwrap();
     let config = smoke_config();
-    let first = in_store(s, &["run", &config]);
+    let first = in_store(s, &["--json", "run", &config]);
     assert!(first.status.success(), "{}", stderr(&first));
     for (algo, sets) in [
         (
@@ -272,7 +283,7 @@ fn every_learner_runs_on_the_same_components() {
             ][..],
         ),
     ] {
-        let mut args = vec!["--store", s, "run", &config];
+        let mut args = vec!["--store", s, "--json", "run", &config];
         let algo_set = format!("learner.algo={algo}");
         for set in std::iter::once(algo_set.as_str()).chain(sets.iter().copied()) {
             args.extend(["--set", set]);
@@ -320,7 +331,7 @@ fn every_learner_runs_on_the_same_components() {
         assert_eq!(ran["metadata"]["cobimo.env"], "pointmaze-umaze");
     }
     assert_clean_failure(
-        &in_store(s, &["run", &config, "--set", "learner.algo=sac"]),
+        &in_store(s, &["--json", "run", &config, "--set", "learner.algo=sac"]),
         &["sac"],
     );
 }
@@ -418,8 +429,8 @@ fn a_learner_seed_varies_the_learner_alone() {
         assert!(o.status.success(), "{}", stderr(o));
         serde_json::from_str::<Value>(stdout(o).lines().last().unwrap()).unwrap()["keys"].clone()
     };
-    let first = keys(&in_store(s, &["run", &config]));
-    let seeded = in_store(s, &["run", &config, "--set", "learner.seed=5"]);
+    let first = keys(&in_store(s, &["--json", "run", &config]));
+    let seeded = in_store(s, &["--json", "run", &config, "--set", "learner.seed=5"]);
     let err = stderr(&seeded);
     let second = keys(&seeded);
     assert!(err.contains("policy: made"), "{err}");
@@ -433,7 +444,7 @@ fn a_learner_seed_varies_the_learner_alone() {
     for stage in ["dataset", "buffer", "dynamics (forward)", "cvae (backward)"] {
         assert_eq!(first[stage], second[stage], "{stage}");
     }
-    let again = in_store(s, &["run", &config, "--set", "learner.seed=5"]);
+    let again = in_store(s, &["--json", "run", &config, "--set", "learner.seed=5"]);
     assert!(
         stderr(&again).contains("policy: cached"),
         "{}",

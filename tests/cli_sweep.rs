@@ -32,7 +32,7 @@ fn a_sweep_shares_components_records_results_and_reports() {
             store.to_str().unwrap(),
             "sweep",
             sweep.to_str().unwrap(),
-            "--out",
+            "--results",
             out.to_str().unwrap(),
         ];
         a.extend_from_slice(extra);
@@ -116,7 +116,7 @@ fn a_sweep_shares_components_records_results_and_reports() {
         store.to_str().unwrap(),
         "report",
         sweep.to_str().unwrap(),
-        "--out",
+        "--results",
         out.to_str().unwrap(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
@@ -141,6 +141,37 @@ fn a_sweep_shares_components_records_results_and_reports() {
     }
     let svg = std::fs::read_to_string(out.join("curves-pointmaze-umaze.svg")).unwrap();
     assert!(svg.contains("<polyline") && svg.contains("COBiMO"), "{svg}");
+
+    // `plot` draws any logged metric of the sweep: a band per variant with its run count.
+    let chart = dir.path().join("critic.svg");
+    let plot = |metric: &str| {
+        cobimo(&[
+            "--store",
+            store.to_str().unwrap(),
+            "plot",
+            sweep.to_str().unwrap(),
+            "--results",
+            out.to_str().unwrap(),
+            "--metric",
+            metric,
+            "--out",
+            chart.to_str().unwrap(),
+        ])
+    };
+    let o = plot("critic_loss");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let svg = std::fs::read_to_string(&chart).unwrap();
+    for legend in [
+        "COBiMO (n = 2)",
+        "BiMO (no selection) (n = 2)",
+        "cobimo, real 0.5 (n = 2)",
+        "learner on D alone (n = 2)",
+    ] {
+        assert!(svg.contains(legend), "no {legend:?} in {svg}");
+    }
+    std::fs::remove_file(&chart).unwrap();
+    assert_clean_failure(&plot("nope"), &["no run's learner logged 'nope'"]);
+    assert!(!chart.exists());
 
     // A bad axis fails before anything runs, naming the field.
     std::fs::write(
@@ -223,7 +254,7 @@ fn a_slurm_sweep_matches_a_local_one() {
             store.to_str().unwrap(),
             "sweep",
             sweep.to_str().unwrap(),
-            "--out",
+            "--results",
             out.to_str().unwrap(),
         ]);
         c.args(extra);
@@ -236,7 +267,7 @@ fn a_slurm_sweep_matches_a_local_one() {
     // Watch it with --status until all four are done (or fail the test after 5 minutes).
     let started = std::time::Instant::now();
     loop {
-        let (st, _) = sweep_cmd("slurm", &["--status"]);
+        let (st, _) = sweep_cmd("slurm", &["--status", "--json"]);
         assert!(st.status.success(), "{}", stderr(&st));
         let counts: Value = serde_json::from_str(stdout(&st).trim()).unwrap();
         if counts["done"] == 4 {
@@ -293,7 +324,7 @@ fn a_slurm_sweep_matches_a_local_one() {
             "report",
         ])
         .arg(&sweep)
-        .args(["--out", slurm_out.to_str().unwrap()])
+        .args(["--results", slurm_out.to_str().unwrap()])
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", stderr(&o));
@@ -310,7 +341,7 @@ fn a_slurm_sweep_matches_a_local_one() {
     )
     .unwrap();
     let wait_settled = || loop {
-        let (st, _) = sweep_cmd("slurm", &["--status"]);
+        let (st, _) = sweep_cmd("slurm", &["--status", "--json"]);
         let counts: Value = serde_json::from_str(stdout(&st).trim()).unwrap();
         if counts["queued"] == 0 && counts["running"] == 0 && counts["not_started"] == 0 {
             return counts;

@@ -13,9 +13,12 @@
 //! - `fuzz`: the damaged-file and random-config properties for many more cases than CI
 //!   runs (`--cases N`, default 20000), release-built; `--libfuzzer SECS` adds the
 //!   coverage-guided targets of `fuzz/` (cargo-fuzz).
+//! - `test-aarch64`: the numeric crates' tests cross-built for aarch64 and run under
+//!   qemu-user (`aarch64.rs`).
 //! - `setup-cuda`, `check-cuda`, `device-bench`: the CUDA build from PyPI's toolkit, its
 //!   check, and the GPU machine's benchmark script (`cuda.rs`).
 
+mod aarch64;
 mod bench;
 mod cuda;
 mod delegate;
@@ -39,7 +42,7 @@ enum Command {
     /// Benchmark every stage (release build): `--out FILE`, `--only NAME`, `--repeats N`,
     /// `--torch`.
     Bench(bench::Bench),
-    /// `cobimo sweep SWEEP.toml [--jobs N] [--out DIR] [--dry-run]` on the release build
+    /// `cobimo sweep SWEEP.toml [--jobs N] [--results DIR] [--dry-run]` on the release build
     /// (global flags such as `--store` go first: `cargo xtask sweep --store S SWEEP.toml`).
     Sweep {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
@@ -69,7 +72,10 @@ enum Command {
         #[arg(long, value_name = "SECS")]
         libfuzzer: Option<u64>,
     },
-    /// `cobimo report SWEEP.toml [--out DIR]` on the release build.
+    /// The numeric crates' tests for aarch64 under qemu-user (installs the cross linker,
+    /// qemu and the Rust target if missing). Not part of CI.
+    TestAarch64(aarch64::TestAarch64),
+    /// `cobimo report SWEEP.toml [--results DIR] [--out DIR]` on the release build.
     Report {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
@@ -85,6 +91,7 @@ fn main() -> anyhow::Result<()> {
         Command::SetupCuda(cmd) => cmd.run(),
         Command::CheckCuda(cmd) => cmd.run(),
         Command::DeviceBench(cmd) => cmd.run(),
+        Command::TestAarch64(cmd) => cmd.run(),
         Command::Report { args } => delegate::release_cobimo("report", &args),
         Command::Fuzz { cases, libfuzzer } => delegate::fuzz(cases, libfuzzer),
         Command::SlurmUp { dir, port } => {

@@ -1,5 +1,7 @@
 //! `cargo xtask setup`: Debian and PyPI packages for the `hdf5` feature, the Slurm test and
-//! the Python-side tests, and `.mujoco/` for the `mujoco` feature (`setup-mujoco`). Skips whatever is already present, so it is cheap to run before every test run.
+//! the Python-side tests, mdBook for the manual's build test, and `.mujoco/` for the
+//! `mujoco` feature (`setup-mujoco`). Skips whatever is already present, so it is cheap to
+//! run before every test run.
 
 use std::process::Command;
 
@@ -16,6 +18,10 @@ const APT: &[&str] = &[
     "munge",
     "slurm-client",
 ];
+
+/// mdBook, which builds the manual (`docs/`, checked by cobimo-pipeline's docs test): a
+/// crates.io binary (Debian has no package), built without its `serve` and `watch` parts.
+const MDBOOK: &str = "0.5.4";
 
 /// Python packages the tests use to write reference inputs with the real tools, each with
 /// the Python statement that proves it is there: h5py for D4RL-layout files, minari for
@@ -62,9 +68,14 @@ impl Setup {
             .filter(|(_, check)| !python_has(check))
             .map(|(pkg, _)| *pkg)
             .collect();
+        let mdbook = Command::new("mdbook")
+            .arg("--version")
+            .output()
+            .is_ok_and(|o| o.status.success());
         if self.check {
             println!("missing Debian packages: {missing_apt:?}");
             println!("missing Python packages: {missing_pip:?}");
+            println!("mdbook: {}", if mdbook { "installed" } else { "missing" });
             return Ok(());
         }
         if !missing_apt.is_empty() {
@@ -81,6 +92,21 @@ impl Setup {
                 .args(["-m", "pip", "install", "-q", "--disable-pip-version-check"])
                 .args(&missing_pip))?;
         }
+        if !mdbook {
+            println!("setup: cargo install mdbook {MDBOOK}");
+            run(
+                Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()))
+                    .args([
+                        "install",
+                        "--locked",
+                        "--quiet",
+                        "mdbook",
+                        "--version",
+                        MDBOOK,
+                    ])
+                    .args(["--no-default-features", "--features", "search"]),
+            )?;
+        }
         // MuJoCo's C library and model files for the `mujoco` feature.
         crate::mujoco::SetupMujoco { force: false }.run()?;
         println!("setup: everything is installed");
@@ -88,7 +114,7 @@ impl Setup {
     }
 }
 
-fn dpkg_has(package: &str) -> bool {
+pub fn dpkg_has(package: &str) -> bool {
     Command::new("dpkg-query")
         .args(["-W", "-f=${Status}", package])
         .output()

@@ -18,7 +18,7 @@ use crate::learner::{
 use crate::nets::{noise, scalar, sizes};
 use crate::sampler::Batch;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum BcPolicy {
     /// m·tanh(f(s)), mean squared error.
@@ -27,9 +27,11 @@ pub enum BcPolicy {
     Gaussian,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BcConfig {
+    /// deterministic — the policy head: `deterministic` (m·tanh(f(s)), squared error) or
+    /// `gaussian` (negative log-likelihood).
     #[garde(skip)]
     pub policy: BcPolicy,
     /// [256, 256] (d3rlpy).

@@ -30,7 +30,7 @@ use crate::learner::{
 use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar, sizes};
 use crate::sampler::Batch;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BcqConfig {
     /// [400, 300] — perturbation network and critics (BCQ).
@@ -42,11 +42,13 @@ pub struct BcqConfig {
     /// None — latent size; none means 2·|A| (BCQ).
     #[garde(inner(custom(rule::at_least(1))))]
     pub latent_dim: Option<usize>,
-    /// 1e-3 — actor, critic and VAE learning rates (BCQ).
+    /// 1e-3 — the actor's learning rate (BCQ).
     #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    /// 1e-3 — the critics' learning rate (BCQ).
     #[garde(custom(rule::positive))]
     pub critic_lr: f64,
+    /// 1e-3 — the behaviour CVAE's learning rate (BCQ).
     #[garde(custom(rule::positive))]
     pub vae_lr: f64,
     /// 0.5 — KL weight of the VAE loss (BCQ).

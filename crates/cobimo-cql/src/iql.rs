@@ -35,7 +35,7 @@ use crate::nets::{
 };
 use crate::sampler::Batch;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum IqlPolicy {
     /// N(m·tanh(f(s)), σ²) with a learned, state-independent log σ in [−20, 2]; loss the
@@ -46,19 +46,23 @@ pub enum IqlPolicy {
     Deterministic,
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct IqlConfig {
+    /// gaussian — the policy head: `gaussian` (state-independent σ, weighted NLL; the
+    /// authors' and CORL's) or `deterministic` (weighted squared error).
     #[garde(skip)]
     pub policy: IqlPolicy,
     /// [256, 256] — actor, critics and value network (IQL).
     #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
-    /// 3e-4 — actor, critic and value learning rates (IQL).
+    /// 3e-4 — the actor's learning rate (IQL).
     #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    /// 3e-4 — the critics' learning rate (IQL).
     #[garde(custom(rule::positive))]
     pub critic_lr: f64,
+    /// 3e-4 — the value network's learning rate (IQL).
     #[garde(custom(rule::positive))]
     pub value_lr: f64,
     /// The actor's rate decays as lr·(1 + cos(π t / T))/2 over T updates (IQL, CORL's

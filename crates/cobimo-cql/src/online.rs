@@ -41,7 +41,7 @@ pub trait Interaction {
     fn action_bounds(&self) -> (Vec<f32>, Vec<f32>);
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct OnlineConfig {
     /// Environment steps.

@@ -32,15 +32,16 @@ use crate::nets::{
 };
 use crate::sampler::Batch;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct Td3BcConfig {
     /// [256, 256] — actor and critic hidden layers (TD3+BC).
     #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub hidden: Vec<usize>,
-    /// 3e-4 — actor and critic learning rates (TD3+BC).
+    /// 3e-4 — the actor's learning rate (TD3+BC).
     #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    /// 3e-4 — the critics' learning rate (TD3+BC).
     #[garde(custom(rule::positive))]
     pub critic_lr: f64,
     /// 2.5 — the weight α of the Q term against behaviour cloning (TD3+BC).

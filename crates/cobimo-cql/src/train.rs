@@ -118,7 +118,7 @@ pub fn train(
         let m = learner.update(&batch)?;
         let step = learner.steps();
         if let Some((metric, &value)) = m.iter().find(|(_, v)| !v.is_finite()) {
-            bar.clear();
+            bar.finish();
             return Err(LearnError::Diverged {
                 step,
                 metric: metric.clone(),
@@ -139,26 +139,28 @@ pub fn train(
                 line["eval_score"] = json!(e.mean_score);
                 line["eval_figure"] = json!(e.figure());
                 best = Some(best.map_or(e.figure(), |b| b.max(e.figure())));
-                bar.clear();
-                tracing::info!(
-                    "{} step {step}/{}: evaluation {}, best so far {:.2}",
-                    learner.algo(),
-                    cfg.steps,
-                    match e.mean_score {
-                        Some(s) => format!("score {s:.2} (return {:.2})", e.mean_return),
-                        None => format!("return {:.2}", e.mean_return),
-                    },
-                    best.unwrap_or(e.figure())
-                );
+                bar.suspend(|| {
+                    tracing::info!(
+                        "{} step {step}/{}: evaluation {}, best so far {:.2}",
+                        learner.algo(),
+                        cfg.steps,
+                        match e.mean_score {
+                            Some(s) => format!("score {s:.2} (return {:.2})", e.mean_return),
+                            None => format!("return {:.2}", e.mean_return),
+                        },
+                        best.unwrap_or(e.figure())
+                    )
+                });
             }
             writeln!(log, "{line}").map_err(io(&metrics_path))?;
-            bar.clear();
-            tracing::info!(
-                "{} step {step}/{}: {}, {rate:.1} steps/s",
-                learner.algo(),
-                cfg.steps,
-                headline(&m)
-            );
+            bar.suspend(|| {
+                tracing::info!(
+                    "{} step {step}/{}: {}, {rate:.1} steps/s",
+                    learner.algo(),
+                    cfg.steps,
+                    headline(&m)
+                )
+            });
         }
         if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.steps {
             checkpoint(learner.as_mut(), workdir, &mut log, &metrics_path)?;

@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 pub const WEIGHTS_FILE: &str = "cvae.safetensors";
 pub const META_FILE: &str = "cvae.json";
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct CvaeConfig {
     /// [750, 750] — hidden layers of encoder and decoder (BCQ).
@@ -44,15 +44,17 @@ pub struct CvaeConfig {
     /// 0.5 — z ~ N(0, I) clipped to ±this when sampling (BCQ).
     #[garde(custom(rule::positive))]
     pub latent_clip: f32,
-    /// [−4, 15] — clamp of the encoder's log σ (BCQ).
+    /// −4 — lower clamp of the encoder's log σ (BCQ).
     #[garde(custom(rule::finite))]
     pub log_std_min: f32,
+    /// 15 — upper clamp of the encoder's log σ (BCQ).
     #[garde(custom(rule::above(self.log_std_min, "log_std_min")))]
     pub log_std_max: f32,
     /// None — action bounds the decoder is squashed into; none means each dimension's range
     /// in the dataset.
     #[garde(inner(inner(custom(rule::finite))))]
     pub action_low: Option<Vec<f32>>,
+    /// None — upper action bounds, as `action_low`.
     #[garde(inner(inner(custom(rule::finite))))]
     pub action_high: Option<Vec<f32>>,
     /// false — standardise the conditioning state (BCQ does not).
@@ -234,7 +236,7 @@ impl Cvae {
             opt.backward_step(&loss)?;
             let (rec, kl) = (rec.to_scalar::<f32>()?, kl.to_scalar::<f32>()?);
             if !rec.is_finite() || !kl.is_finite() {
-                bar.clear();
+                bar.finish();
                 return Err(ModelError::Diverged(format!(
                     "the {} CVAE diverged at step {}: reconstruction {rec}, KL {kl} (a smaller learning_rate?)",
                     direction.as_str(),
@@ -245,15 +247,16 @@ impl Cvae {
             kl_sum += kl as f64;
             count += 1;
             if (it + 1) % window == 0 || it + 1 == config.iterations {
-                bar.clear();
-                tracing::info!(
-                    "{} CVAE step {}/{}: reconstruction {:.4}, KL {:.4}",
-                    direction.as_str(),
-                    it + 1,
-                    config.iterations,
-                    rec_sum / count as f64,
-                    kl_sum / count as f64
-                );
+                bar.suspend(|| {
+                    tracing::info!(
+                        "{} CVAE step {}/{}: reconstruction {:.4}, KL {:.4}",
+                        direction.as_str(),
+                        it + 1,
+                        config.iterations,
+                        rec_sum / count as f64,
+                        kl_sum / count as f64
+                    )
+                });
                 model
                     .report
                     .curve

@@ -15,7 +15,7 @@ use crate::registry::{make, make_pointmaze};
 use crate::scores::reference_scores;
 
 /// Which behaviour policy collects the data.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum PolicyKind {
     /// Uniform over the action box.
@@ -37,11 +37,14 @@ impl std::str::FromStr for PolicyKind {
 }
 
 /// A collection recipe; as a store config it determines the dataset with the seed.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields)]
 pub struct CollectConfig {
+    /// The environment id (`pointmaze-umaze`, `hopper`, …).
     #[garde(custom(crate::registry::check_id))]
     pub env: String,
+    /// The behaviour policy: `random` (uniform over the action box) or `controller` (the
+    /// environment's scripted expert, D4RL's waypoint controller in the mazes).
     #[garde(skip)]
     pub policy: PolicyKind,
     /// Standard deviation of Gaussian noise added to each action (then clipped); D4RL's

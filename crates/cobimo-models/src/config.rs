@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 use crate::error::Result;
 
 /// Which conditional a model learns.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Direction {
     /// T_f(s', r | s, a): predicts s' − s and r from (s, a) (paper eq. 2).
@@ -38,7 +38,7 @@ impl std::str::FromStr for Direction {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct EnsembleConfig {
     /// 7 — ensemble size N (paper §C.1).
@@ -69,9 +69,10 @@ pub struct EnsembleConfig {
         inner(custom(rule::non_negative))
     )]
     pub weight_decay: Vec<f64>,
-    /// 0.5 / −10 — initial soft bounds of the log-variance, learned (MBPO).
+    /// 0.5 — initial upper soft bound of the log-variance, learned (MBPO).
     #[garde(custom(rule::above(self.min_logvar_init, "min_logvar_init")))]
     pub max_logvar_init: f32,
+    /// −10 — initial lower soft bound of the log-variance (MBPO).
     #[garde(custom(rule::finite))]
     pub min_logvar_init: f32,
     /// 0.01 — weight of the penalty sum(max_logvar) − sum(min_logvar) (MBPO).

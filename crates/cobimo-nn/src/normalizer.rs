@@ -6,9 +6,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::Result;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema)]
 pub struct Normalizer {
+    /// Per-dimension mean subtracted.
     pub mean: Vec<f32>,
+    /// Per-dimension scale divided by.
     pub std: Vec<f32>,
 }
 

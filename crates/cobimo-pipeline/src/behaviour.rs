@@ -55,7 +55,7 @@ impl Interaction for EnvInteraction {
 
 /// How a behaviour policy is trained: the online schedule, the evaluation, SAC's config
 /// (fields given in a config file override [`sac_config`], not CQL's defaults).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BehaviourConfig {
     #[garde(dive)]

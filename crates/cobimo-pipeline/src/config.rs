@@ -17,11 +17,14 @@ use crate::recipe::RecipeConfig;
 
 /// Where D comes from: a collection recipe or a D4RL-style recipe (made once, kept in the
 /// store), or a file.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(
+    Debug, Clone, Default, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate,
+)]
 #[serde(deny_unknown_fields)]
 pub struct DataConfig {
     #[garde(dive)]
     pub collect: Option<CollectConfig>,
+    /// A dataset file (Parquet, as `data import` writes it); relative to the config file.
     #[garde(custom(one_source(self)))]
     pub path: Option<PathBuf>,
     /// random, medium, medium-replay, expert or medium-expert data of an environment, with
@@ -31,7 +34,7 @@ pub struct DataConfig {
 }
 
 /// Everything a run is: what the experiment TOML deserialises into.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct RunConfig {
     /// The run seed; every component's seed is derived from it.

@@ -21,6 +21,7 @@
 //! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,
 //!   measured).
 //! - [`bench`] — the throughput of each stage, tagged with the machine it ran on.
+//! - [`reference`] — the configuration reference of the manual, from the config types.
 
 pub mod artifacts;
 pub mod behaviour;
@@ -34,6 +35,7 @@ pub mod overrides;
 pub mod policy;
 pub mod policy_files;
 pub mod recipe;
+pub mod reference;
 pub mod report;
 pub mod run;
 pub mod runs;

@@ -20,9 +20,11 @@ use crate::artifacts::{ArtifactKind, POLICY_SCHEMA, log_outcome, seed_label, tab
 
 /// The learner stage of a run: which algorithm, how long, how it samples D ∪ B, and each
 /// algorithm's own config (only the chosen one enters the artifact key).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct LearnerConfig {
+    /// cql — the offline learner: cql, bcq, bear, bc, td3bc or iql (the paper pairs CQL
+    /// with locomotion and BCQ with the mazes).
     #[garde(skip)]
     pub algo: Algo,
     /// Gradient steps (1M at paper scale, CQL).
@@ -42,11 +44,14 @@ pub struct LearnerConfig {
     /// Evaluate every this many steps (0: only at the end), with `eval_episodes` episodes.
     #[garde(skip)]
     pub eval_every: usize,
+    /// 10 — episodes per evaluation (D4RL's).
     #[garde(custom(rule::at_least(1)))]
     pub eval_episodes: usize,
-    /// Not part of the artifact key: they do not change the result.
+    /// Checkpoint every this many steps, so a killed run resumes (not part of the
+    /// artifact key, as it does not change the result).
     #[garde(skip)]
     pub checkpoint_every: usize,
+    /// Metrics line every this many steps (not part of the key).
     #[garde(custom(rule::at_least(1)))]
     pub log_every: usize,
     #[garde(dive)]

@@ -26,7 +26,7 @@ use crate::behaviour::{
 pub const BEHAVIOUR_SCHEMA: u32 = 2;
 pub const RECIPE_SCHEMA: u32 = 1;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum DatasetKind {
     Random,
@@ -37,11 +37,13 @@ pub enum DatasetKind {
 }
 
 /// A D4RL-style dataset recipe.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields)]
 pub struct RecipeConfig {
+    /// The environment id (`hopper`, `walker2d`, `halfcheetah`, …).
     #[garde(custom(cobimo_env::check_id))]
     pub env: String,
+    /// D4RL's dataset kind: which checkpoints of the behaviour run collect the rows.
     #[garde(skip)]
     pub kind: DatasetKind,
     /// Transitions per collecting policy (D4RL: 1M; medium-expert holds twice this;

@@ -98,14 +98,13 @@ def test_a_policy_drives_gymnasiums_pendulum_to_cobimo_evals_returns(store):
     np.testing.assert_allclose(ours, theirs, rtol=1e-6)
 
 
-def test_the_readmes_snippet_runs_as_written(tmp_path, monkeypatch):
-    readme = open(os.path.join(os.path.dirname(SMOKE), "..", "README.md")).read()
-    section = readme.split("## From Python", 1)[1]
-    code = section.split("```python", 1)[1].split("```", 1)[0]
+def test_the_manuals_snippet_runs_as_written(tmp_path, monkeypatch):
+    page = os.path.join(os.path.dirname(SMOKE), "..", "docs", "guide", "python.md")
+    code = open(page).read().split("```python", 1)[1].split("```", 1)[0]
     (tmp_path / "experiments").mkdir()
     (tmp_path / "experiments" / "smoke.toml").write_text(open(SMOKE).read())
     monkeypatch.chdir(tmp_path)
     scope = {}
-    exec(compile(code, "README.md", "exec"), scope)
+    exec(compile(code, "python.md", "exec"), scope)
     assert scope["actions"].shape == (64, scope["policy"].act_dim)
     assert {"dataset", "policy"} <= scope["kinds"]

@@ -28,7 +28,7 @@ fn makes_steps(cfg: &RolloutConfig) -> impl FnOnce(&usize, &()) -> garde::Result
 }
 
 /// The paper's method and its ablations (§5.2), one field apart.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
 #[serde(rename_all = "kebab-case")]
 pub enum Variant {
     /// Conservative bidirectional rollouts: C candidates per direction, keep the one of
@@ -76,9 +76,12 @@ impl std::str::FromStr for Variant {
     }
 }
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct RolloutConfig {
+    /// cobimo — the rollout kind: `cobimo` (both directions, selection by reconstruction
+    /// error), `bimo` (both, no selection), `forward-only`, `backward-only` (the paper's
+    /// ablation, Table 2).
     #[garde(skip)]
     pub variant: Variant,
     /// 5 — forward steps (paper §C.3; 1 for walker2d).

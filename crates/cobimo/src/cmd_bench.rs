@@ -6,6 +6,9 @@ use std::process::ExitCode;
 use cobimo_pipeline::bench::{BenchOptions, rss_probe};
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo bench --only ensemble_train --repeats 3
+  cobimo bench --json --out bench.json")]
 pub struct BenchCmd {
     /// Timed repeats per figure (after one warm-up).
     #[arg(long, default_value_t = 5)]
@@ -16,9 +19,6 @@ pub struct BenchCmd {
     /// Also write the figures as JSON to this file (rewritten after each figure).
     #[arg(long)]
     out: Option<PathBuf>,
-    /// Print the figures as one JSON array on stdout (each figure's line goes to stderr).
-    #[arg(long)]
-    json: bool,
     /// Where the networks run: `cpu` or `cuda:N` (a build with the `cuda` feature).
     #[arg(long, default_value = "cpu")]
     device: String,
@@ -28,7 +28,9 @@ pub struct BenchCmd {
 }
 
 impl BenchCmd {
-    pub fn run(self) -> anyhow::Result<ExitCode> {
+    /// With `--json`, the figures as one JSON array on stdout (each figure's line goes to
+    /// stderr).
+    pub fn run(self, json: bool) -> anyhow::Result<ExitCode> {
         if self.rss_probe {
             println!("{}", rss_probe()?);
         } else {
@@ -36,7 +38,7 @@ impl BenchCmd {
                 repeats: self.repeats,
                 only: self.only,
                 out: self.out,
-                json: self.json,
+                json,
                 device: self.device,
             }
             .run()?;

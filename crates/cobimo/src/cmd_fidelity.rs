@@ -9,6 +9,9 @@ use cobimo_pipeline::fidelity::{FidelityOptions, measure_fidelity};
 use cobimo_store::Store;
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo fidelity experiments/study/base.toml --starts 500 --horizon 10 --max-horizon 10
+  cobimo fidelity experiments/quickstart.toml --set rollout.candidates=3 --seed 1")]
 pub struct FidelityCmd {
     /// The run config whose dataset and components to measure (they are trained or fetched).
     config: PathBuf,
@@ -34,6 +37,13 @@ pub struct FidelityCmd {
 }
 
 impl FidelityCmd {
+    /// What the command would read of its flags and config files, checked without
+    /// running it (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        load_config(&self.config, &self.sets, self.seed).map(drop)
+    }
+
     pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
         anyhow::ensure!(self.horizon >= 1, "--horizon must be at least 1");
         anyhow::ensure!(self.starts >= 1, "--starts must be at least 1");

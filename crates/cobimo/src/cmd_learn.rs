@@ -20,6 +20,9 @@ fn parse_algo(s: &str) -> Result<Algo, String> {
 }
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo learn --algo td3bc --data umaze.parquet --buffer buffer.parquet --steps 10000
+  cobimo learn --algo cql --data umaze.parquet --set cql.batch_size=128 --set eval_every=1000")]
 pub struct LearnCmd {
     /// cql, bcq, bear, bc, td3bc or iql (default: cql).
     #[arg(long, value_parser = parse_algo)]
@@ -41,8 +44,8 @@ pub struct LearnCmd {
 }
 
 impl LearnCmd {
-    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
-        let store = Store::open(root)?;
+    /// The learner's config: the defaults, `--algo`, `--steps`, then `--set`.
+    pub fn learner_config(&self) -> anyhow::Result<LearnerConfig> {
         let mut cfg = LearnerConfig::default();
         if let Some(a) = self.algo {
             cfg.algo = a;
@@ -50,7 +53,12 @@ impl LearnCmd {
         if let Some(s) = self.steps {
             cfg.steps = s;
         }
-        let cfg: LearnerConfig = with_overrides(&cfg, &self.stage.sets)?;
+        with_overrides(&cfg, &self.stage.sets)
+    }
+
+    pub fn run(self, root: &Path, json: bool) -> anyhow::Result<ExitCode> {
+        let store = Store::open(root)?;
+        let cfg = self.learner_config()?;
         let data = dataset_artifact(&store, &self.data)?;
         let buffer = self
             .buffer
@@ -69,12 +77,15 @@ impl LearnCmd {
         if let Some(line) = eval_line(&policy.manifest.metrics["final"]) {
             eprintln!("{line}");
         }
-        println!("{}", policy.key());
+        crate::output::artifact("policy", &policy, json);
         Ok(ExitCode::SUCCESS)
     }
 }
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo eval 3f9c2a --episodes 20
+  cobimo eval 3f9c2a --env pointmaze-umaze --json")]
 pub struct EvalCmd {
     /// A policy artifact key (or prefix), or a folder with learner.json and
     /// learner.safetensors.
@@ -89,9 +100,6 @@ pub struct EvalCmd {
     /// Seed of the first episode's reset (episode i resets with seed + i).
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Print the evaluation as JSON on stdout instead of a line on stderr.
-    #[arg(long)]
-    json: bool,
     /// Where the policy's network runs: cpu or cuda:N (one observation per step: the CPU
     /// is usually the faster).
     #[arg(long, default_value = "cpu")]
@@ -99,7 +107,7 @@ pub struct EvalCmd {
 }
 
 impl EvalCmd {
-    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+    pub fn run(self, root: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let policy = locate_policy(root, &self.policy)?;
         let Some(env) = self.env.or(policy.env) else {
             anyhow::bail!(
@@ -111,12 +119,10 @@ impl EvalCmd {
         let dir = policy.dir;
         let mut learner = cobimo_cql::load(&dir, &cobimo_nn::device(&self.device)?)?;
         let e = evaluate(learner.as_mut(), &env, self.episodes, self.seed)?;
-        if self.json {
+        if json {
             println!("{}", serde_json::to_string_pretty(&e)?);
-        } else {
-            if let Some(line) = eval_line(&serde_json::to_value(&e)?) {
-                eprintln!("{line}");
-            }
+        } else if let Some(line) = eval_line(&serde_json::to_value(&e)?) {
+            println!("{line}");
         }
         Ok(ExitCode::SUCCESS)
     }

@@ -11,6 +11,8 @@ pub enum PolicyCmd {
     /// Write a policy's deterministic acting network as ONNX: observation standardisation,
     /// the MLP and `max_action · tanh` in one graph (input `obs` [batch, obs_dim], output
     /// `action` [batch, act_dim]); cql, td3bc, iql and bc.
+    #[command(after_help = "Examples:
+  cobimo policy export 3f9c2a --onnx policy.onnx")]
     Export {
         /// A policy artifact key (or prefix), or a folder with learner.json.
         policy: String,

@@ -8,17 +8,35 @@ use std::process::ExitCode;
 use cobimo_pipeline::report::write_report;
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo report experiments/study/variants.toml
+  cobimo report experiments/study/hopper.toml --results experiments/results/study/hopper")]
 pub struct ReportCmd {
     /// The sweep file whose results to report.
     sweep: PathBuf,
-    /// Results folder (default: the sweep's, `sweeps/<name>/` beside the store).
+    /// The sweep's results folder (default: `sweeps/<sweep name>/` beside the store), as
+    /// `sweep --results` wrote it.
+    #[arg(long)]
+    results: Option<PathBuf>,
+    /// Folder for `report.md` and its plots (default: the results folder).
     #[arg(long)]
     out: Option<PathBuf>,
 }
 
 impl ReportCmd {
+    /// The sweep file, read without reporting (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        cobimo_pipeline::sweep::load_sweep(&self.sweep).map(drop)
+    }
+
     pub fn run(self, store_root: &Path) -> anyhow::Result<ExitCode> {
-        let path = write_report(store_root, &self.sweep, self.out.as_deref())?;
+        let path = write_report(
+            store_root,
+            &self.sweep,
+            self.results.as_deref(),
+            self.out.as_deref(),
+        )?;
         println!("{}", path.display());
         Ok(ExitCode::SUCCESS)
     }

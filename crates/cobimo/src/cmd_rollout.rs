@@ -11,6 +11,9 @@ use cobimo_rollout::{RolloutConfig, Variant};
 use cobimo_store::Store;
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo rollout --data umaze.parquet --out buffer.parquet
+  cobimo rollout --data umaze.parquet --k1 3 --k2 3 --variant bimo --size 20000")]
 pub struct RolloutCmd {
     /// The dataset D (Parquet).
     #[arg(long)]
@@ -38,7 +41,14 @@ pub struct RolloutCmd {
 }
 
 impl RolloutCmd {
-    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+    /// What the command would read of its flags and config files, checked without
+    /// running it (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        with_overrides(&BufferJob::default(), &self.stage.sets).map(drop)
+    }
+
+    pub fn run(self, root: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let store = Store::open(root)?;
         let (meta, _) = cobimo_data::read_parquet_meta(&self.data)?;
         let mut job = BufferJob {
@@ -63,7 +73,7 @@ impl RolloutCmd {
             std::fs::copy(buffer.path(BUFFER_FILE), out)
                 .with_context(|| format!("copying the buffer to {}", out.display()))?;
         }
-        println!("{}", buffer.key());
+        crate::output::artifact("buffer", &buffer, json);
         Ok(ExitCode::SUCCESS)
     }
 }

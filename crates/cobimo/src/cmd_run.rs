@@ -11,6 +11,10 @@ use cobimo_store::Store;
 use serde_json::json;
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo run experiments/quickstart.toml
+  cobimo run experiments/quickstart.toml --set rollout.variant=bimo --set learner.algo=td3bc --name bimo-td3bc
+  cobimo run experiments/smoke.toml --seed 3 --plan")]
 pub struct RunCmd {
     /// The experiment (TOML), e.g. experiments/quickstart.toml.
     config: PathBuf,
@@ -38,7 +42,14 @@ pub struct RunCmd {
 }
 
 impl RunCmd {
-    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+    /// What the command would read of its flags and config files, checked without
+    /// running it (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        load_config(&self.config, &self.sets, self.seed).map(drop)
+    }
+
+    pub fn run(self, root: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let cfg = load_config(&self.config, &self.sets, self.seed)?;
         let store = Store::open(root)?;
         let rows = plan(&store, &cfg)?;
@@ -53,7 +64,11 @@ impl RunCmd {
         }
         if self.plan {
             let to_make = rows.iter().filter(|r| !r.cached).count();
-            println!("{}", json!({ "to_make": to_make }));
+            if json {
+                println!("{}", json!({ "to_make": to_make }));
+            } else {
+                println!("{to_make} of {} artifacts to make", rows.len());
+            }
             return Ok(ExitCode::SUCCESS);
         }
         let started = std::time::Instant::now();
@@ -85,7 +100,20 @@ impl RunCmd {
             .unwrap_or_else(|| default_name(&self.config, cfg.seed, std::time::SystemTime::now()));
         let folder = write_run_folder(&runs, &name, &self.config, &cfg, &finished)?;
         eprintln!("run folder: {}", folder.display());
-        println!("{}", serde_json::to_string(&finished.summary)?);
+        let s = &finished.summary;
+        if json {
+            println!("{}", serde_json::to_string(s)?);
+        } else {
+            let f = |x: Option<f64>| x.map_or("–".to_string(), |v| format!("{v:.2}"));
+            println!(
+                "score {} ± {} (best {}), policy {}, run folder {}",
+                f(s.score),
+                f(s.score_std),
+                f(s.best_score),
+                s.policy,
+                folder.display()
+            );
+        }
         Ok(ExitCode::SUCCESS)
     }
 }

@@ -1,59 +1,29 @@
-//! `cobimo runs ls | plot`: the named run folders, with their scores, and their learners'
-//! metrics as a chart.
+//! `cobimo runs ls`: the named run folders, with their scores (`cobimo plot` charts their
+//! metrics).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Subcommand;
-use cobimo_pipeline::charts::write_chart;
-use cobimo_pipeline::runs::{list_runs, plot_runs, runs_beside};
+use cobimo_pipeline::runs::{list_runs, runs_beside};
 
 #[derive(Subcommand)]
 pub enum RunsCmd {
     /// List the run folders, oldest first: name, learner, final score, policy key.
+    #[command(after_help = "Examples:
+  cobimo runs ls
+  cobimo runs ls --runs sweeps/ablation-pointmaze/runs --json")]
     Ls {
         /// Where the run folders are (default: `runs/` beside the store).
         #[arg(long)]
         runs: Option<PathBuf>,
-        /// One JSON object per run (its `run.json`) instead of the table.
-        #[arg(long)]
-        json: bool,
-    },
-    /// Plot one metric of the learner over its steps (eval_score, critic_loss, …), one line
-    /// per run, as SVG or PNG (by the file's extension).
-    Plot {
-        /// Run folder names (as `runs ls` lists them).
-        #[arg(required = true)]
-        names: Vec<String>,
-        /// The metric, a field of the runs' metrics.jsonl.
-        #[arg(long, default_value = "eval_score")]
-        metric: String,
-        /// Where the run folders are (default: `runs/` beside the store).
-        #[arg(long)]
-        runs: Option<PathBuf>,
-        /// The chart to write: `.svg`, or `.png` (rasterised with the system's fonts).
-        #[arg(long)]
-        out: PathBuf,
     },
 }
 
 impl RunsCmd {
-    pub fn run(self, store: &Path) -> anyhow::Result<ExitCode> {
-        let (runs, json) = match self {
-            RunsCmd::Ls { runs, json } => (runs, json),
-            RunsCmd::Plot {
-                names,
-                metric,
-                runs,
-                out,
-            } => {
-                let dir = runs.unwrap_or_else(|| runs_beside(store));
-                let svg = plot_runs(&dir, &names, &metric)?;
-                write_chart(&out, &svg)?;
-                eprintln!("{metric} of {} run(s): {}", names.len(), out.display());
-                return Ok(ExitCode::SUCCESS);
-            }
-        };
+    /// The table, or with `--json` one JSON line per run (its `run.json`).
+    pub fn run(self, store: &Path, json: bool) -> anyhow::Result<ExitCode> {
+        let RunsCmd::Ls { runs } = self;
         let dir = runs.unwrap_or_else(|| runs_beside(store));
         let list = list_runs(&dir)?;
         if json {

@@ -12,18 +12,27 @@ use cobimo_store::{Key, Store};
 #[derive(Subcommand)]
 pub enum StoreCmd {
     /// List artifacts: kind, key, age, size, wall time.
-    Ls {
-        /// Print the manifests as JSON lines.
-        #[arg(long)]
-        json: bool,
-    },
+    #[command(after_help = "Examples:
+  cobimo store ls
+  cobimo store ls --json")]
+    Ls,
     /// Print one artifact's manifest (a key or a unique key prefix).
-    Show { key: String },
+    #[command(after_help = "Examples:
+  cobimo store show 3f9c2a")]
+    Show {
+        /// An artifact key or a unique prefix of one.
+        key: String,
+    },
     /// Re-hash every file of every artifact; exits non-zero naming each corrupted file.
+    #[command(after_help = "Examples:
+  cobimo store verify")]
     Verify,
     /// Delete artifacts not reachable from the kept keys, abandoned temporary folders, stray
     /// folders without a manifest, and checkpoints of finished (or, with --keep, unkept)
     /// policies.
+    #[command(after_help = "Examples:
+  cobimo store gc --dry-run
+  cobimo store gc --keep 3f9c2a")]
     Gc {
         /// Keep this artifact and everything it was made from (repeatable). Without any,
         /// only leftovers are removed (temporary folders, trash, strays, finished
@@ -37,7 +46,7 @@ pub enum StoreCmd {
 }
 
 impl StoreCmd {
-    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+    pub fn run(self, root: &Path, json: bool) -> anyhow::Result<ExitCode> {
         if !root.is_dir() {
             bail!(
                 "{}: no artifact store here (pass --store DIR or set COBIMO_STORE)",
@@ -46,7 +55,7 @@ impl StoreCmd {
         }
         let store = Store::open(root)?;
         match self {
-            StoreCmd::Ls { json } => {
+            StoreCmd::Ls => {
                 let manifests = store.list()?;
                 for m in &manifests {
                     if json {
@@ -84,7 +93,9 @@ impl StoreCmd {
                     .get(&key)?
                     .with_context(|| format!("no artifact {key}"))?;
                 println!("{}", serde_json::to_string_pretty(&a.manifest)?);
-                println!("folder: {}", a.dir.display());
+                if !json {
+                    println!("folder: {}", a.dir.display());
+                }
             }
             StoreCmd::Verify => {
                 let report = store.verify()?;

@@ -12,15 +12,20 @@ use cobimo_pipeline::sweep::{
 use serde_json::json;
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo sweep experiments/sweeps/ablation-pointmaze.toml --jobs 2
+  cobimo sweep experiments/study/variants.toml --dry-run
+  cobimo sweep experiments/study/hopper.toml --backend slurm --partition gpu --gres gpu:1 --time 24:00:00")]
 pub struct SweepCmd {
     /// The sweep file, e.g. experiments/sweeps/ablation-pointmaze.toml.
     sweep: PathBuf,
     /// Runs at a time (each a `cobimo run` process).
     #[arg(long, default_value_t = 1)]
     jobs: usize,
-    /// Results folder (default: `sweeps/<sweep name>/` beside the store).
+    /// The sweep's results folder (default: `sweeps/<sweep name>/` beside the store), as
+    /// `report` and `plot` take it.
     #[arg(long)]
-    out: Option<PathBuf>,
+    results: Option<PathBuf>,
     /// Print the grid and what is already done, run nothing.
     #[arg(long)]
     dry_run: bool,
@@ -60,10 +65,17 @@ pub enum Backend {
 }
 
 impl SweepCmd {
-    pub fn run(self, store: &Path) -> anyhow::Result<ExitCode> {
+    /// What the command would read of its flags and config files, checked without
+    /// running it (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        load_sweep(&self.sweep).map(drop)
+    }
+
+    pub fn run(self, store: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let sweep = load_sweep(&self.sweep)?;
         let points = &sweep.points;
-        let dir = sweep_dir(&self.sweep, store, self.out.as_deref());
+        let dir = sweep_dir(&self.sweep, store, self.results.as_deref());
         std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("{}", dir.display()))?;
         let exe = std::env::current_exe().context("locating the cobimo binary")?;
         if let Some(i) = self.slurm_task {
@@ -92,11 +104,14 @@ impl SweepCmd {
         }
         if self.status {
             let c = slurm::status(points, &dir)?;
-            println!("{}", json!(c));
-            eprintln!(
-                "{} runs: {} done, {} failed, {} running, {} queued, {} not started",
-                c.runs, c.done, c.failed, c.running, c.queued, c.not_started
-            );
+            if json {
+                println!("{}", json!(c));
+            } else {
+                println!(
+                    "{} runs: {} done, {} failed, {} running, {} queued, {} not started",
+                    c.runs, c.done, c.failed, c.running, c.queued, c.not_started
+                );
+            }
             return Ok(ExitCode::SUCCESS);
         }
         let (done, todo) = pending(points, &dir, self.jobs)?;
@@ -119,7 +134,14 @@ impl SweepCmd {
                 } else {
                     "to run"
                 };
-                println!("{}  {state:<7} {}", p.run_id, label(&p.axes));
+                if json {
+                    println!(
+                        "{}",
+                        json!({ "run_id": p.run_id, "state": state, "axes": p.axes })
+                    );
+                } else {
+                    println!("{}  {state:<7} {}", p.run_id, label(&p.axes));
+                }
             }
             return Ok(ExitCode::SUCCESS);
         }

@@ -26,13 +26,30 @@ pub struct Common {
 #[derive(Subcommand)]
 pub enum TrainCmd {
     /// Train a forward or backward dynamics ensemble (paper §3.1, Algorithm 2).
+    #[command(after_help = "Examples:
+  cobimo train dynamics --data umaze.parquet --direction forward
+  cobimo train dynamics --data umaze.parquet --direction backward --set max_epochs=50 --seed 1")]
     Dynamics(Common),
     /// Train a forward or backward CVAE rollout policy (paper §3.1, Algorithm 3).
+    #[command(after_help = "Examples:
+  cobimo train cvae --data umaze.parquet --direction forward --set iterations=5000 --set hidden=[256,256]")]
     Cvae(Common),
 }
 
 impl TrainCmd {
-    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+    /// What the command would read of its flags and config files, checked without
+    /// running it (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        match self {
+            TrainCmd::Dynamics(c) => {
+                with_overrides(&EnsembleConfig::default(), &c.stage.sets).map(drop)
+            }
+            TrainCmd::Cvae(c) => with_overrides(&CvaeConfig::default(), &c.stage.sets).map(drop),
+        }
+    }
+
+    pub fn run(self, root: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let store = Store::open(root)?;
         match self {
             TrainCmd::Dynamics(c) => {
@@ -46,7 +63,7 @@ impl TrainCmd {
                     c.stage.seed,
                     &c.stage.device,
                 )?;
-                println!("{}", a.key());
+                crate::output::artifact("dynamics", &a, json);
             }
             TrainCmd::Cvae(c) => {
                 let config: CvaeConfig = with_overrides(&CvaeConfig::default(), &c.stage.sets)?;
@@ -58,7 +75,7 @@ impl TrainCmd {
                     c.stage.seed,
                     &c.stage.device,
                 )?;
-                println!("{}", a.key());
+                crate::output::artifact("cvae", &a, json);
             }
         }
         Ok(ExitCode::SUCCESS)

@@ -12,10 +12,12 @@
 //! - `cobimo fidelity` — model rollouts replayed in the simulator (cmd_fidelity.rs)
 //! - `cobimo sweep`, `cobimo report` — grids of runs on one store, and their tables and
 //!   plots (cmd_sweep.rs, cmd_report.rs; `cargo xtask sweep | report`)
+//! - `cobimo plot` — a learner metric of named runs or of a sweep as a chart (cmd_plot.rs)
 //! - `cobimo store ls | show | verify | gc` — the artifact store (cmd_store.rs)
 //! - `cobimo bench` — throughput of each stage (cmd_bench.rs; `cargo xtask bench`)
 //!
-//! args.rs holds the flags several commands share. Every failure is one line on stderr
+//! args.rs holds the flags several commands share; output.rs what they print (human text,
+//! or one JSON document with the global `--json`). Every failure is one line on stderr
 //! (`error: …` with its causes) and a non-zero exit.
 
 mod args;
@@ -23,6 +25,7 @@ mod cmd_bench;
 mod cmd_data;
 mod cmd_fidelity;
 mod cmd_learn;
+mod cmd_plot;
 mod cmd_policy;
 mod cmd_report;
 mod cmd_rollout;
@@ -31,6 +34,7 @@ mod cmd_runs;
 mod cmd_store;
 mod cmd_sweep;
 mod cmd_train;
+mod output;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -66,6 +70,10 @@ struct Cli {
     /// Root of the artifact store.
     #[arg(long, global = true, env = "COBIMO_STORE", default_value = "artifacts")]
     store: PathBuf,
+    /// Machine-readable output on stdout: one JSON object, or JSON lines for a list (shapes
+    /// in the manual's commands chapter); human text without it.
+    #[arg(long, global = true)]
+    json: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -100,6 +108,8 @@ enum Command {
     Sweep(cmd_sweep::SweepCmd),
     /// Tables (the paper's layout) and plots of a sweep's results.
     Report(cmd_report::ReportCmd),
+    /// A learner metric over the steps of named runs or of a sweep, as SVG or PNG.
+    Plot(cmd_plot::PlotCmd),
     /// Inspect, verify and clean the artifact store.
     #[command(subcommand)]
     Store(cmd_store::StoreCmd),
@@ -143,19 +153,20 @@ fn main() -> ExitCode {
         return ExitCode::FAILURE;
     }
     let result = match cli.command {
-        Command::Data(cmd) => cmd.run(&cli.store),
-        Command::Train(cmd) => cmd.run(&cli.store),
-        Command::Store(cmd) => cmd.run(&cli.store),
-        Command::Bench(cmd) => cmd.run(),
-        Command::Rollout(cmd) => cmd.run(&cli.store),
-        Command::Run(cmd) => cmd.run(&cli.store),
-        Command::Runs(cmd) => cmd.run(&cli.store),
-        Command::Learn(cmd) => cmd.run(&cli.store),
-        Command::Eval(cmd) => cmd.run(&cli.store),
+        Command::Data(cmd) => cmd.run(&cli.store, cli.json),
+        Command::Train(cmd) => cmd.run(&cli.store, cli.json),
+        Command::Store(cmd) => cmd.run(&cli.store, cli.json),
+        Command::Bench(cmd) => cmd.run(cli.json),
+        Command::Rollout(cmd) => cmd.run(&cli.store, cli.json),
+        Command::Run(cmd) => cmd.run(&cli.store, cli.json),
+        Command::Runs(cmd) => cmd.run(&cli.store, cli.json),
+        Command::Learn(cmd) => cmd.run(&cli.store, cli.json),
+        Command::Eval(cmd) => cmd.run(&cli.store, cli.json),
         Command::Policy(cmd) => cmd.run(&cli.store),
         Command::Fidelity(cmd) => cmd.run(&cli.store),
-        Command::Sweep(cmd) => cmd.run(&cli.store),
+        Command::Sweep(cmd) => cmd.run(&cli.store, cli.json),
         Command::Report(cmd) => cmd.run(&cli.store),
+        Command::Plot(cmd) => cmd.run(&cli.store),
     };
     match result {
         Ok(code) => code,
@@ -181,4 +192,184 @@ fn one_line(e: &anyhow::Error) -> String {
         line.push_str(&text);
     }
     line.replace('\n', " ")
+}
+
+#[cfg(test)]
+mod tests {
+    //! Every flag has help, every command shows examples, and every example that the help
+    //! texts, the README and the manual give parses and reads its config and overrides as
+    //! the command would (nothing runs: they name files that need not exist here).
+
+    use super::*;
+    use clap::CommandFactory;
+
+    fn root() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..")
+    }
+
+    /// (path from the top, command) of every command without subcommands.
+    fn leaves() -> Vec<(String, clap::Command)> {
+        fn walk(cmd: &clap::Command, path: &str, out: &mut Vec<(String, clap::Command)>) {
+            let subs: Vec<_> = cmd
+                .get_subcommands()
+                .filter(|c| c.get_name() != "help")
+                .collect();
+            if subs.is_empty() {
+                out.push((path.trim().to_string(), cmd.clone()));
+            }
+            for c in subs {
+                walk(c, &format!("{path} {}", c.get_name()), out);
+            }
+        }
+        let mut out = Vec::new();
+        let mut top = Cli::command();
+        top.build();
+        walk(&top, "", &mut out);
+        out
+    }
+
+    #[test]
+    fn every_flag_has_help_and_every_command_examples() {
+        let mut missing = Vec::new();
+        for (path, cmd) in leaves() {
+            for arg in cmd.get_arguments().filter(|a| !a.is_hide_set()) {
+                let id = arg.get_id().as_str();
+                if matches!(id, "help" | "version") {
+                    continue;
+                }
+                if arg.get_help().is_none() && arg.get_long_help().is_none() {
+                    missing.push(format!("cobimo {path}: {id} has no help"));
+                }
+            }
+            let after = cmd
+                .get_after_help()
+                .map(|h| h.to_string())
+                .unwrap_or_default();
+            if !after.contains(&format!("Examples:\n  cobimo {path}")) {
+                missing.push(format!("cobimo {path}: no examples"));
+            }
+        }
+        assert!(missing.is_empty(), "{}", missing.join("\n"));
+    }
+
+    /// Words of a command line, with '…' and "…" quoting.
+    fn words(line: &str) -> Vec<String> {
+        let (mut out, mut cur, mut quote) = (Vec::new(), String::new(), None);
+        for c in line.chars() {
+            match (quote, c) {
+                (None, '\'' | '"') => quote = Some(c),
+                (Some(q), c) if c == q => quote = None,
+                (None, c) if c.is_whitespace() => {
+                    if !cur.is_empty() {
+                        out.push(std::mem::take(&mut cur));
+                    }
+                }
+                (_, c) => cur.push(c),
+            }
+        }
+        if !cur.is_empty() {
+            out.push(cur);
+        }
+        out
+    }
+
+    /// (where, arguments after `cobimo`) of every example: the help texts' "Examples:"
+    /// lines, and the command lines in the code blocks of the README and the manual
+    /// (`cargo run --release --` and `cargo xtask sweep | report` run the same commands).
+    fn examples() -> Vec<(String, Vec<String>)> {
+        let mut out = Vec::new();
+        for (path, cmd) in leaves() {
+            let after = cmd
+                .get_after_help()
+                .map(|h| h.to_string())
+                .unwrap_or_default();
+            for line in after
+                .lines()
+                .filter_map(|l| l.trim().strip_prefix("cobimo "))
+            {
+                out.push((format!("cobimo {path} --help"), words(line)));
+            }
+        }
+        let mut pages = vec![root().join("README.md")];
+        let mut dirs = vec![root().join("docs")];
+        while let Some(d) = dirs.pop() {
+            for e in std::fs::read_dir(d).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_dir() {
+                    dirs.push(p);
+                } else if p.extension().is_some_and(|x| x == "md") {
+                    pages.push(p);
+                }
+            }
+        }
+        for page in pages {
+            let text = std::fs::read_to_string(&page).unwrap();
+            let mut fenced = false;
+            for (i, line) in text.lines().enumerate() {
+                if line.trim_start().starts_with("```") {
+                    fenced = !fenced;
+                    continue;
+                }
+                let line = line.split(" #").next().unwrap().trim();
+                let args = ["cobimo ", "cargo run --release -- ", "cargo xtask "]
+                    .iter()
+                    .find_map(|p| line.strip_prefix(p));
+                let Some(args) = args.filter(|_| fenced) else {
+                    continue;
+                };
+                let args = words(args);
+                if line.starts_with("cargo xtask ")
+                    && !matches!(args.first().map(String::as_str), Some("sweep" | "report"))
+                {
+                    continue;
+                }
+                out.push((format!("{}:{}", page.display(), i + 1), args));
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn every_example_parses_and_reads_its_config() {
+        let examples = examples();
+        assert!(examples.len() > 40, "{} examples", examples.len());
+        let mut bad = Vec::new();
+        for (at, args) in examples {
+            // Files of the repository are read from its root, wherever the test runs.
+            let args: Vec<String> = args
+                .into_iter()
+                .map(|a| {
+                    let p = root().join(&a);
+                    if a.ends_with(".toml") && p.is_file() {
+                        p.to_string_lossy().to_string()
+                    } else {
+                        a
+                    }
+                })
+                .collect();
+            let line = args.join(" ");
+            let cli = match Cli::try_parse_from(std::iter::once("cobimo".to_string()).chain(args)) {
+                Ok(cli) => cli,
+                Err(e) => {
+                    bad.push(format!("{at}: cobimo {line}: {}", e.kind()));
+                    continue;
+                }
+            };
+            let checked = match &cli.command {
+                Command::Run(c) => c.check(),
+                Command::Fidelity(c) => c.check(),
+                Command::Sweep(c) => c.check(),
+                Command::Report(c) => c.check(),
+                Command::Learn(c) => c.learner_config().map(drop),
+                Command::Train(c) => c.check(),
+                Command::Rollout(c) => c.check(),
+                Command::Data(c) => c.check(),
+                _ => Ok(()),
+            };
+            if let Err(e) = checked {
+                bad.push(format!("{at}: cobimo {line}: {}", one_line(&e)));
+            }
+        }
+        assert!(bad.is_empty(), "examples that fail:\n{}", bad.join("\n"));
+    }
 }

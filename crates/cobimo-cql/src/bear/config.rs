@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::mmd::MmdKernel;
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct BearConfig {
     /// [256, 256] — actor and critics (d3rlpy's default encoder).
@@ -14,24 +14,31 @@ pub struct BearConfig {
     /// [750, 750] — the behaviour CVAE (BEAR's code, after BCQ).
     #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
     pub vae_hidden: Vec<usize>,
+    /// 1e-4 — the actor's learning rate (d3rlpy).
     #[garde(custom(rule::positive))]
     pub actor_lr: f64,
+    /// 3e-4 — the critics' learning rate (d3rlpy).
     #[garde(custom(rule::positive))]
     pub critic_lr: f64,
+    /// 3e-4 — the behaviour CVAE's learning rate (d3rlpy's `imitator_learning_rate`).
     #[garde(custom(rule::positive))]
     pub vae_lr: f64,
+    /// 1e-4 — the SAC temperature's learning rate (d3rlpy).
     #[garde(custom(rule::positive))]
     pub temperature_lr: f64,
+    /// 1e-3 — the Lagrange multiplier's learning rate (d3rlpy's `alpha_learning_rate`).
     #[garde(custom(rule::positive))]
     pub multiplier_lr: f64,
-    /// 1.0 — initial SAC temperature and initial Lagrange multiplier (d3rlpy).
+    /// 1.0 — initial SAC temperature (d3rlpy).
     #[garde(custom(rule::positive))]
     pub initial_temperature: f64,
+    /// 1.0 — initial Lagrange multiplier of the MMD constraint (d3rlpy).
     #[garde(custom(rule::positive))]
     pub initial_multiplier: f64,
     /// 0.05 — the MMD threshold ε (d3rlpy's `alpha_threshold`).
     #[garde(custom(rule::non_negative))]
     pub mmd_threshold: f64,
+    /// laplacian — the MMD kernel, `laplacian` or `gaussian` (d3rlpy).
     #[garde(skip)]
     pub mmd_kernel: MmdKernel,
     /// 20 — kernel width σ (d3rlpy, for the Laplacian kernel).
@@ -49,10 +56,13 @@ pub struct BearConfig {
     /// 0.75 — weight of the minimum in the target's mix of the twin critics.
     #[garde(custom(rule::fraction))]
     pub lambda: f64,
+    /// 0.99 — discount γ.
     #[garde(custom(rule::fraction))]
     pub gamma: f64,
+    /// 0.005 — Polyak rate of the target critics.
     #[garde(custom(rule::fraction))]
     pub tau: f64,
+    /// 256 — minibatch (d3rlpy).
     #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
     /// 0.5 (BCQ's CVAE).

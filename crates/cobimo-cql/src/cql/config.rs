@@ -3,7 +3,7 @@
 use cobimo_check::{Validate, rule};
 use serde::{Deserialize, Serialize};
 
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Validate)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct CqlConfig {
     /// [256, 256, 256] — actor and critic hidden layers (CQL, OfflineRL-Kit).

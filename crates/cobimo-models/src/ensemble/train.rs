@@ -113,7 +113,9 @@ impl Ensemble {
         // A bar where the epochs are capped; early stopping alone has no known end.
         let mut bar = config
             .max_epochs
-            .map(|m| cobimo_nn::Progress::new(m as u64, 0));
+            .map_or_else(cobimo_nn::Progress::hidden, |m| {
+                cobimo_nn::Progress::new(m as u64, 0)
+            });
         let started = std::time::Instant::now();
         loop {
             if config.max_epochs.is_some_and(|m| epoch >= m) {
@@ -167,11 +169,7 @@ impl Ensemble {
                 holdout_nll: nll,
                 holdout_mse: mse.clone(),
             });
-            // The periodic line of a long stage (the paper trains to early stopping).
-            if let Some(b) = bar.as_mut() {
-                b.clear();
-            }
-            // Of a cap, the epoch count and the time left if it is reached; of early stopping
+            // The periodic line of a long stage (the paper trains to early stopping). Of a cap, the epoch count and the time left if it is reached; of early stopping
             // alone, how many epochs without improvement end it.
             let (of, left) = match config.max_epochs {
                 Some(m) => {
@@ -181,18 +179,18 @@ impl Ensemble {
                 }
                 None => (String::new(), String::new()),
             };
-            tracing::info!(
-                "{} ensemble epoch {}{of}: train loss {:.4}, holdout nll {nll:.4}, best member mse {:.5}, {since_update}/{} epochs without improvement{left}",
-                direction.as_str(),
-                epoch + 1,
-                train_loss,
-                mse.iter().copied().fold(f64::INFINITY, f64::min),
-                config.early_stop_epochs + 1
-            );
+            bar.suspend(|| {
+                tracing::info!(
+                    "{} ensemble epoch {}{of}: train loss {:.4}, holdout nll {nll:.4}, best member mse {:.5}, {since_update}/{} epochs without improvement{left}",
+                    direction.as_str(),
+                    epoch + 1,
+                    train_loss,
+                    mse.iter().copied().fold(f64::INFINITY, f64::min),
+                    config.early_stop_epochs + 1
+                )
+            });
             epoch += 1;
-            if let Some(b) = bar.as_mut() {
-                b.draw(epoch as u64);
-            }
+            bar.draw(epoch as u64);
             if since_update > config.early_stop_epochs {
                 break;
             }
@@ -206,9 +204,7 @@ impl Ensemble {
         model.set_host_weights(&snapshot)?;
         model.report.train_rows = n_train;
         model.report.holdout_rows = n_hold;
-        if let Some(b) = &bar {
-            b.finish();
-        }
+        bar.finish();
         model.report.epochs = epoch;
         model.report.best_holdout_mse = best;
         // Elites: least model error of sampled predictions (eq. 38/39) on the holdout split.

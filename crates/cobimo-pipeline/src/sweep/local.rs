@@ -62,7 +62,7 @@ pub fn run_one(
         let out = cmd
             .arg("--store")
             .arg(store)
-            .args(["--log-level", "info", "run"])
+            .args(["--log-level", "info", "--json", "run"])
             .arg(base)
             .args(run_args(sweep, point))
             .arg("--runs")

@@ -256,9 +256,9 @@ pub fn label(axes: &BTreeMap<String, Value>) -> String {
         .join(" ")
 }
 
-/// Where a sweep's results live: `--out`, or `sweeps/<file stem>/` under the store's parent.
-pub fn sweep_dir(sweep_path: &Path, store: &Path, out: Option<&Path>) -> PathBuf {
-    match out {
+/// Where a sweep's results live: `--results`, or `sweeps/<file stem>/` under the store's parent.
+pub fn sweep_dir(sweep_path: &Path, store: &Path, results: Option<&Path>) -> PathBuf {
+    match results {
         Some(o) => o.to_path_buf(),
         None => {
             let stem = sweep_path

@@ -168,7 +168,7 @@ pub fn submit(
     }
     script.push_str(&format!(
         "points={}/points-\"$SLURM_ARRAY_JOB_ID\".json\n\
-         exec {} --store {} sweep {} --out {} --slurm-task \"$SLURM_ARRAY_TASK_ID\" --points \"$points\"\n",
+         exec {} --store {} sweep {} --results {} --slurm-task \"$SLURM_ARRAY_TASK_ID\" --points \"$points\"\n",
         quote(&sdir),
         quote(exe),
         quote(&store),

@@ -18,6 +18,10 @@ use serde_json::json;
 pub enum DataCmd {
     /// Import a D4RL HDF5 file, a Minari dataset folder, or a Parquet / NumPy `.npz` table
     /// with D4RL's names (from pandas, pyarrow, polars, `np.savez`) into a Parquet dataset.
+    #[command(after_help = "Examples:
+  cobimo data import --from d4rl hopper-medium-v2.hdf5 --out hopper-medium.parquet
+  cobimo data import --from minari ~/.minari/datasets/mujoco/hopper/medium-v0 --out hopper.parquet
+  cobimo data import --from parquet table.parquet --env pendulum --out pendulum.parquet")]
     Import {
         /// Source format.
         #[arg(long = "from", value_enum)]
@@ -38,6 +42,9 @@ pub enum DataCmd {
     },
     /// Export a dataset or buffer (a Parquet file or a store key) to D4RL's HDF5 layout or
     /// a Minari dataset folder; `data import` reads either back to the same rows.
+    #[command(after_help = "Examples:
+  cobimo data export --to d4rl hopper-medium.parquet hopper-medium.hdf5
+  cobimo data export --to minari hopper-medium.parquet hopper-medium-v0")]
     Export {
         /// A Parquet dataset or buffer, or a dataset / buffer key (or prefix) in the store.
         source: String,
@@ -51,6 +58,9 @@ pub enum DataCmd {
         id: Option<String>,
     },
     /// Collect a dataset in a native environment with a behaviour policy.
+    #[command(after_help = "Examples:
+  cobimo data collect --env pointmaze-umaze --policy controller --noise 0.5 --steps 50000 --out umaze.parquet
+  cobimo data collect --env pendulum --policy random --steps 10000 --seed 1 --out pendulum.parquet")]
     Collect {
         /// Environment id (pendulum, pointmaze-umaze, pointmaze-medium, pointmaze-large, …-dense).
         #[arg(long)]
@@ -66,6 +76,7 @@ pub enum DataCmd {
         /// Transitions to collect.
         #[arg(long)]
         steps: usize,
+        /// Seed of the policy's noise and the episodes' resets.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Output Parquet file (written atomically).
@@ -77,16 +88,22 @@ pub enum DataCmd {
     TrainBehaviour(train_behaviour::TrainBehaviourCmd),
     /// A synthetic dataset of any dimensions from a seeded smooth system (benchmarks and
     /// paper-scale timing runs; its environment `synthetic` is never evaluated).
+    #[command(after_help = "Examples:
+  cobimo data synth --obs-dim 11 --act-dim 3 --rows 100000 --out synthetic.parquet")]
     Synth {
+        /// Observation dimensions (11: hopper's).
         #[arg(long, default_value_t = 11)]
         obs_dim: usize,
+        /// Action dimensions (3: hopper's).
         #[arg(long, default_value_t = 3)]
         act_dim: usize,
+        /// Transitions (1M: a D4RL dataset's).
         #[arg(long, default_value_t = 1_000_000)]
         rows: usize,
         /// Steps per episode.
         #[arg(long, default_value_t = 1000)]
         horizon: usize,
+        /// Seed of the system and its rows.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Output Parquet file (written atomically).
@@ -94,11 +111,12 @@ pub enum DataCmd {
         out: PathBuf,
     },
     /// Rows, dimensions, episodes, returns and reference scores of a dataset or buffer.
+    #[command(after_help = "Examples:
+  cobimo data info umaze.parquet
+  cobimo data info umaze.parquet --json")]
     Info {
+        /// A dataset or buffer (Parquet).
         file: PathBuf,
-        /// Print one JSON object instead of a table.
-        #[arg(long)]
-        json: bool,
     },
 }
 
@@ -124,7 +142,16 @@ pub enum ExportFormat {
 }
 
 impl DataCmd {
-    pub fn run(self, root: &Path) -> anyhow::Result<ExitCode> {
+    /// The behaviour run's SAC overrides, checked without running (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        match self {
+            DataCmd::TrainBehaviour(c) => c.check(),
+            _ => Ok(()),
+        }
+    }
+
+    pub fn run(self, root: &Path, json: bool) -> anyhow::Result<ExitCode> {
         match self {
             DataCmd::Export {
                 source,
@@ -257,7 +284,7 @@ impl DataCmd {
                     out.display()
                 );
             }
-            DataCmd::Info { file, json } => {
+            DataCmd::Info { file } => {
                 let ds = read_parquet(&file)?;
                 let summary = summarize(&file, &ds);
                 if json {

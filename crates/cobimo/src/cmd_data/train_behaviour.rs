@@ -9,6 +9,9 @@ use cobimo_pipeline::behaviour::{
 use cobimo_pipeline::overrides::with_overrides;
 
 #[derive(clap::Args)]
+#[command(after_help = "Examples:
+  cobimo data train-behaviour --env hopper --steps 200000 --out behaviour/hopper
+  cobimo data train-behaviour --env pendulum --steps 20000 --checkpoint-every 2000 --set hidden=[64,64] --out behaviour/pendulum")]
 pub struct TrainBehaviourCmd {
     /// Environment id.
     #[arg(long)]
@@ -16,6 +19,7 @@ pub struct TrainBehaviourCmd {
     /// Environment steps (D4RL's expert SAC policies: 1M).
     #[arg(long, default_value_t = 1_000_000)]
     steps: u64,
+    /// Seed of SAC's weights, its replay sampling and the environment's resets.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Evaluate and save the policy this often.
@@ -42,6 +46,13 @@ pub struct TrainBehaviourCmd {
 }
 
 impl TrainBehaviourCmd {
+    /// What the command would read of its flags and config files, checked without
+    /// running it (the help-example test).
+    #[cfg(test)]
+    pub fn check(&self) -> anyhow::Result<()> {
+        with_overrides(&sac_config(), &self.sets).map(drop)
+    }
+
     pub fn run(self) -> anyhow::Result<()> {
         let cfg = BehaviourConfig {
             online: OnlineConfig {

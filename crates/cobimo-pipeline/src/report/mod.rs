@@ -2,7 +2,8 @@
 //! (rows: dataset and learner; columns: the variants; cells: mean ± std of the final
 //! normalised score over seeds — the paper reports no spread, we do), a k1 × k2 grid per
 //! variant, and SVG plots: learning curves per variant (from each policy's metrics) and the
-//! k1 × k2 score grid.
+//! k1 × k2 score grid. `grouped` lays the results out in rows and columns and draws the
+//! curves (`cobimo plot SWEEP.toml` too).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::fmt::Write as _;
@@ -13,114 +14,28 @@ use cobimo_store::{Key, Store};
 use serde_json::Value;
 
 use crate::charts::{band_chart, heatmap, line_chart};
-use crate::config::load_config;
 use crate::stats::{self, mean_std};
-use crate::sweep::{RunResult, RunStatus, label, read_results, read_sweep, sweep_dir};
+use crate::sweep::{RunResult, RunStatus, label};
 
-/// The variants in the paper's column order, with the paper's names.
-const VARIANTS: [(&str, &str); 5] = [
-    ("cobimo", "COBiMO"),
-    ("bimo", "BiMO (no selection)"),
-    ("backward-only", "backward-only (COBiMO-fwd)"),
-    ("forward-only", "forward-only (COBiMO-bwd)"),
-    ("none", "learner on D alone"),
-];
+mod grouped;
 
-fn text(v: &Value) -> String {
-    v.as_str().map_or(v.to_string(), String::from)
-}
+pub use grouped::plot_sweep;
+use grouped::{Grouped, text};
 
-/// The variant of a run: its `variant` axis, else the base config's; a `learner.real_ratio`
-/// axis makes its own column ("cobimo, real 0.5").
-fn variant_of(r: &RunResult, base_variant: &str) -> String {
-    let v = r
-        .axes
-        .get("variant")
-        .or_else(|| r.axes.get("rollout.variant"))
-        .map(text)
-        .unwrap_or_else(|| base_variant.to_string());
-    match r.axes.get("learner.real_ratio") {
-        Some(x) if x != "-" && !x.is_null() => format!("{v}, real {}", text(x)),
-        _ => v,
-    }
-}
-
-/// The row a run belongs to: dataset, then every other axis but seed, variant, k1 and k2.
-fn row_of(r: &RunResult, base_dataset: &str) -> String {
-    let mut parts = Vec::new();
-    // A dataset file is named by its stem (hopper-medium-v2), a recipe field by its value.
-    let data: Vec<String> = r
-        .axes
-        .iter()
-        .filter(|(k, _)| k.starts_with("data."))
-        .map(|(k, v)| match k.as_str() {
-            "data.path" => Path::new(&text(v))
-                .file_stem()
-                .map_or(text(v), |s| s.to_string_lossy().to_string()),
-            _ => text(v),
-        })
-        .collect();
-    parts.push(if data.is_empty() {
-        base_dataset.to_string()
-    } else {
-        data.join(" ")
-    });
-    for (k, v) in &r.axes {
-        if !(k.starts_with("data.")
-            || matches!(
-                k.as_str(),
-                "seed"
-                    | "variant"
-                    | "rollout.variant"
-                    | "rollout.k1"
-                    | "rollout.k2"
-                    | "learner.real_ratio"
-            ))
-        {
-            parts.push(format!("{}={}", k.trim_start_matches("learner."), text(v)));
-        }
-    }
-    parts.join(", ")
-}
-
-/// Writes `report.md` and its SVG plots into the sweep's results folder (`out`, else
-/// `sweeps/<name>/` beside the store) and returns the report's path.
+/// Reads the sweep's results (`results`, else `sweeps/<name>/` beside the store), writes
+/// `report.md` and its SVG plots into `out` (else the results folder) and returns the
+/// report's path.
 pub fn write_report(
     store_root: &Path,
     sweep_path: &Path,
+    results: Option<&Path>,
     out: Option<&Path>,
 ) -> anyhow::Result<PathBuf> {
-    let (_sweep, base) = read_sweep(sweep_path)?;
-    let cfg = load_config(&base, &[], None)?;
-    let base_dataset = match (&cfg.data.collect, &cfg.data.path) {
-        (Some(c), _) => c.env.clone(),
-        (None, Some(p)) => p
-            .file_stem()
-            .map(|s| s.to_string_lossy().to_string())
-            .unwrap_or_default(),
-        (None, None) => match &cfg.data.recipe {
-            Some(r) => format!(
-                "{}-{}",
-                r.env,
-                serde_json::to_value(r.kind)?.as_str().unwrap_or("")
-            ),
-            None => "dataset".into(),
-        },
-    };
-    let base_variant = if cfg.use_buffer {
-        cfg.rollout.variant.as_str().to_string()
-    } else {
-        "none".into()
-    };
-    let dir = sweep_dir(sweep_path, store_root, out);
-    let results = read_results(&dir)?;
-    if results.is_empty() {
-        anyhow::bail!("{}: no results yet (run the sweep first)", dir.display());
-    }
-    let ok: Vec<&RunResult> = results
-        .iter()
-        .filter(|r| r.status == RunStatus::Ok)
-        .collect();
+    let g = Grouped::read(store_root, sweep_path, results)?;
+    let results = &g.results;
+    let dir = out.unwrap_or(&g.dir);
+    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
+    let ok = g.ok();
     let failed: Vec<&RunResult> = results
         .iter()
         .filter(|r| r.status != RunStatus::Ok)
@@ -130,9 +45,7 @@ pub fn write_report(
     // (row, variant) → final scores over seeds, and best scores.
     let mut cells: BTreeMap<(String, String), (Vec<f64>, Vec<f64>)> = BTreeMap::new();
     for r in &ok {
-        let e = cells
-            .entry((row_of(r, &base_dataset), variant_of(r, &base_variant)))
-            .or_default();
+        let e = cells.entry((g.row(r), g.variant(r))).or_default();
         if let Some(s) = r.score {
             e.0.push(s);
         }
@@ -140,23 +53,7 @@ pub fn write_report(
             e.1.push(b);
         }
     }
-    let rows: BTreeSet<&String> = cells.keys().map(|(r, _)| r).collect();
-    let present: BTreeSet<&String> = cells.keys().map(|(_, v)| v).collect();
-    // The paper's variants in its order, then any others (real-ratio columns) by name.
-    let mut columns: Vec<(&str, &str)> = VARIANTS
-        .iter()
-        .copied()
-        .filter(|(v, _)| present.iter().any(|p| p.as_str() == *v))
-        .collect();
-    for p in &present {
-        if !VARIANTS.iter().any(|(v, _)| v == p) {
-            let at = columns
-                .iter()
-                .position(|(v, _)| *v == "none")
-                .unwrap_or(columns.len());
-            columns.insert(at, (p.as_str(), p.as_str()));
-        }
-    }
+    let (rows, columns) = g.layout();
 
     let mut md = String::new();
     writeln!(md, "# Sweep report: {}\n", sweep_path.display())?;
@@ -220,7 +117,7 @@ pub fn write_report(
     for r in &ok {
         if let Some(s) = r.score {
             by_seed
-                .entry((row_of(r, &base_dataset), variant_of(r, &base_variant)))
+                .entry((g.row(r), g.variant(r)))
                 .or_default()
                 .entry(r.seed)
                 .or_default()
@@ -255,10 +152,10 @@ pub fn write_report(
         writeln!(md, "## Final score over k1 × k2\n")?;
         for (v, name) in columns.iter().filter(|(v, _)| *v != "none") {
             let mut grid: BTreeMap<(usize, usize), Vec<f64>> = BTreeMap::new();
-            for r in ok.iter().filter(|r| variant_of(r, &base_variant) == *v) {
+            for r in ok.iter().filter(|r| g.variant(r) == *v) {
                 let (Some(a), Some(b), Some(s)) = (
-                    k(r, "rollout.k1", cfg.rollout.k1),
-                    k(r, "rollout.k2", cfg.rollout.k2),
+                    k(r, "rollout.k1", g.base_k.0),
+                    k(r, "rollout.k2", g.base_k.1),
                     r.score,
                 ) else {
                     continue;
@@ -310,13 +207,13 @@ pub fn write_report(
     // the true simulator is `cobimo fidelity`'s.
     let mut recon: BTreeMap<(String, usize), Vec<f64>> = BTreeMap::new();
     for r in ok.iter() {
-        let v = variant_of(r, &base_variant);
+        let v = g.variant(r);
         let Some(stats) = buffer_stats(&store, r)? else {
             continue;
         };
         for (dir, axis, fallback) in [
-            ("forward", "rollout.k1", cfg.rollout.k1),
-            ("backward", "rollout.k2", cfg.rollout.k2),
+            ("forward", "rollout.k1", g.base_k.0),
+            ("backward", "rollout.k2", g.base_k.1),
         ] {
             let e = stats[dir]["recon_error_chosen"].as_f64();
             let k = k(r, axis, fallback).and_then(|k| k.parse::<usize>().ok());
@@ -353,49 +250,21 @@ pub fn write_report(
 
     // Learning curves: the evaluation score logged during training, mean over seeds with a
     // 95 % bootstrap band.
-    for row in &rows {
-        let mut series = Vec::new();
-        for (v, name) in &columns {
-            let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
-            let mut runs = 0;
-            for r in ok
-                .iter()
-                .filter(|r| variant_of(r, &base_variant) == *v && row_of(r, &base_dataset) == **row)
-            {
-                let points = curve(&store, r)?;
-                runs += usize::from(!points.is_empty());
-                for (step, s) in points {
-                    by_step.entry(step).or_default().push(s);
-                }
-            }
-            if !by_step.is_empty() {
-                let pts = by_step
-                    .into_iter()
-                    .map(|(s, xs)| {
-                        let m = mean_std(&xs).0;
-                        let (lo, hi) = stats::mean_ci(&xs).unwrap_or((m, m));
-                        (s as f64, m, lo, hi)
-                    })
-                    .collect();
-                series.push((format!("{name} (n = {runs})"), pts));
-            }
-        }
-        if !series.is_empty() {
-            let slug: String = row
-                .chars()
-                .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
-                .collect();
-            plots.push((
-                format!("curves-{slug}.svg"),
-                band_chart(
-                    &format!("{row}: evaluation during training (mean, 95 % interval)"),
-                    "step",
-                    "normalised score",
-                    &series,
-                )?,
-                format!("{row}, learning curves"),
-            ));
-        }
+    for (row, series) in g.curves(&store, "eval_score")? {
+        let slug: String = row
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+            .collect();
+        plots.push((
+            format!("curves-{slug}.svg"),
+            band_chart(
+                &format!("{row}: evaluation during training (mean, 95 % interval)"),
+                "step",
+                "normalised score",
+                &series,
+            )?,
+            format!("{row}, learning curves"),
+        ));
     }
     if !plots.is_empty() {
         writeln!(md, "## Plots\n")?;
@@ -408,7 +277,7 @@ pub fn write_report(
     writeln!(md, "## Runs\n")?;
     writeln!(md, "| run | settings | status | score | best | wall (s) |")?;
     writeln!(md, "| --- | --- | --- | --- | --- | --- |")?;
-    for r in &results {
+    for r in results {
         let f = |x: Option<f64>| x.map_or("–".into(), |v| format!("{v:.2}"));
         let status = match &r.error {
             Some(e) => format!("failed: {}", e.replace('|', "/")),
@@ -436,8 +305,8 @@ type SeedScores = Vec<(u64, f64)>;
 /// variant paired by seed, and the IQM of each variant across the rows (tasks).
 fn statistics(
     md: &mut String,
-    rows: &BTreeSet<&String>,
-    columns: &[(&str, &str)],
+    rows: &BTreeSet<String>,
+    columns: &[(String, String)],
     seeds_of: &dyn Fn(&str, &str) -> SeedScores,
 ) -> anyhow::Result<()> {
     let fmt_ci = |ci: Option<(f64, f64)>| {
@@ -483,7 +352,7 @@ fn statistics(
     if has("cobimo") {
         for (v, name) in columns
             .iter()
-            .filter(|(v, _)| !matches!(*v, "cobimo" | "none"))
+            .filter(|(v, _)| !matches!(v.as_str(), "cobimo" | "none"))
         {
             comparisons.push(("cobimo", "COBiMO", v, name));
         }
@@ -574,23 +443,4 @@ fn buffer_stats(store: &Store, r: &RunResult) -> anyhow::Result<Option<Value>> {
     Ok(store
         .get(&key)?
         .map(|a| a.manifest.metrics["stats"].clone()))
-}
-
-/// (step, evaluation score) of a run's policy, from its metrics in the store.
-fn curve(store: &Store, r: &RunResult) -> anyhow::Result<Vec<(u64, f64)>> {
-    let Some(key) = r.keys.get("policy").and_then(|k| k.parse::<Key>().ok()) else {
-        return Ok(Vec::new());
-    };
-    let Some(a) = store.get(&key)? else {
-        return Ok(Vec::new());
-    };
-    let text = std::fs::read_to_string(a.path("metrics.jsonl")).unwrap_or_default();
-    Ok(text
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter_map(|v| {
-            let s = v["eval_score"].as_f64().or(v["eval_return"].as_f64())?;
-            Some((v["step"].as_u64()?, s))
-        })
-        .collect())
 }

@@ -1,0 +1,287 @@
+//! A sweep's results grouped as the report lays them out: rows (dataset and setting) by
+//! columns (variants, in the paper's order), and the learning curves of each cell, which
+//! `cobimo plot SWEEP.toml` draws on their own.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+
+use cobimo_store::{Key, Store};
+use serde_json::Value;
+
+use crate::charts::band_chart;
+use crate::config::load_config;
+use crate::stats::{self, mean_std};
+use crate::sweep::{RunResult, RunStatus, read_results, read_sweep, sweep_dir};
+
+/// The variants in the paper's column order, with the paper's names.
+pub(super) const VARIANTS: [(&str, &str); 5] = [
+    ("cobimo", "COBiMO"),
+    ("bimo", "BiMO (no selection)"),
+    ("backward-only", "backward-only (COBiMO-fwd)"),
+    ("forward-only", "forward-only (COBiMO-bwd)"),
+    ("none", "learner on D alone"),
+];
+
+pub(super) fn text(v: &Value) -> String {
+    v.as_str().map_or(v.to_string(), String::from)
+}
+
+/// The variant of a run: its `variant` axis, else the base config's; a `learner.real_ratio`
+/// axis makes its own column ("cobimo, real 0.5").
+fn variant_of(r: &RunResult, base_variant: &str) -> String {
+    let v = r
+        .axes
+        .get("variant")
+        .or_else(|| r.axes.get("rollout.variant"))
+        .map(text)
+        .unwrap_or_else(|| base_variant.to_string());
+    match r.axes.get("learner.real_ratio") {
+        Some(x) if x != "-" && !x.is_null() => format!("{v}, real {}", text(x)),
+        _ => v,
+    }
+}
+
+/// The row a run belongs to: dataset, then every other axis but seed, variant, k1 and k2.
+fn row_of(r: &RunResult, base_dataset: &str) -> String {
+    let mut parts = Vec::new();
+    // A dataset file is named by its stem (hopper-medium-v2), a recipe field by its value.
+    let data: Vec<String> = r
+        .axes
+        .iter()
+        .filter(|(k, _)| k.starts_with("data."))
+        .map(|(k, v)| match k.as_str() {
+            "data.path" => Path::new(&text(v))
+                .file_stem()
+                .map_or(text(v), |s| s.to_string_lossy().to_string()),
+            _ => text(v),
+        })
+        .collect();
+    parts.push(if data.is_empty() {
+        base_dataset.to_string()
+    } else {
+        data.join(" ")
+    });
+    for (k, v) in &r.axes {
+        if !(k.starts_with("data.")
+            || matches!(
+                k.as_str(),
+                "seed"
+                    | "variant"
+                    | "rollout.variant"
+                    | "rollout.k1"
+                    | "rollout.k2"
+                    | "learner.real_ratio"
+            ))
+        {
+            parts.push(format!("{}={}", k.trim_start_matches("learner."), text(v)));
+        }
+    }
+    parts.join(", ")
+}
+
+/// A sweep's results as the report groups them: rows (dataset and setting) by columns
+/// (variants, in the paper's order).
+pub(super) struct Grouped {
+    base_dataset: String,
+    base_variant: String,
+    /// The base config's k1 and k2, for runs whose axes leave them out.
+    pub(super) base_k: (usize, usize),
+    pub(super) dir: PathBuf,
+    pub(super) results: Vec<RunResult>,
+}
+
+impl Grouped {
+    /// The sweep at `sweep_path` and its results in `results` (else `sweeps/<name>/` beside
+    /// the store); an error when there are none yet.
+    pub(super) fn read(
+        store_root: &Path,
+        sweep_path: &Path,
+        results: Option<&Path>,
+    ) -> anyhow::Result<Self> {
+        let (_sweep, base) = read_sweep(sweep_path)?;
+        let cfg = load_config(&base, &[], None)?;
+        let base_dataset = match (&cfg.data.collect, &cfg.data.path) {
+            (Some(c), _) => c.env.clone(),
+            (None, Some(p)) => p
+                .file_stem()
+                .map(|s| s.to_string_lossy().to_string())
+                .unwrap_or_default(),
+            (None, None) => match &cfg.data.recipe {
+                Some(r) => format!(
+                    "{}-{}",
+                    r.env,
+                    serde_json::to_value(r.kind)?.as_str().unwrap_or("")
+                ),
+                None => "dataset".into(),
+            },
+        };
+        let base_variant = if cfg.use_buffer {
+            cfg.rollout.variant.as_str().to_string()
+        } else {
+            "none".into()
+        };
+        let dir = sweep_dir(sweep_path, store_root, results);
+        let results = read_results(&dir)?;
+        if results.is_empty() {
+            anyhow::bail!("{}: no results yet (run the sweep first)", dir.display());
+        }
+        Ok(Grouped {
+            base_dataset,
+            base_variant,
+            base_k: (cfg.rollout.k1, cfg.rollout.k2),
+            dir,
+            results,
+        })
+    }
+
+    pub(super) fn ok(&self) -> Vec<&RunResult> {
+        self.results
+            .iter()
+            .filter(|r| r.status == RunStatus::Ok)
+            .collect()
+    }
+
+    pub(super) fn variant(&self, r: &RunResult) -> String {
+        variant_of(r, &self.base_variant)
+    }
+
+    pub(super) fn row(&self, r: &RunResult) -> String {
+        row_of(r, &self.base_dataset)
+    }
+
+    /// The rows, and the columns present: the paper's variants in its order, then any
+    /// others (real-ratio columns) by name, before "none".
+    pub(super) fn layout(&self) -> (BTreeSet<String>, Vec<(String, String)>) {
+        let ok = self.ok();
+        let rows = ok.iter().map(|r| self.row(r)).collect();
+        let present: BTreeSet<String> = ok.iter().map(|r| self.variant(r)).collect();
+        let mut columns: Vec<(String, String)> = VARIANTS
+            .iter()
+            .filter(|(v, _)| present.contains(*v))
+            .map(|(v, n)| (v.to_string(), n.to_string()))
+            .collect();
+        for p in &present {
+            if !VARIANTS.iter().any(|(v, _)| v == p) {
+                let at = columns
+                    .iter()
+                    .position(|(v, _)| v == "none")
+                    .unwrap_or(columns.len());
+                columns.insert(at, (p.clone(), p.clone()));
+            }
+        }
+        (rows, columns)
+    }
+
+    /// Per row, one series per column: `metric` of the runs' learners over their steps,
+    /// mean over seeds with a 95 % bootstrap band, labelled with the column's name and its
+    /// run count.
+    pub(super) fn curves(
+        &self,
+        store: &Store,
+        metric: &str,
+    ) -> anyhow::Result<Vec<(String, Vec<Band>)>> {
+        let (rows, columns) = self.layout();
+        let ok = self.ok();
+        let mut out = Vec::new();
+        for row in &rows {
+            let mut series = Vec::new();
+            for (v, name) in &columns {
+                let mut by_step: BTreeMap<u64, Vec<f64>> = BTreeMap::new();
+                let mut runs = 0;
+                for r in ok
+                    .iter()
+                    .filter(|r| self.variant(r) == *v && self.row(r) == *row)
+                {
+                    let points = curve(store, r, metric)?;
+                    runs += usize::from(!points.is_empty());
+                    for (step, s) in points {
+                        by_step.entry(step).or_default().push(s);
+                    }
+                }
+                if !by_step.is_empty() {
+                    let pts = by_step
+                        .into_iter()
+                        .map(|(s, xs)| {
+                            let m = mean_std(&xs).0;
+                            let (lo, hi) = stats::mean_ci(&xs).unwrap_or((m, m));
+                            (s as f64, m, lo, hi)
+                        })
+                        .collect();
+                    series.push((format!("{name} (n = {runs})"), pts));
+                }
+            }
+            if !series.is_empty() {
+                out.push((row.clone(), series));
+            }
+        }
+        Ok(out)
+    }
+}
+
+/// One band series: its label and (x, mean, low, high) points.
+pub(super) type Band = (String, Vec<(f64, f64, f64, f64)>);
+
+/// A chart (SVG) of `metric` over the learners' steps for a sweep: one band (mean over
+/// seeds, 95 % interval) per variant of each row; `cobimo plot SWEEP.toml`.
+pub fn plot_sweep(
+    store_root: &Path,
+    sweep_path: &Path,
+    results: Option<&Path>,
+    metric: &str,
+) -> anyhow::Result<String> {
+    let g = Grouped::read(store_root, sweep_path, results)?;
+    let store = Store::open(store_root)?;
+    let curves = g.curves(&store, metric)?;
+    let several = curves.len() > 1;
+    let series: Vec<Band> = curves
+        .into_iter()
+        .flat_map(|(row, series)| {
+            series.into_iter().map(move |(name, pts)| {
+                let name = if several {
+                    format!("{row}: {name}")
+                } else {
+                    name
+                };
+                (name, pts)
+            })
+        })
+        .collect();
+    if series.is_empty() {
+        anyhow::bail!(
+            "{}: no run's learner logged '{metric}'",
+            sweep_path.display()
+        );
+    }
+    band_chart(
+        &format!(
+            "{}: {metric} during training (mean, 95 % interval)",
+            sweep_path.display()
+        ),
+        "step",
+        metric,
+        &series,
+    )
+}
+
+/// (step, `metric`) of a run's learner, from its metrics in the store; the evaluation
+/// score falls back to the return where an environment has no reference scores.
+fn curve(store: &Store, r: &RunResult, metric: &str) -> anyhow::Result<Vec<(u64, f64)>> {
+    let Some(key) = r.keys.get("policy").and_then(|k| k.parse::<Key>().ok()) else {
+        return Ok(Vec::new());
+    };
+    let Some(a) = store.get(&key)? else {
+        return Ok(Vec::new());
+    };
+    let text = std::fs::read_to_string(a.path("metrics.jsonl")).unwrap_or_default();
+    Ok(text
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter_map(|v| {
+            let s = match metric {
+                "eval_score" => v[metric].as_f64().or(v["eval_return"].as_f64()),
+                _ => v[metric].as_f64(),
+            }?;
+            Some((v["step"].as_u64()?, s))
+        })
+        .collect())
+}
