@@ -127,7 +127,7 @@ pub fn train(
         }
         bar.draw(step);
         // A metrics line at every log step and at every evaluation step: evaluations do
-        // not wait for a log step (an eval_every below log_every used to be skipped).
+        // not wait for a log step, so an eval_every below log_every is kept.
         let evaluate = cfg.eval_every > 0 && step % cfg.eval_every == 0;
         if evaluate || step % cfg.log_every.max(1) == 0 || step == cfg.steps {
             let rate = (step - last) as f64 / t0.elapsed().as_secs_f64();

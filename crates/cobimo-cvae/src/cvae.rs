@@ -5,7 +5,9 @@ use std::path::Path;
 
 use candle_core::{Device, Tensor};
 use cobimo_data::Dataset;
-use cobimo_models::{Direction, ModelError, Result};
+use cobimo_data::Direction;
+
+use crate::error::{CvaeError, Result};
 use cobimo_nn::io::{load_json, load_tensors, save_json, save_tensors, take};
 use cobimo_nn::{Adam, Normalizer, init};
 
@@ -125,8 +127,8 @@ impl std::fmt::Debug for Cvae {
     }
 }
 
-fn bad(field: &str, what: String) -> ModelError {
-    ModelError::Config {
+fn bad(field: &str, what: String) -> CvaeError {
+    CvaeError::Config {
         field: field.into(),
         what,
     }
@@ -150,7 +152,7 @@ impl Cvae {
         cobimo_check::check(config, &cobimo_check::Origin::flags(&[]))?;
         let (od, ad, n) = (ds.obs_dim(), ds.act_dim(), ds.len());
         if n == 0 {
-            return Err(ModelError::Dims("dataset is empty".into()));
+            return Err(CvaeError::Dims("dataset is empty".into()));
         }
         let (low, high) = match (&config.action_low, &config.action_high) {
             (Some(l), Some(h)) => (l.clone(), h.clone()),
@@ -237,7 +239,7 @@ impl Cvae {
             let (rec, kl) = (rec.to_scalar::<f32>()?, kl.to_scalar::<f32>()?);
             if !rec.is_finite() || !kl.is_finite() {
                 bar.finish();
-                return Err(ModelError::Diverged(format!(
+                return Err(CvaeError::Diverged(format!(
                     "the {} CVAE diverged at step {}: reconstruction {rec}, KL {kl} (a smaller learning_rate?)",
                     direction.as_str(),
                     it + 1
@@ -280,7 +282,7 @@ impl Cvae {
     pub fn sample(&self, states: &[f32], rng: &mut impl Rng) -> Result<Vec<f32>> {
         let od = self.obs_dim;
         if states.is_empty() || !states.len().is_multiple_of(od) {
-            return Err(ModelError::Dims(format!(
+            return Err(CvaeError::Dims(format!(
                 "got {} state values; the CVAE takes rows of {od}-dim states",
                 states.len()
             )));

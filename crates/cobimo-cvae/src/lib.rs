@@ -8,7 +8,7 @@
 //!
 //! ```no_run
 //! use cobimo_cvae::{Cvae, CvaeConfig};
-//! use cobimo_models::Direction;
+//! use cobimo_data::Direction;
 //! let ds = cobimo_data::read_parquet(std::path::Path::new("umaze.parquet")).unwrap();
 //! let policy = Cvae::train(&ds, Direction::Forward, &CvaeConfig::default(), 0, &candle_core::Device::Cpu).unwrap();
 //! let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(1);
@@ -16,8 +16,9 @@
 //! ```
 
 pub mod cvae;
+pub mod error;
 pub mod net;
 
-pub use cobimo_models::{Direction, ModelError as CvaeError, Result};
 pub use cvae::{Cvae, CvaeConfig, CvaeReport};
+pub use error::{CvaeError, Result};
 pub use net::{CvaeNet, CvaeStep};

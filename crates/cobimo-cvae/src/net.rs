@@ -2,11 +2,12 @@
 //! in [`crate::Cvae::train`], BCQ and BEAR train them step by step beside their critics.
 
 use candle_core::{D, Device, Tensor, Var};
-use cobimo_models::Result;
 use cobimo_nn::host_mlp::{Tape, with_host_slices};
 use cobimo_nn::host_nets::{cat_rows, host_net, mlp_params, mlp_sizes};
 use cobimo_nn::{Activation, Mlp, init};
 use rand::Rng;
+
+use crate::error::Result;
 
 /// One training step's values and gradients from [`CvaeNet::host_step`].
 pub struct CvaeStep {

@@ -1,7 +1,8 @@
 //! The CVAE on a bimodal behaviour policy, reproducibility and errors.
 
 use candle_core::Device;
-use cobimo_cvae::{Cvae, CvaeConfig, Direction};
+use cobimo_cvae::{Cvae, CvaeConfig};
+use cobimo_data::Direction;
 use cobimo_data::{Dataset, DatasetMeta};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

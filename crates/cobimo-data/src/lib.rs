@@ -29,6 +29,7 @@
 //! ```
 
 pub mod dataset;
+pub mod direction;
 pub mod error;
 pub mod export;
 mod guard;
@@ -42,6 +43,7 @@ pub mod scores;
 pub mod tabular;
 
 pub use dataset::{Column, Dataset, DatasetMeta, EpisodeSummary, TableKind};
+pub use direction::Direction;
 pub use error::{DataError, Result};
 pub use export::{D4rlExport, MinariExport, export_d4rl, export_minari};
 pub use guard::panic_is_guarded;

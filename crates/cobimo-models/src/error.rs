@@ -17,13 +17,6 @@ pub enum ModelError {
     /// Training produced a non-finite loss or parameter: nothing is stored.
     #[error("{0}")]
     Diverged(String),
-    /// Every candidate of batch after batch of rollouts was rejected (non-finite, out of
-    /// range, terminal): the models cannot extend the data's states at all. The text says
-    /// how the candidates ended.
-    #[error(
-        "rollouts produced no valid transition in {batches} batches in a row ({why}; check the models and the range margin)"
-    )]
-    NoValidTransition { batches: usize, why: String },
 }
 
 pub type Result<T> = std::result::Result<T, ModelError>;

@@ -2,8 +2,9 @@
 //! known, plus training invariants, reproducibility and shape errors.
 
 use candle_core::Device;
+use cobimo_data::Direction;
 use cobimo_data::{Dataset, DatasetMeta};
-use cobimo_models::{Direction, Ensemble, EnsembleConfig, ModelError};
+use cobimo_models::{Ensemble, EnsembleConfig, ModelError};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};

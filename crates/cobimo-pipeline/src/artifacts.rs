@@ -77,7 +77,7 @@ impl ArtifactKind {
 /// The labels each stage's seed is derived under (`derive_seed(parent, label)`), in one
 /// list so that no two stages draw from one stream by accident. Changing one moves keys.
 pub mod seed_label {
-    use cobimo_models::Direction;
+    use cobimo_data::Direction;
 
     /// Under the run seed: the collected or recipe dataset.
     pub const DATA: &str = "data";

@@ -4,8 +4,9 @@
 use anyhow::Context;
 use cobimo_check::Validate;
 use cobimo_cvae::{Cvae, CvaeConfig};
+use cobimo_data::Direction;
 use cobimo_env::{NeverTerminal, Termination};
-use cobimo_models::{Direction, Ensemble, EnsembleConfig};
+use cobimo_models::{Ensemble, EnsembleConfig};
 use cobimo_rollout::{Components, RolloutConfig};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};

@@ -6,7 +6,8 @@ use std::path::Path;
 
 use anyhow::Context;
 use cobimo_cvae::{Cvae, CvaeConfig};
-use cobimo_models::{Direction, Ensemble, EnsembleConfig};
+use cobimo_data::Direction;
+use cobimo_models::{Ensemble, EnsembleConfig};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde_json::json;
 

@@ -260,7 +260,7 @@ pub fn measure_fidelity(
             // replay: a row without errors, not the end of the measurement.
             let buffer = match cobimo_rollout::rollout(&starts, &comps, &rcfg, seed) {
                 Ok((buffer, _)) => buffer,
-                Err(cobimo_models::ModelError::NoValidTransition { .. }) => {
+                Err(cobimo_rollout::RolloutError::NoValidTransition { .. }) => {
                     tracing::warn!("{label}: no valid transition from these start states");
                     table.push((label, cobimo_eval::Fidelity::default()));
                     continue;

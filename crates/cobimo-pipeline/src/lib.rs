@@ -7,6 +7,7 @@
 //!   ([`overrides`]).
 //! - [`artifacts`] — schema versions, file names, datasets put into the store by content,
 //!   key prefixes resolved.
+//! - [`dataset_info`] — what `cobimo data info` reports of a dataset.
 //! - [`recipe`], [`behaviour`] — D4RL's dataset kinds as store recipes, and the online SAC
 //!   behaviour runs they collect from.
 //! - [`components`] — forward and backward dynamics ensembles and CVAEs of a dataset.
@@ -30,6 +31,7 @@ pub mod buffer;
 pub mod charts;
 pub mod components;
 pub mod config;
+pub mod dataset_info;
 pub mod fidelity;
 pub mod overrides;
 pub mod policy;

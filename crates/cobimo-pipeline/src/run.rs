@@ -8,7 +8,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use cobimo_cql::Algo;
-use cobimo_models::Direction;
+use cobimo_data::Direction;
 use cobimo_store::{Artifact, Key, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};

@@ -9,8 +9,9 @@ use std::sync::OnceLock;
 use candle_core::Device;
 use cobimo_cql::{AlgoConfig, BcConfig};
 use cobimo_cvae::{Cvae, CvaeConfig};
+use cobimo_data::Direction;
 use cobimo_env::{SyntheticConfig, synthetic_dataset};
-use cobimo_models::{Direction, Ensemble, EnsembleConfig};
+use cobimo_models::{Ensemble, EnsembleConfig};
 use proptest::prelude::*;
 
 /// A saved model: its kind, its folder and its files.

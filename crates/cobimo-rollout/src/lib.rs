@@ -19,9 +19,11 @@
 //! `candidate`, `recon_error`, `member` and `trajectory`.
 
 pub mod config;
+pub mod error;
 pub mod rollout;
 pub mod stats;
 
 pub use config::{RolloutConfig, Variant, buffer_bytes, check_buffer_fits};
+pub use error::{Result, RolloutError};
 pub use rollout::{Components, Dynamics, MAX_EMPTY_BATCHES, Policy, rollout, select};
 pub use stats::{DirectionStats, Endings, RolloutStats};

@@ -8,11 +8,12 @@
 
 use cobimo_data::{Column, Dataset, TableKind};
 use cobimo_env::Termination;
-use cobimo_models::{Ensemble, Result, Sample};
+use cobimo_models::{Ensemble, Sample};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::RolloutConfig;
+use crate::error::{Result, RolloutError};
 use crate::stats::{DirectionStats, Endings, RolloutStats};
 
 /// A one-step model: from conditioning states and actions to sampled states, rewards and
@@ -23,7 +24,7 @@ pub trait Dynamics {
 
 impl Dynamics for Ensemble {
     fn sample(&self, states: &[f32], actions: &[f32], rng: &mut ChaCha8Rng) -> Result<Sample> {
-        Ensemble::sample(self, states, actions, rng)
+        Ok(Ensemble::sample(self, states, actions, rng)?)
     }
 }
 
@@ -34,7 +35,7 @@ pub trait Policy {
 
 impl Policy for cobimo_cvae::Cvae {
     fn sample(&self, states: &[f32], rng: &mut ChaCha8Rng) -> Result<Vec<f32>> {
-        cobimo_cvae::Cvae::sample(self, states, rng)
+        Ok(cobimo_cvae::Cvae::sample(self, states, rng)?)
     }
 }
 
@@ -423,7 +424,7 @@ pub fn rollout(
         )
     };
     if n == 0 {
-        return Err(cobimo_models::ModelError::NoValidTransition {
+        return Err(RolloutError::NoValidTransition {
             batches: empty_batches,
             why: why(),
         });

@@ -2,8 +2,10 @@
 
 use cobimo_data::{Column, Dataset, DatasetMeta, read_parquet, write_parquet};
 use cobimo_env::{NeverTerminal, Termination};
-use cobimo_models::{Result, Sample};
-use cobimo_rollout::{Components, Dynamics, Policy, RolloutConfig, Variant, rollout, select};
+use cobimo_models::Sample;
+use cobimo_rollout::{
+    Components, Dynamics, Policy, Result, RolloutConfig, Variant, rollout, select,
+};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 

@@ -5,7 +5,8 @@ use std::process::ExitCode;
 
 use clap::Subcommand;
 use cobimo_cvae::CvaeConfig;
-use cobimo_models::{Direction, EnsembleConfig};
+use cobimo_data::Direction;
+use cobimo_models::EnsembleConfig;
 use cobimo_pipeline::artifacts::dataset_artifact;
 use cobimo_pipeline::components::{train_cvae, train_dynamics};
 use cobimo_pipeline::overrides::with_overrides;

@@ -10,8 +10,9 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Direction, EnsembleConfig};
+use crate::config::EnsembleConfig;
 use crate::error::Result;
+use cobimo_data::Direction;
 
 use super::*;
 

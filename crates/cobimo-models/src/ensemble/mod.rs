@@ -17,8 +17,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{Direction, EnsembleConfig};
+use crate::config::EnsembleConfig;
 use crate::error::{ModelError, Result};
+use cobimo_data::Direction;
 
 /// One epoch of training, for the curve saved with the model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

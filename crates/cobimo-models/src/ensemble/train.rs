@@ -9,8 +9,9 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::config::{Direction, EnsembleConfig};
+use crate::config::EnsembleConfig;
 use crate::error::{ModelError, Result};
+use cobimo_data::Direction;
 
 use super::*;
 

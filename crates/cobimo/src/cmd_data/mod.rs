@@ -8,11 +8,9 @@ use std::process::ExitCode;
 use anyhow::Context;
 use clap::{Subcommand, ValueEnum};
 use cobimo_data::{
-    D4rlExport, D4rlOptions, Dataset, DatasetMeta, MinariExport, MinariOptions, RefScores,
-    TableOptions, normalize, read_parquet, write_parquet,
+    D4rlExport, D4rlOptions, MinariExport, MinariOptions, TableOptions, read_parquet, write_parquet,
 };
-use cobimo_pipeline::stats::mean_std;
-use serde_json::json;
+use cobimo_pipeline::dataset_info::DatasetInfo;
 
 #[derive(Subcommand)]
 pub enum DataCmd {
@@ -285,129 +283,14 @@ impl DataCmd {
                 );
             }
             DataCmd::Info { file } => {
-                let ds = read_parquet(&file)?;
-                let summary = summarize(&file, &ds);
+                let info = DatasetInfo::of(&file, &read_parquet(&file)?);
                 if json {
-                    println!("{}", serde_json::to_string_pretty(&summary)?);
+                    println!("{}", serde_json::to_string_pretty(&info)?);
                 } else {
-                    print_summary(&summary);
+                    print!("{info}");
                 }
             }
         }
         Ok(ExitCode::SUCCESS)
-    }
-}
-
-fn refs(meta: &DatasetMeta) -> Option<RefScores> {
-    Some(RefScores {
-        min: meta.ref_min_score?,
-        max: meta.ref_max_score?,
-    })
-}
-
-/// What `data info` reports, as JSON (the table is printed from it).
-fn summarize(file: &Path, ds: &Dataset) -> serde_json::Value {
-    let episodes = ds.episodes();
-    let complete: Vec<f64> = episodes
-        .iter()
-        .filter(|e| e.complete)
-        .map(|e| e.ret)
-        .collect();
-    // Returns are over complete episodes; a dataset of only partial ones reports those.
-    let returns: Vec<f64> = if complete.is_empty() {
-        episodes.iter().map(|e| e.ret).collect()
-    } else {
-        complete.clone()
-    };
-    let (mean, std) = mean_std(&returns);
-    let min = returns.iter().copied().fold(f64::INFINITY, f64::min);
-    let max = returns.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let normalized = refs(&ds.meta).map(|r| {
-        let n: Vec<f64> = returns.iter().map(|&x| normalize(r, x)).collect();
-        let (m, s) = mean_std(&n);
-        json!({"mean": m, "std": s})
-    });
-    let extra: serde_json::Map<String, serde_json::Value> = ds
-        .extra
-        .iter()
-        .map(|(k, c)| {
-            let t = match c {
-                cobimo_data::Column::F32 { dim: 0, .. } => "float32".to_string(),
-                cobimo_data::Column::F32 { dim, .. } => format!("float32[{dim}]"),
-                cobimo_data::Column::I64(_) => "int64".into(),
-                cobimo_data::Column::Utf8(_) => "string".into(),
-            };
-            (k.clone(), json!(t))
-        })
-        .collect();
-    json!({
-        "file": file.display().to_string(),
-        "kind": ds.meta.kind.as_str(),
-        "env": ds.meta.env,
-        "source": ds.meta.source,
-        "rows": ds.len(),
-        "obs_dim": ds.obs_dim(),
-        "act_dim": ds.act_dim(),
-        "terminals": ds.terminals.iter().filter(|t| **t).count(),
-        "timeouts": ds.timeouts.iter().filter(|t| **t).count(),
-        "episodes": episodes.len(),
-        "complete_episodes": complete.len(),
-        "returns": {"mean": mean, "std": std, "min": min, "max": max, "over": returns.len()},
-        "reward": {"mean": mean_std(&ds.rewards.iter().map(|&r| r as f64).collect::<Vec<_>>()).0},
-        "ref_min_score": ds.meta.ref_min_score,
-        "ref_max_score": ds.meta.ref_max_score,
-        "normalized_return": normalized,
-        "extra_columns": extra,
-        "metadata": ds.meta.extra,
-    })
-}
-
-fn print_summary(s: &serde_json::Value) {
-    let f = |v: &serde_json::Value| {
-        v.as_f64()
-            .map(|x| format!("{x:.3}"))
-            .unwrap_or_else(|| "-".into())
-    };
-    println!("{}", s["file"].as_str().unwrap_or_default());
-    println!("  kind        {}", s["kind"].as_str().unwrap_or_default());
-    println!("  env         {}", s["env"].as_str().unwrap_or_default());
-    println!("  source      {}", s["source"].as_str().unwrap_or_default());
-    println!("  rows        {}", s["rows"]);
-    println!(
-        "  dimensions  observations {}, actions {}",
-        s["obs_dim"], s["act_dim"]
-    );
-    println!(
-        "  episodes    {} ({} complete; {} terminals, {} timeouts)",
-        s["episodes"], s["complete_episodes"], s["terminals"], s["timeouts"]
-    );
-    let r = &s["returns"];
-    println!(
-        "  returns     {} ± {} (min {}, max {}, over {} episodes)",
-        f(&r["mean"]),
-        f(&r["std"]),
-        f(&r["min"]),
-        f(&r["max"]),
-        r["over"]
-    );
-    match (&s["ref_min_score"], &s["ref_max_score"]) {
-        (min, max) if min.is_number() && max.is_number() => {
-            let n = &s["normalized_return"];
-            println!(
-                "  reference   random {}, expert {} → normalised return {} ± {}",
-                f(min),
-                f(max),
-                f(&n["mean"]),
-                f(&n["std"])
-            );
-        }
-        _ => println!("  reference   none known for this environment"),
-    }
-    if let Some(extra) = s["extra_columns"].as_object().filter(|m| !m.is_empty()) {
-        let cols: Vec<String> = extra
-            .iter()
-            .map(|(k, v)| format!("{k}: {}", v.as_str().unwrap_or_default()))
-            .collect();
-        println!("  extra       {}", cols.join(", "));
     }
 }
