@@ -13,7 +13,8 @@ out=experiments/results/study
 cargo xtask setup-mujoco
 cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
-for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream; do
+for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
+  hopper-stream-h1; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s"
 done
@@ -27,3 +28,5 @@ python3 experiments/study/diagnostics.py "$store" "$out/variants" "$out/real-rat
   "$out/large" "$out/large-iql" "$out/bcq" "$out/bcq-medium" "$out/hopper" "$out/hopper-cql" \
   > "$out/diagnostics.md"
 python3 experiments/study/stream.py "$out/hopper-stream" > "$out/hopper-stream/stream.md"
+python3 experiments/study/stream_h1.py "$out/hopper-stream" "$out/hopper-stream-h1" \
+  > "$out/hopper-stream-h1/h1.md"
