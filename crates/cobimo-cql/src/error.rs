@@ -9,7 +9,8 @@ pub enum LearnError {
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
     #[error(transparent)]
-    Model(#[from] cobimo_cvae::CvaeError),
+    /// BCQ and BEAR train a CVAE beside their critics.
+    Cvae(#[from] cobimo_cvae::CvaeError),
     #[error(transparent)]
     Store(#[from] cobimo_store::StoreError),
     #[error("{0}")]
