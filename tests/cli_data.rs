@@ -199,7 +199,7 @@ fn collect_then_info() {
             "--out",
             "x.parquet",
         ]),
-        &["--noise"],
+        &["noise", "-1"],
     );
 }
 

@@ -144,7 +144,8 @@ pub fn collect(cfg: &CollectConfig, seed: u64) -> Result<Dataset> {
 pub type BehaviourFn<'a> = dyn FnMut(&[f32]) -> std::result::Result<Vec<f32>, String> + 'a;
 
 /// As [`collect`], with the caller's policy (`policy_name` goes into the dataset's source):
-/// the same columns, noise, episodes and determinism given a deterministic policy.
+/// the same columns, noise, episodes and determinism given a deterministic policy, and the
+/// same checks of `noise` and `steps`.
 pub fn collect_with(
     env_id: &str,
     policy_name: &str,
@@ -153,6 +154,14 @@ pub fn collect_with(
     seed: u64,
     policy: &mut BehaviourFn<'_>,
 ) -> Result<Dataset> {
+    if !(noise.is_finite() && noise >= 0.0) {
+        return Err(EnvError::BadConfig(format!(
+            "noise: must be a finite standard deviation of at least 0, got {noise}"
+        )));
+    }
+    if steps == 0 {
+        return Err(EnvError::BadConfig("steps: must be at least 1".into()));
+    }
     let source = format!("collect:policy={policy_name},noise={noise},steps={steps},seed={seed}");
     let mut act = |env: &dyn Env, obs: &[f32], _: &mut ChaCha8Rng| {
         let a = policy(obs).map_err(|cause| EnvError::Simulator {

@@ -196,6 +196,29 @@ pub const SUMMARY_FILE: &str = "behaviour.json";
 /// policy as D4RL's data were collected; the samples come from `seed` (not from the
 /// checkpoint's training stream), so the same seed gives the same bytes. `name` goes into
 /// the dataset's source.
+/// `cobimo data collect`: `policy` is `checkpoint:DIR` (a saved learner, see
+/// [`collect_with_checkpoint`]) or a scripted [`cobimo_env::PolicyKind`].
+pub fn collect(
+    env: &str,
+    policy: &str,
+    noise: f32,
+    steps: usize,
+    seed: u64,
+) -> anyhow::Result<cobimo_data::Dataset> {
+    match policy.strip_prefix("checkpoint:") {
+        Some(dir) => collect_with_checkpoint(Path::new(dir), env, policy, noise, steps, seed),
+        None => {
+            let cfg = cobimo_env::CollectConfig {
+                env: env.to_string(),
+                policy: policy.parse()?,
+                noise,
+                steps,
+            };
+            Ok(cobimo_env::collect(&cfg, seed)?)
+        }
+    }
+}
+
 pub fn collect_with_checkpoint(
     dir: &Path,
     env: &str,

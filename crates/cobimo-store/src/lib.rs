@@ -13,7 +13,8 @@
 //!   names the file.
 //! - [`Store::get_or_make`] takes a per-key file lock, so concurrent processes (a sweep)
 //!   make each artifact once.
-//! - [`Store::verify`] and [`Store::gc`] back `cobimo store verify | gc`.
+//! - [`Store::verify`] and [`Store::gc`] back `cobimo store verify | gc`; [`Listing`] and
+//!   their reports print as those commands show them ([`display`]).
 //!
 //! ```no_run
 //! use cobimo_store::{Spec, Store};
@@ -27,11 +28,13 @@
 //! # Ok::<(), cobimo_store::StoreError>(())
 //! ```
 
+pub mod display;
 pub mod error;
 pub mod key;
 pub mod manifest;
 pub mod store;
 
+pub use display::Listing;
 pub use error::{Result, StoreError};
 pub use key::{KEY_VERSION, Key, Spec, canonical_json, derive_seed};
 pub use manifest::{FileEntry, MANIFEST, Manifest};

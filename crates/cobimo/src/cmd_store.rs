@@ -7,7 +7,7 @@ use std::process::ExitCode;
 use anyhow::{Context, bail};
 use clap::Subcommand;
 use cobimo_pipeline::artifacts::resolve;
-use cobimo_store::{Key, Store};
+use cobimo_store::{Key, Listing, Store};
 
 #[derive(Subcommand)]
 pub enum StoreCmd {
@@ -56,35 +56,17 @@ impl StoreCmd {
         let store = Store::open(root)?;
         match self {
             StoreCmd::Ls => {
-                let manifests = store.list()?;
-                for m in &manifests {
-                    if json {
+                let listing = Listing {
+                    root: root.to_path_buf(),
+                    manifests: store.list()?,
+                    strays: store.strays()?,
+                };
+                if json {
+                    for m in &listing.manifests {
                         println!("{}", serde_json::to_string(m)?);
-                    } else {
-                        let bytes: u64 = m.files.values().map(|f| f.bytes).sum();
-                        println!(
-                            "{:<12} {}  {:>10}  {:>8.1}s  {}",
-                            m.kind,
-                            m.key.short(),
-                            human_bytes(bytes),
-                            m.wall_time_s,
-                            age(m.created_unix_s)
-                        );
                     }
-                }
-                let strays = store.strays()?;
-                if !json {
-                    for dir in &strays {
-                        println!(
-                            "stray        {}  (no readable manifest.json: not an artifact; remade by the next run that needs it, removed by `store gc`)",
-                            dir.display()
-                        );
-                    }
-                    let also = match strays.len() {
-                        0 => String::new(),
-                        n => format!(" and {n} stray folders"),
-                    };
-                    println!("{} artifacts{also} in {}", manifests.len(), root.display());
+                } else {
+                    print!("{listing}");
                 }
             }
             StoreCmd::Show { key } => {
@@ -99,16 +81,7 @@ impl StoreCmd {
             }
             StoreCmd::Verify => {
                 let report = store.verify()?;
-                for p in &report.problems {
-                    println!("CORRUPT {}: {}", p.path.display(), p.what);
-                }
-                println!(
-                    "{} artifacts, {} files and {} checkpoints checked, {} problems",
-                    report.artifacts,
-                    report.files,
-                    report.checkpoints,
-                    report.problems.len()
-                );
+                print!("{report}");
                 if !report.problems.is_empty() {
                     eprintln!(
                         "error: {} corrupted files in {}; `cobimo store gc` keeps them until they are remade",
@@ -123,55 +96,12 @@ impl StoreCmd {
                     .iter()
                     .map(|k| resolve(&store, k))
                     .collect::<anyhow::Result<BTreeSet<Key>>>()?;
-                let report = store.gc((!roots.is_empty()).then_some(&roots), dry_run)?;
-                let verb = if dry_run { "would remove" } else { "removed" };
-                for (kind, key) in &report.removed {
-                    println!("{verb} {kind} {key}");
-                }
-                for p in &report.leftovers {
-                    println!("{verb} {}", p.display());
-                }
-                println!(
-                    "{verb} {} artifacts and {} leftovers; kept {}",
-                    report.removed.len(),
-                    report.leftovers.len(),
-                    if roots.is_empty() {
-                        "all artifacts (no --keep given)".to_string()
-                    } else {
-                        format!("{} artifacts", report.kept.len())
-                    }
+                print!(
+                    "{}",
+                    store.gc((!roots.is_empty()).then_some(&roots), dry_run)?
                 );
             }
         }
         Ok(ExitCode::SUCCESS)
-    }
-}
-
-fn human_bytes(b: u64) -> String {
-    let units = ["B", "KiB", "MiB", "GiB", "TiB"];
-    let mut v = b as f64;
-    let mut i = 0;
-    while v >= 1024.0 && i + 1 < units.len() {
-        v /= 1024.0;
-        i += 1;
-    }
-    if i == 0 {
-        format!("{b} B")
-    } else {
-        format!("{v:.1} {}", units[i])
-    }
-}
-
-fn age(created: u64) -> String {
-    let now = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_secs())
-        .unwrap_or(created);
-    let s = now.saturating_sub(created);
-    match s {
-        0..60 => format!("{s}s ago"),
-        60..3600 => format!("{}m ago", s / 60),
-        3600..86400 => format!("{}h ago", s / 3600),
-        _ => format!("{}d ago", s / 86400),
     }
 }

@@ -7,7 +7,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use cobimo_pipeline::sweep::{
-    RunStatus, label, load_sweep, local, pending, read_results, slurm, sweep_dir, write_table,
+    RunPoint, RunResult, RunStatus, label, load_sweep, local, pending, read_results, slurm,
+    sweep_dir, write_table,
 };
 use serde_json::json;
 
@@ -172,22 +173,13 @@ impl SweepCmd {
             return Ok(ExitCode::SUCCESS);
         }
         let total = todo.len();
-        let progress = |n: usize,
-                        point: &cobimo_pipeline::sweep::RunPoint,
-                        result: &cobimo_pipeline::sweep::RunResult| {
+        let progress = |n: usize, p: &RunPoint, result: &RunResult| {
             eprintln!(
                 "[{n}/{total}] {} {}: {}",
-                point.run_id,
-                label(&point.axes),
-                match &result.error {
-                    Some(e) => format!("failed: {e}"),
-                    None => format!(
-                        "score {} in {:.0}s",
-                        result.score.map_or("-".into(), |s| format!("{s:.2}")),
-                        result.wall_s
-                    ),
-                }
-            );
+                p.run_id,
+                label(&p.axes),
+                result.outcome()
+            )
         };
         let failed = local::run_local(
             &exe,

@@ -47,6 +47,20 @@ pub struct RunResult {
     pub finished_unix_s: u64,
 }
 
+impl RunResult {
+    /// "score 12.34 in 56s", or "failed: <cause>": what a sweep prints as a run ends.
+    pub fn outcome(&self) -> String {
+        match &self.error {
+            Some(e) => format!("failed: {e}"),
+            None => format!(
+                "score {} in {:.0}s",
+                self.score.map_or("-".into(), |s| format!("{s:.2}")),
+                self.wall_s
+            ),
+        }
+    }
+}
+
 /// The results recorded so far: one file per run under `results.d/` (written atomically
 /// by whichever process ran it, on this host or a Slurm node), and for runs without a file
 /// (a sweep resumed where only the log was kept, as a committed results folder is) the

@@ -36,6 +36,8 @@ pub struct GcReport {
     /// checkpoints whose policy is made (or, with kept keys, not kept).
     pub leftovers: Vec<PathBuf>,
     pub dry_run: bool,
+    /// Whether kept keys were given (without them every artifact is kept).
+    pub rooted: bool,
 }
 
 impl Store {
@@ -110,6 +112,7 @@ impl Store {
     pub fn gc(&self, roots: Option<&BTreeSet<Key>>, dry_run: bool) -> Result<GcReport> {
         let mut report = GcReport {
             dry_run,
+            rooted: roots.is_some(),
             ..Default::default()
         };
         let mut made = BTreeSet::new();

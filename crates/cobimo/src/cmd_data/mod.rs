@@ -226,30 +226,7 @@ impl DataCmd {
                 seed,
                 out,
             } => {
-                if !(noise.is_finite() && noise >= 0.0) {
-                    anyhow::bail!("--noise must be a finite standard deviation ≥ 0, got {noise}");
-                }
-                if steps == 0 {
-                    anyhow::bail!("--steps must be at least 1");
-                }
-                let ds = if let Some(dir) = policy.strip_prefix("checkpoint:") {
-                    cobimo_pipeline::behaviour::collect_with_checkpoint(
-                        Path::new(dir),
-                        &env,
-                        &policy,
-                        noise,
-                        steps,
-                        seed,
-                    )?
-                } else {
-                    let cfg = cobimo_env::CollectConfig {
-                        env,
-                        policy: policy.parse()?,
-                        noise,
-                        steps,
-                    };
-                    cobimo_env::collect(&cfg, seed)?
-                };
+                let ds = cobimo_pipeline::behaviour::collect(&env, &policy, noise, steps, seed)?;
                 write_parquet(&ds, &out).with_context(|| format!("writing {}", out.display()))?;
                 let eps = ds.episodes();
                 let mean = eps.iter().map(|e| e.ret).sum::<f64>() / eps.len().max(1) as f64;
