@@ -285,6 +285,31 @@ class Cql:
         self.critic_step(loss, tau)
 
 
+class SacKit(Cql):
+    """SAC as OfflineRL-Kit's `SACPolicy.learn` writes it (the learner of its MOPO and
+    MOBILE): 2 × 256, each critic its own loss and optimiser, then the actor and the
+    temperature, then the targets."""
+
+    def __init__(self, od, ad, hidden=(256, 256)):
+        super().__init__(od, ad, hidden)
+        self.critic_opts = [adam(q.parameters(), lr=3e-4) for q in self.q]
+
+    def update(self, s, a, r, s2, d, gamma=0.99, tau=0.005):
+        alpha = self.log_alpha.exp().detach()
+        with torch.no_grad():
+            a2, logp2 = self.policy(s2)
+            q_next = torch.min(self.qv(self.q_t[0], s2, a2), self.qv(self.q_t[1], s2, a2))
+            y = r + gamma * (1 - d) * (q_next - alpha * logp2)
+        for net, opt in zip(self.q, self.critic_opts):
+            loss = ((self.qv(net, s, a) - y) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        self.actor_and_alpha_step(s)
+        for t, q in zip(self.q_t, self.q):
+            polyak(t, q, tau)
+
+
 class CqlCorl(Cql):
     """The same CQL(H) update in CORL's `cql.py` order: a separate actor call for each of
     the state, the next state and the two repeated groups, and a separate critic call for
@@ -651,7 +676,8 @@ def main():
                     cql.update(s, a, rew, s, d)
             figs.append(measure(f"{name}@{layout}+{optim}", "updates/s", 5, r, work))
 
-    for name, make, batch in (("td3bc_updates_per_s", lambda: Td3Bc(OBS, ACT), 256),
+    for name, make, batch in (("sac_updates_per_s", lambda: SacKit(OBS, ACT), 256),
+                              ("td3bc_updates_per_s", lambda: Td3Bc(OBS, ACT), 256),
                               ("iql_updates_per_s", lambda: Iql(OBS, ACT), 256),
                               ("bcq_updates_per_s", lambda: Bcq(OBS, ACT), 100),
                               ("bear_updates_per_s", lambda: Bear(OBS, ACT), 256)):

@@ -26,6 +26,11 @@ pub enum LearnError {
     Checkpoint { path: PathBuf, what: String },
     #[error("evaluation: {0}")]
     Eval(String),
+    /// The policy rollouts of a model-based learner failed.
+    #[error("model rollouts at step {step}: {what}")]
+    Rollout { step: u64, what: String },
+    #[error(transparent)]
+    Data(#[from] cobimo_data::DataError),
     /// An update produced a non-finite loss: the learner is not stored.
     #[error(
         "training diverged at step {step}: {metric} is {value} (a smaller learning rate, or check the data's scale)"

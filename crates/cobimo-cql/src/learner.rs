@@ -169,6 +169,14 @@ pub trait OfflineLearner: Send {
         &mut self.core_mut().rng
     }
     fn state(&mut self) -> LearnerState<'_>;
+    /// The learner's backup value of each observation row: the smaller target critic's
+    /// Q̄(s, a′) at an action a′ drawn from its policy (MOBILE's penalty is the spread of
+    /// these across the ensemble's predicted next states). None for learners without
+    /// target critics of that form.
+    fn backup_values(&mut self, obs: &[f32]) -> Result<Option<Vec<f32>>> {
+        let _ = obs;
+        Ok(None)
+    }
     /// The deterministic action as one network ([`crate::acting::ActingGraph`]), for
     /// export; `None` where the action is not one network's output (BCQ, BEAR).
     fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {

@@ -10,6 +10,8 @@
 //!   optimiser moments, generator position).
 //! - [`train()`] ([`train`]): the one training loop — sampling, metrics, evaluation hook,
 //!   checkpoints and resume.
+//! - [`train_with_rollouts`] with [`PeriodicRollouts`] ([`model_buffer`]): the same loop
+//!   with a FIFO model buffer refilled by the learner's own policy (MOPO, MOBILE, COMBO).
 //! - [`UnionSampler`]: minibatches from D ∪ B without copying the union (uniform over all
 //!   rows, as the paper does, or a fixed real fraction).
 //! - [`Cql`]: CQL(H) on a SAC backbone, one batched critic pass over every sampled action
@@ -46,6 +48,7 @@ mod host;
 pub mod iql;
 pub mod learner;
 mod mmd;
+pub mod model_buffer;
 pub mod nets;
 pub mod online;
 pub mod registry;
@@ -61,10 +64,11 @@ pub use cql::{Cql, CqlConfig, PenaltyInputs, cql_penalty, lagrange_loss};
 pub use error::{LearnError, Result};
 pub use iql::{Iql, IqlConfig, IqlPolicy, advantage_weights, expectile_loss};
 pub use learner::{Algo, LearnerCore, LearnerState, Metrics, OfflineLearner};
+pub use model_buffer::{ModelFifo, PenaltyFn, PeriodicRollouts, RolloutFn};
 pub use online::{
     CheckpointRecord, EnvStep, Interaction, OnlineConfig, OnlineRun, pick_medium, train_online,
 };
 pub use registry::{AlgoConfig, META_FILE, WEIGHTS_FILE, build, load, save};
 pub use sampler::{Batch, UnionSampler};
 pub use td3bc::{Td3Bc, Td3BcConfig, td3bc_actor_loss};
-pub use train::{EvalHook, EvalPoint, LoopConfig, Trained, train};
+pub use train::{EvalHook, EvalPoint, LoopConfig, Trained, train, train_with_rollouts};

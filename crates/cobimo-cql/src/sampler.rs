@@ -102,6 +102,14 @@ impl<'a> UnionSampler<'a> {
         }
     }
 
+    /// The same D with `model` as B, `real_ratio` of each batch from D.
+    pub fn with_model<'b>(&self, model: &'b Dataset, real_ratio: f64) -> Result<UnionSampler<'b>>
+    where
+        'a: 'b,
+    {
+        UnionSampler::new(self.real, Some(model), Some(real_ratio), &self.device)
+    }
+
     /// Draws `n` rows with replacement.
     pub fn sample(&self, n: usize, rng: &mut impl Rng) -> Result<Batch> {
         let (nr, nm) = (self.real.len(), self.model.map_or(0, |m| m.len()));
@@ -114,7 +122,7 @@ impl<'a> UnionSampler<'a> {
                 })
                 .collect(),
             (Some(_), Some(f)) => {
-                let k = (f * n as f64).round() as usize;
+                let k = real_rows(f, n);
                 (0..n)
                     .map(|j| {
                         if j < k {
@@ -158,4 +166,9 @@ impl<'a> UnionSampler<'a> {
             model_fraction: from_model as f64 / n as f64,
         })
     }
+}
+
+/// The real rows of an `n`-row batch at a fixed real ratio: round(f·n), the batch's first.
+pub(crate) fn real_rows(real_ratio: f64, n: usize) -> usize {
+    (real_ratio * n as f64).round() as usize
 }

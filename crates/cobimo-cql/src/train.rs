@@ -10,6 +10,7 @@ use serde_json::{Value, json};
 
 use crate::error::{LearnError, Result};
 use crate::learner::{Metrics, OfflineLearner};
+use crate::model_buffer::PeriodicRollouts;
 use crate::registry;
 use crate::sampler::UnionSampler;
 
@@ -56,6 +57,8 @@ pub struct Trained {
 }
 
 const LATEST: &str = "latest";
+/// A model-based run's FIFO, saved beside the learner in each checkpoint.
+const FIFO_FILE: &str = "model-buffer.parquet";
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> LearnError + '_ {
     move |source| LearnError::Io {
@@ -73,16 +76,50 @@ pub fn train(
     sampler: &UnionSampler,
     cfg: &LoopConfig,
     workdir: &Path,
+    eval: Option<&mut EvalHook>,
+) -> Result<Trained> {
+    run(fresh, sampler, cfg, workdir, eval, None)
+}
+
+/// As [`train`], with a model buffer refilled by the learner's own policy during training
+/// (MOPO, MOBILE, COMBO): `sampler` gives D, `rollouts` the FIFO and its real ratio. The
+/// FIFO is saved with every checkpoint, so a resumed run ends in the same bytes.
+pub fn train_with_rollouts(
+    fresh: impl FnOnce() -> Result<Box<dyn OfflineLearner>>,
+    sampler: &UnionSampler,
+    cfg: &LoopConfig,
+    workdir: &Path,
+    eval: Option<&mut EvalHook>,
+    rollouts: &mut PeriodicRollouts,
+) -> Result<Trained> {
+    if rollouts.every == 0 {
+        return Err(LearnError::Config {
+            field: "rollout_freq".into(),
+            what: "must be at least 1".into(),
+        });
+    }
+    run(fresh, sampler, cfg, workdir, eval, Some(rollouts))
+}
+
+fn run(
+    fresh: impl FnOnce() -> Result<Box<dyn OfflineLearner>>,
+    sampler: &UnionSampler,
+    cfg: &LoopConfig,
+    workdir: &Path,
     mut eval: Option<&mut EvalHook>,
+    mut rollouts: Option<&mut PeriodicRollouts>,
 ) -> Result<Trained> {
     std::fs::create_dir_all(workdir).map_err(io(workdir))?;
     let latest = workdir.join(LATEST);
     let (mut learner, resumed_from) = match resume(workdir, sampler.device()) {
-        Some(l) => {
+        Some((l, dir)) => {
             tracing::info!(
                 "resuming the learner from its checkpoint at step {}",
                 l.steps()
             );
+            if let Some(r) = rollouts.as_deref_mut() {
+                r.fifo.rows = cobimo_data::read_parquet(&dir.join(FIFO_FILE))?;
+            }
             let at = l.steps();
             (l, Some(at))
         }
@@ -113,9 +150,30 @@ pub fn train(
     }
     let (mut t0, mut last) = (Instant::now(), learner.steps());
     let mut bar = cobimo_nn::Progress::new(cfg.steps, learner.steps());
+    let mut penalised = None;
     while learner.steps() < cfg.steps {
-        let batch = sampler.sample(learner.batch_size(), learner.rng())?;
-        let m = learner.update(&batch)?;
+        let batch = match rollouts.as_deref_mut() {
+            None => sampler.sample(learner.batch_size(), learner.rng())?,
+            Some(r) => {
+                let step = learner.steps();
+                if step % r.every == 0 {
+                    let made = (r.generate)(learner.as_mut())
+                        .map_err(|what| LearnError::Rollout { step, what })?;
+                    r.fifo.push(&made);
+                }
+                let mut batch = sampler
+                    .with_model(&r.fifo.rows, r.real_ratio)?
+                    .sample(learner.batch_size(), learner.rng())?;
+                if let Some(p) = r.penalty.as_mut() {
+                    penalised = Some(penalise(&mut batch, r.real_ratio, p, learner.as_mut())?);
+                }
+                batch
+            }
+        };
+        let mut m = learner.update(&batch)?;
+        if let Some(p) = penalised.take() {
+            m.insert("model_penalty".into(), p);
+        }
         let step = learner.steps();
         if let Some((metric, &value)) = m.iter().find(|(_, v)| !v.is_finite()) {
             bar.finish();
@@ -163,7 +221,8 @@ pub fn train(
             });
         }
         if cfg.checkpoint_every > 0 && step % cfg.checkpoint_every == 0 && step < cfg.steps {
-            checkpoint(learner.as_mut(), workdir, &mut log, &metrics_path)?;
+            let fifo = rollouts.as_deref().map(|r| &r.fifo.rows);
+            checkpoint(learner.as_mut(), fifo, workdir, &mut log, &metrics_path)?;
         }
     }
     if learner.steps() != cfg.steps {
@@ -186,6 +245,35 @@ pub fn train(
     })
 }
 
+/// Lowers the rewards of the batch's model rows (those after its real ones) by the
+/// penalty; returns the penalty's mean.
+fn penalise(
+    batch: &mut crate::sampler::Batch,
+    real_ratio: f64,
+    penalty: &mut crate::model_buffer::PenaltyFn,
+    learner: &mut dyn OfflineLearner,
+) -> Result<f64> {
+    let n = batch.rewards.dims1()?;
+    let k = crate::sampler::real_rows(real_ratio, n);
+    if k >= n {
+        return Ok(0.0);
+    }
+    let obs: Vec<f32> = batch.obs.narrow(0, k, n - k)?.flatten_all()?.to_vec1()?;
+    let acts: Vec<f32> = batch
+        .actions
+        .narrow(0, k, n - k)?
+        .flatten_all()?
+        .to_vec1()?;
+    let step = learner.steps();
+    let p = penalty(learner, &obs, &acts).map_err(|what| LearnError::Rollout { step, what })?;
+    let mut r: Vec<f32> = batch.rewards.to_vec1()?;
+    for (x, d) in r[k..].iter_mut().zip(&p) {
+        *x -= d;
+    }
+    batch.rewards = candle_core::Tensor::from_vec(r, n, batch.rewards.device())?;
+    Ok(p.iter().map(|&x| x as f64).sum::<f64>() / p.len().max(1) as f64)
+}
+
 fn metrics_line(step: u64, m: &Metrics, rate: f64) -> Value {
     let mut line = json!({ "step": step, "steps_per_s": rate });
     let obj = line.as_object_mut().expect("an object");
@@ -206,14 +294,17 @@ fn headline(m: &Metrics) -> String {
 /// The learner of the checkpoint `latest` names, if it is whole: its files must match the
 /// hashes saved with it. One that does not (or does not load) is dropped with a warning,
 /// and the learner starts over: a resumed run must end in the bytes of an uninterrupted one.
-fn resume(workdir: &Path, device: &candle_core::Device) -> Option<Box<dyn OfflineLearner>> {
+fn resume(
+    workdir: &Path,
+    device: &candle_core::Device,
+) -> Option<(Box<dyn OfflineLearner>, PathBuf)> {
     let latest = workdir.join(LATEST);
     let name = std::fs::read_to_string(&latest).ok()?;
     let dir = workdir.join(name.trim());
     let loaded = cobimo_store::verify_checksums(&dir)
         .and_then(|()| registry::load(&dir, device).map_err(|e| e.to_string()));
     match loaded {
-        Ok(l) => Some(l),
+        Ok(l) => Some((l, dir)),
         Err(why) => {
             tracing::warn!(
                 "checkpoint {} is not usable ({why}): dropping it and training the learner from the start",
@@ -230,6 +321,7 @@ fn resume(workdir: &Path, device: &candle_core::Device) -> Option<Box<dyn Offlin
 /// removes older ones: a kill at any moment leaves a complete checkpoint behind `latest`.
 fn checkpoint(
     learner: &mut dyn OfflineLearner,
+    fifo: Option<&cobimo_data::Dataset>,
     workdir: &Path,
     log: &mut std::fs::File,
     metrics_path: &Path,
@@ -238,7 +330,12 @@ fn checkpoint(
     let dir = workdir.join(&name);
     std::fs::create_dir_all(&dir).map_err(io(&dir))?;
     registry::save(learner, &dir)?;
-    cobimo_store::write_checksums(&dir, &[registry::WEIGHTS_FILE, registry::META_FILE])?;
+    let mut files = vec![registry::WEIGHTS_FILE, registry::META_FILE];
+    if let Some(rows) = fifo {
+        cobimo_data::write_parquet(rows, &dir.join(FIFO_FILE))?;
+        files.push(FIFO_FILE);
+    }
+    cobimo_store::write_checksums(&dir, &files)?;
     log.sync_all().map_err(io(metrics_path))?;
     cobimo_store::write_atomic(&workdir.join(LATEST), |f| f.write_all(name.as_bytes()))?;
     for e in std::fs::read_dir(workdir).map_err(io(workdir))?.flatten() {

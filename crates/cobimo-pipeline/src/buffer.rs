@@ -31,7 +31,7 @@ pub struct BufferJob {
 }
 
 /// The termination rule of the dataset's environment, or none with a warning.
-fn termination_for(env: &str) -> Box<dyn Termination> {
+pub(crate) fn termination_for(env: &str) -> Box<dyn Termination> {
     match cobimo_env::termination_rule(env) {
         Ok(t) => t,
         Err(_) => {

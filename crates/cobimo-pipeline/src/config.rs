@@ -11,6 +11,9 @@ use cobimo_models::EnsembleConfig;
 use cobimo_rollout::RolloutConfig;
 use serde::{Deserialize, Serialize};
 
+use crate::model_based::{
+    ComboConfig, Method, Methods, MobileConfig, MopoConfig, PolicyRolloutsConfig,
+};
 use crate::overrides::read_config;
 use crate::policy::LearnerConfig;
 use crate::recipe::RecipeConfig;
@@ -51,11 +54,38 @@ pub struct RunConfig {
     pub cvae: CvaeConfig,
     #[garde(dive)]
     pub rollout: RolloutConfig,
-    /// false: the learner trains on D alone (the baseline without model data).
-    #[garde(skip)]
+    /// false: the learner trains on D alone (the baseline without model data; COBiMO's
+    /// method only).
+    #[garde(custom(buffer_needs_cobimo(self)))]
     pub use_buffer: bool,
     #[garde(dive)]
     pub learner: LearnerConfig,
+    /// cobimo — or a model-based baseline on the same forward ensemble: mopo, mobile,
+    /// combo (`crate::model_based`; these train `learner.algo = "cql"`, SAC for MOPO and
+    /// MOBILE).
+    #[garde(custom(method_fits_learner(self)))]
+    pub method: Method,
+    /// When and how much the model-based methods roll the learner's policy out.
+    #[garde(dive)]
+    pub policy_rollouts: PolicyRolloutsConfig,
+    #[garde(dive)]
+    pub mopo: MopoConfig,
+    #[garde(dive)]
+    pub mobile: MobileConfig,
+    #[garde(dive)]
+    pub combo: ComboConfig,
+}
+
+impl RunConfig {
+    /// The model-based methods' settings.
+    pub fn methods(&self) -> Methods<'_> {
+        Methods {
+            schedule: &self.policy_rollouts,
+            mopo: &self.mopo,
+            mobile: &self.mobile,
+            combo: &self.combo,
+        }
+    }
 }
 
 impl Default for RunConfig {
@@ -69,6 +99,11 @@ impl Default for RunConfig {
             rollout: RolloutConfig::default(),
             use_buffer: true,
             learner: LearnerConfig::default(),
+            method: Method::Cobimo,
+            policy_rollouts: PolicyRolloutsConfig::default(),
+            mopo: MopoConfig::default(),
+            mobile: MobileConfig::default(),
+            combo: ComboConfig::default(),
         }
     }
 }
@@ -102,6 +137,33 @@ fn one_source(data: &DataConfig) -> impl FnOnce(&Option<PathBuf>, &()) -> garde:
                 "[data] needs exactly one of `collect`, `path` or `recipe`",
             )),
         }
+    }
+}
+
+/// `use_buffer = false` is COBiMO's baseline; the model-based methods always use a model.
+fn buffer_needs_cobimo(cfg: &RunConfig) -> impl FnOnce(&bool, &()) -> garde::Result + '_ {
+    move |&use_buffer, _| {
+        if !use_buffer && cfg.method.is_model_based() {
+            return Err(garde::Error::new(format!(
+                "method = \"{}\" trains on its own model rollouts; use_buffer = false applies to method = \"cobimo\" only",
+                cfg.method.as_str()
+            )));
+        }
+        Ok(())
+    }
+}
+
+/// The model-based methods train SAC or CQL, both `learner.algo = "cql"`.
+fn method_fits_learner(cfg: &RunConfig) -> impl FnOnce(&Method, &()) -> garde::Result + '_ {
+    move |method, _| {
+        if method.is_model_based() && cfg.learner.algo != cobimo_cql::Algo::Cql {
+            return Err(garde::Error::new(format!(
+                "{} trains SAC or CQL: it needs learner.algo = \"cql\", not \"{}\"",
+                method.as_str(),
+                cfg.learner.algo
+            )));
+        }
+        Ok(())
     }
 }
 

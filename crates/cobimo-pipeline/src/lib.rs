@@ -12,6 +12,8 @@
 //!   behaviour runs they collect from.
 //! - [`components`] — forward and backward dynamics ensembles and CVAEs of a dataset.
 //! - [`buffer`] — the model buffer from the four components (Algorithm 4).
+//! - [`model_based`] — the baselines MOPO and COMBO (`method`) on the same forward
+//!   ensemble, rolling the learner's policy out during training.
 //! - [`policy`] — the offline learner on D ∪ B and its evaluation; [`policy_files`] —
 //!   policy folders found by key or path, and exported as ONNX.
 //! - [`run`] — the stages of a run, its plan, and the whole run with its `RunSummary`;
@@ -33,6 +35,7 @@ pub mod components;
 pub mod config;
 pub mod dataset_info;
 pub mod fidelity;
+pub mod model_based;
 pub mod overrides;
 pub mod policy;
 pub mod policy_files;

@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use cobimo_check::{Validate, rule};
 use cobimo_cql::{
     Algo, AlgoConfig, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, IqlConfig, LoopConfig,
-    OfflineLearner, Td3BcConfig, UnionSampler,
+    OfflineLearner, PeriodicRollouts, Td3BcConfig, UnionSampler,
 };
 use cobimo_eval::Evaluation;
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
 use crate::artifacts::{ArtifactKind, POLICY_SCHEMA, log_outcome, seed_label, table_file};
+use crate::model_based::{Method, Resolved};
 
 /// The learner stage of a run: which algorithm, how long, how it samples D ∪ B, and each
 /// algorithm's own config (only the chosen one enters the artifact key).
@@ -172,6 +173,29 @@ pub fn check_env_dims(env: &str, obs_dim: usize, act_dim: usize) -> anyhow::Resu
     }
 }
 
+/// The learner the method trains: CQL as configured (COMBO), or SAC — CQL with the
+/// conservative weight 0 and no Lagrange tuning (MOPO, MOBILE). Each needs `algo = "cql"`.
+pub fn method_learner(method: &Resolved, cfg: &LearnerConfig) -> anyhow::Result<LearnerConfig> {
+    if cfg.algo != Algo::Cql {
+        anyhow::bail!(
+            "learner.algo: {} trains on SAC or CQL; set learner.algo = \"cql\" (got {})",
+            method.method.as_str(),
+            cfg.algo
+        );
+    }
+    let mut out = cfg.clone();
+    out.real_ratio = None;
+    if matches!(method.method, Method::Mopo | Method::Mobile) {
+        out.cql.cql_weight = 0.0;
+        out.cql.with_lagrange = false;
+    }
+    // MOBILE's critics back up without the entropy term (`deterministic_backup=True`).
+    if method.method == Method::Mobile {
+        out.cql.backup_entropy = false;
+    }
+    Ok(out)
+}
+
 /// The policy's spec: the learner config (what changes the result), the evaluation
 /// environment, the derived seed, the dataset and the buffer.
 pub fn policy_spec(
@@ -181,17 +205,63 @@ pub fn policy_spec(
     data: cobimo_store::Key,
     buffer: Option<cobimo_store::Key>,
 ) -> anyhow::Result<Spec> {
+    spec_of(cfg, env, seed, data, buffer, None)
+}
+
+/// A model-based method's policy spec: the method's resolved settings join the learner's
+/// (the learner config as the method trains it), and the forward ensemble is the input.
+pub fn model_based_spec(
+    method: &Resolved,
+    cfg: &LearnerConfig,
+    seed: u64,
+    data: cobimo_store::Key,
+    dynamics: cobimo_store::Key,
+) -> anyhow::Result<Spec> {
+    spec_of(
+        &method_learner(method, cfg)?,
+        None,
+        seed,
+        data,
+        Some(dynamics),
+        Some(method),
+    )
+}
+
+fn spec_of(
+    cfg: &LearnerConfig,
+    env: Option<&str>,
+    seed: u64,
+    data: cobimo_store::Key,
+    extra_input: Option<cobimo_store::Key>,
+    method: Option<&Resolved>,
+) -> anyhow::Result<Spec> {
+    let mut keyed = json!({ "learner": cfg.keyed(), "eval_env": env });
+    if let Some(m) = method {
+        keyed["method"] = m.keyed();
+    }
     let mut spec = Spec::new(
         ArtifactKind::Policy.as_str(),
         POLICY_SCHEMA,
-        &json!({ "learner": cfg.keyed(), "eval_env": env }),
+        &keyed,
         derive_seed(cfg.seed.unwrap_or(seed), seed_label::LEARNER),
     )?
     .input(data);
-    if let Some(b) = buffer {
+    if let Some(b) = extra_input {
         spec = spec.input(b);
     }
     Ok(spec)
+}
+
+/// What a policy trains on besides D: nothing, a COBiMO buffer, or a model-based method's
+/// rollouts in the forward ensemble.
+#[derive(Clone, Copy)]
+pub enum ModelData<'a> {
+    None,
+    Buffer(&'a Artifact),
+    Rollouts {
+        method: &'a Resolved,
+        dynamics: &'a Artifact,
+    },
 }
 
 /// Trains (or fetches, or resumes) a policy on D ∪ B. Checkpoints go to
@@ -206,7 +276,32 @@ pub fn learn_policy(
     device: &str,
     env: Option<&str>,
 ) -> anyhow::Result<Artifact> {
-    let spec = policy_spec(cfg, env, seed, data.key(), buffer.map(|b| b.key()))?;
+    let model = buffer.map_or(ModelData::None, ModelData::Buffer);
+    learn(store, data, model, cfg, seed, device, env)
+}
+
+/// [`learn_policy`] for any [`ModelData`].
+pub fn learn(
+    store: &Store,
+    data: &Artifact,
+    model: ModelData,
+    cfg: &LearnerConfig,
+    seed: u64,
+    device: &str,
+    env: Option<&str>,
+) -> anyhow::Result<Artifact> {
+    let (spec, cfg) = match model {
+        ModelData::None => (policy_spec(cfg, env, seed, data.key(), None)?, cfg.clone()),
+        ModelData::Buffer(b) => (
+            policy_spec(cfg, env, seed, data.key(), Some(b.key()))?,
+            cfg.clone(),
+        ),
+        ModelData::Rollouts { method, dynamics } => (
+            model_based_spec(method, cfg, seed, data.key(), dynamics.key())?,
+            method_learner(method, cfg)?,
+        ),
+    };
+    let cfg = &cfg;
     let lseed = spec.seed;
     // The evaluation episodes follow the run seed, whatever the learner's own seed.
     let eval_base = derive_seed(seed, seed_label::LEARNER);
@@ -215,15 +310,29 @@ pub fn learn_policy(
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<Value> {
             let d = cobimo_data::read_parquet(&table_file(data))?;
-            let b = buffer
-                .map(|b| cobimo_data::read_parquet(&table_file(b)))
-                .transpose()?;
+            let b = match model {
+                ModelData::Buffer(b) => Some(cobimo_data::read_parquet(&table_file(b))?),
+                _ => None,
+            };
             let env = eval_env(env, &d)?;
+            let ensemble = match model {
+                ModelData::Rollouts { dynamics, .. } => Some(
+                    cobimo_models::Ensemble::load(&dynamics.dir, &dev)
+                        .with_context(|| format!("loading {}", dynamics.dir.display()))?,
+                ),
+                _ => None,
+            };
+            let termination = crate::buffer::termination_for(&d.meta.env);
+            let mut rollouts = match (model, &ensemble) {
+                (ModelData::Rollouts { method, .. }, Some(e)) => {
+                    Some(method.rollouts(&d, e, termination.as_ref()))
+                }
+                _ => None,
+            };
             train(
                 store,
                 &key,
-                &d,
-                b.as_ref(),
+                (&d, b.as_ref(), rollouts.as_mut()),
                 cfg,
                 (lseed, eval_base),
                 &dev,
@@ -252,8 +361,11 @@ fn data_max_action(d: &cobimo_data::Dataset) -> Vec<f32> {
 fn train(
     store: &Store,
     key: &cobimo_store::Key,
-    d: &cobimo_data::Dataset,
-    b: Option<&cobimo_data::Dataset>,
+    (d, b, rollouts): (
+        &cobimo_data::Dataset,
+        Option<&cobimo_data::Dataset>,
+        Option<&mut PeriodicRollouts>,
+    ),
     cfg: &LearnerConfig,
     (seed, eval_base): (u64, u64),
     dev: &Device,
@@ -289,7 +401,10 @@ fn train(
         .is_some()
         .then_some(&mut hook as &mut cobimo_cql::EvalHook);
     let started = std::time::Instant::now();
-    let mut trained = cobimo_cql::train(fresh, &sampler, &loop_cfg, &work, hook)?;
+    let mut trained = match rollouts {
+        None => cobimo_cql::train(fresh, &sampler, &loop_cfg, &work, hook)?,
+        Some(r) => cobimo_cql::train_with_rollouts(fresh, &sampler, &loop_cfg, &work, hook, r)?,
+    };
     // This process's updates (a resumed run counts only its own), evaluations included.
     let made = (cfg.steps as u64).saturating_sub(trained.resumed_from.unwrap_or(0));
     let updates_per_s = made as f64 / started.elapsed().as_secs_f64();

@@ -20,7 +20,8 @@ use crate::artifacts::{
 use crate::buffer::{ComponentArtifacts, buffer_from, buffer_spec};
 use crate::components::{cvae_spec, dynamics_spec, train_cvae, train_dynamics};
 use crate::config::RunConfig;
-use crate::policy::{check_env_dims, learn_policy, policy_spec};
+use crate::model_based::Resolved;
+use crate::policy::{ModelData, check_env_dims, learn, model_based_spec, policy_spec};
 use crate::recipe::{DatasetKind, behaviour_spec, make_behaviour, make_recipe, recipe_spec};
 
 fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
@@ -98,7 +99,9 @@ pub fn stage_list(cfg: &RunConfig) -> Vec<Stage> {
         list.push(Stage::Recipe);
     }
     list.push(Stage::Dataset);
-    if cfg.use_buffer {
+    if cfg.method.is_model_based() {
+        list.push(Stage::Dynamics(Direction::Forward));
+    } else if cfg.use_buffer {
         for d in [Direction::Forward, Direction::Backward] {
             list.push(Stage::Dynamics(d));
         }
@@ -175,6 +178,15 @@ fn stage_spec(
             }
             _ => None,
         },
+        Stage::Policy if cfg.method.is_model_based() => {
+            match (data, keys.get(&Stage::Dynamics(Direction::Forward))) {
+                (Some(d), Some(f)) => {
+                    let method = resolved_method(cfg)?.expect("a model-based method");
+                    Some(model_based_spec(&method, &cfg.learner, cfg.seed, d, *f)?)
+                }
+                _ => None,
+            }
+        }
         Stage::Policy => match (data, cfg.use_buffer, keys.get(&Stage::Buffer)) {
             (Some(d), false, _) => Some(policy_spec(&cfg.learner, None, cfg.seed, d, None)?),
             (Some(d), true, Some(b)) => {
@@ -253,23 +265,61 @@ fn make_stage(
                 device,
             )?
         }
-        Stage::Policy => learn_policy(
-            store,
-            upstream(Stage::Dataset),
-            made.get(&Stage::Buffer),
-            &cfg.learner,
-            seed,
-            device,
-            None,
-        )?,
+        Stage::Policy => {
+            let method = resolved_method(cfg)?;
+            let model = match (&method, made.get(&Stage::Buffer)) {
+                (Some(m), _) => ModelData::Rollouts {
+                    method: m,
+                    dynamics: upstream(Stage::Dynamics(Direction::Forward)),
+                },
+                (None, Some(b)) => ModelData::Buffer(b),
+                (None, None) => ModelData::None,
+            };
+            learn(
+                store,
+                upstream(Stage::Dataset),
+                model,
+                &cfg.learner,
+                seed,
+                device,
+                None,
+            )?
+        }
     })
+}
+
+/// The name a model-based method's per-task defaults are looked up by: a recipe's
+/// `<env>-<kind>` (`hopper-medium`), else the data's environment id (`hopper-medium-v2`
+/// from a D4RL file).
+fn task_name(cfg: &RunConfig) -> anyhow::Result<String> {
+    if let (None, Some(r)) = (&cfg.data.path, &cfg.data.recipe) {
+        let kind = serde_json::to_value(r.kind)?;
+        return Ok(format!("{}-{}", r.env, kind.as_str().unwrap_or_default()));
+    }
+    if let Some(c) = &cfg.data.collect {
+        return Ok(c.env.clone());
+    }
+    let path = cfg
+        .data
+        .path
+        .as_ref()
+        .expect("load_config requires a data source");
+    Ok(cobimo_data::read_parquet_meta(path)?.0.env)
+}
+
+/// The run's model-based method with its defaults resolved for the task; none for COBiMO.
+fn resolved_method(cfg: &RunConfig) -> anyhow::Result<Option<Resolved>> {
+    if !cfg.method.is_model_based() {
+        return Ok(None);
+    }
+    Ok(Resolved::new(cfg.method, &cfg.methods(), &task_name(cfg)?))
 }
 
 /// What can be known wrong once the dataset is there, before hours of training: a buffer
 /// this machine cannot hold, an evaluation environment of other dimensions than the data.
 fn preflight(cfg: &RunConfig, dataset: &Artifact) -> anyhow::Result<()> {
     let (meta, rows) = cobimo_data::read_parquet_meta(&dataset.path(DATASET_FILE))?;
-    if cfg.use_buffer {
+    if cfg.use_buffer && !cfg.method.is_model_based() {
         cobimo_rollout::check_buffer_fits(&cfg.rollout, rows, meta.obs_dim, meta.act_dim)
             .map_err(anyhow::Error::msg)?;
     }

@@ -9,6 +9,12 @@ pub enum RolloutError {
     Policy(#[from] cobimo_cvae::CvaeError),
     #[error(transparent)]
     Data(#[from] cobimo_data::DataError),
+    /// The learner acting in policy rollouts failed.
+    #[error("rollout policy: {0}")]
+    Acting(String),
+    /// Policy-rollout settings that cannot run (no starts, no steps, no data).
+    #[error("{0}")]
+    Settings(String),
     #[error("invalid config: {0}")]
     Invalid(#[from] cobimo_check::Invalid),
     /// Every candidate of batch after batch of rollouts was rejected (non-finite, out of

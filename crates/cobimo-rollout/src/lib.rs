@@ -11,6 +11,9 @@
 //!   backward candidates end at states the environment could not be in.
 //! - [`stats`]: what a rollout reports (per direction: transitions, reconstruction
 //!   errors, how candidates ended), recorded in the buffer's manifest.
+//! - [`policy_rollouts`] ([`policy_rollout`]): short forward rollouts with the learner's
+//!   own policy (MOPO, MOBILE, COMBO); [`penalty`]: MOPO's penalised model
+//!   ([`PenalisedModel`]) and MOBILE's spread of Bellman targets ([`bellman_spread`]).
 //! - [`Dynamics`] and [`Policy`]: what a rollout needs of the models (implemented by
 //!   `Ensemble` and `Cvae`, and by exact models in the tests).
 //!
@@ -20,10 +23,14 @@
 
 pub mod config;
 pub mod error;
+pub mod penalty;
+pub mod policy_rollout;
 pub mod rollout;
 pub mod stats;
 
 pub use config::{RolloutConfig, Variant, buffer_bytes, check_buffer_fits};
 pub use error::{Result, RolloutError};
+pub use penalty::{PenalisedModel, bellman_spread, elite_next_states, mopo_uncertainty};
+pub use policy_rollout::{ActFn, policy_rollouts};
 pub use rollout::{Components, Dynamics, MAX_EMPTY_BATCHES, Policy, rollout, select};
 pub use stats::{DirectionStats, Endings, RolloutStats};

@@ -53,21 +53,21 @@ pub struct Components<'a> {
 pub const MAX_EMPTY_BATCHES: usize = 10;
 
 /// One direction's candidates for R = starts · C rows, step t = 0..k.
-struct Branch {
+pub(crate) struct Branch {
     k: usize,
-    rows: usize,
+    pub(crate) rows: usize,
     od: usize,
     ad: usize,
     /// `states[t]`: `[R, od]`; forward: s_t; backward: s_{−t} (so `states[0]` is s0).
-    states: Vec<Vec<f32>>,
+    pub(crate) states: Vec<Vec<f32>>,
     /// `actions[t]`: `[R, ad]`, the action between `states[t]` and `states[t + 1]`.
-    actions: Vec<Vec<f32>>,
-    rewards: Vec<Vec<f32>>,
+    pub(crate) actions: Vec<Vec<f32>>,
+    pub(crate) rewards: Vec<Vec<f32>>,
     members: Vec<Vec<usize>>,
     /// Valid transitions of each row.
-    len: Vec<usize>,
+    pub(crate) len: Vec<usize>,
     /// Forward: whether the row's last transition is terminal.
-    terminal: Vec<bool>,
+    pub(crate) terminal: Vec<bool>,
     /// Mean reconstruction error of each row (∞ when it has no transition).
     error: Vec<f64>,
     ended: Endings,
@@ -98,7 +98,7 @@ fn valid_box(ds: &Dataset, margin: f32) -> (Vec<f32>, Vec<f32>) {
 }
 
 #[allow(clippy::too_many_arguments)]
-fn grow(
+pub(crate) fn grow(
     forward: bool,
     starts: &[f32],
     c: usize,

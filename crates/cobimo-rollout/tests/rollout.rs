@@ -484,3 +484,74 @@ fn same_seed_same_buffer_bytes() {
     assert_eq!(bytes(1), bytes(1));
     assert_ne!(bytes(1), bytes(2));
 }
+
+/// Terminal once s[0] reaches 1.
+struct PastOne;
+
+impl Termination for PastOne {
+    fn state_is_terminal(&self, obs: &[f32]) -> bool {
+        obs[0] >= 1.0
+    }
+}
+
+#[test]
+fn policy_rollouts_follow_the_model_in_step_order_and_stop_at_terminals() {
+    // Starts from s = (0.1·i, 1 − 0.05·i); the policy acts a = 2 everywhere.
+    let ds = data(20);
+    let model = Linear {
+        forward: true,
+        noise: 0.0,
+    };
+    let mut calls = 0;
+    let mut act = |s: &[f32]| -> std::result::Result<Vec<f32>, String> {
+        calls += 1;
+        Ok(vec![2.0; s.len() / 2])
+    };
+    let mut rng = rand::SeedableRng::seed_from_u64(4);
+    let b =
+        cobimo_rollout::policy_rollouts(&ds, 8, 3, &model, &mut act, &PastOne, &mut rng).unwrap();
+    assert_eq!(calls, 3, "one batched policy call per step");
+    assert_eq!(b.meta.kind, cobimo_data::TableKind::Buffer);
+    // Every transition is the exact model's, its reward s[0].
+    for i in 0..b.len() {
+        let (s, s2) = (b.observation(i), b.next_observation(i));
+        assert_eq!(b.action(i), [2.0]);
+        assert_eq!(s2, forward_exact(s, 2.0));
+        assert_eq!(b.rewards[i], s[0]);
+        assert_eq!(b.terminals[i], s2[0] >= 1.0);
+    }
+    // Step order: the first 8 rows are the starts (states of D), and a row that ended at a
+    // terminal transition takes no further step.
+    let starts: Vec<&[f32]> = (0..8).map(|i| b.observation(i)).collect();
+    for s in &starts {
+        assert!(
+            (0..20).any(|j| ds.observation(j) == *s),
+            "{s:?} is not a state of D"
+        );
+    }
+    let terminal_at_first = (0..8).filter(|&i| b.terminals[i]).count();
+    let second_step = b.len() - 8;
+    assert!(second_step <= 2 * (8 - terminal_at_first));
+    assert!(b.len() > 8);
+}
+
+#[test]
+fn policy_rollouts_refuse_settings_that_cannot_run() {
+    let ds = data(4);
+    let model = Linear {
+        forward: true,
+        noise: 0.0,
+    };
+    let mut act =
+        |s: &[f32]| -> std::result::Result<Vec<f32>, String> { Ok(vec![0.0; s.len() / 2]) };
+    let mut rng = rand::SeedableRng::seed_from_u64(0);
+    let e = cobimo_rollout::policy_rollouts(&ds, 0, 3, &model, &mut act, &NeverTerminal, &mut rng)
+        .unwrap_err();
+    assert!(e.to_string().contains("starts"), "{e}");
+    let mut failing =
+        |_: &[f32]| -> std::result::Result<Vec<f32>, String> { Err("no actor".into()) };
+    let e =
+        cobimo_rollout::policy_rollouts(&ds, 2, 3, &model, &mut failing, &NeverTerminal, &mut rng)
+            .unwrap_err();
+    assert!(e.to_string().contains("rollout policy: no actor"), "{e}");
+}

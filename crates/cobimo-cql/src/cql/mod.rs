@@ -100,6 +100,25 @@ impl Cql {
         Ok(self.log_alpha.as_tensor().exp()?)
     }
 
+    /// Observation rows as a tensor, and the policy's actions there: the tanh of the mean,
+    /// or a sample from the training generator.
+    fn states_and_actions(&mut self, obs: &[f32], deterministic: bool) -> Result<(Tensor, Tensor)> {
+        let rows = rows_of(obs, self.core.obs_dim)?;
+        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
+        let a = if deterministic {
+            self.actor.mode(&s)?
+        } else {
+            let eps = noise(
+                &mut self.core.rng,
+                rows,
+                self.core.act_dim,
+                &self.core.device,
+            )?;
+            self.actor.sample(&s, &eps)?.action
+        };
+        Ok((s, a))
+    }
+
     /// Q1 and Q2 at the given states and actions (for tests and diagnostics).
     pub fn critic_values(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<Vec<f32>>> {
         let rows = rows_of(obs, self.core.obs_dim)?;
@@ -138,20 +157,13 @@ impl OfflineLearner for Cql {
 
     /// The tanh of the mean, or a sample.
     fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.core.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
-        let a = if deterministic {
-            self.actor.mode(&s)?
-        } else {
-            let eps = noise(
-                &mut self.core.rng,
-                rows,
-                self.core.act_dim,
-                &self.core.device,
-            )?;
-            self.actor.sample(&s, &eps)?.action
-        };
+        let (_, a) = self.states_and_actions(obs, deterministic)?;
         Ok(a.flatten_all()?.to_vec1()?)
+    }
+
+    fn backup_values(&mut self, obs: &[f32]) -> Result<Option<Vec<f32>>> {
+        let (s, a) = self.states_and_actions(obs, false)?;
+        Ok(Some(self.target_min(&s, &a)?.to_vec1()?))
     }
 
     fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {

@@ -22,19 +22,23 @@ impl Cql {
         logp2: &Tensor,
         alpha: &Tensor,
     ) -> Result<Tensor> {
-        // Both target critics as one host pass where possible.
-        let x = Tensor::cat(&[&batch.next_obs, a2], 1)?;
-        let targets = [&self.critic.target[0], &self.critic.target[1]];
-        let q = match host_forward(&targets, &x, &mut self.target_tape)? {
-            Some(q) => [q.get(0)?.squeeze(1)?, q.get(1)?.squeeze(1)?],
-            None => self.critic.targets(&batch.next_obs, a2)?,
-        };
-        let mut q_next_t = TwinCritic::mix(&q, 1.0)?;
+        let mut q_next_t = self.target_min(&batch.next_obs, a2)?;
         if self.config.backup_entropy {
             q_next_t = (q_next_t - logp2.broadcast_mul(alpha)?)?;
         }
         let not_done = (batch.dones.neg()? + 1.0)?;
         Ok((&batch.rewards + ((not_done * q_next_t)? * self.config.gamma)?)?.detach())
+    }
+
+    /// min(Q̄1, Q̄2)(s, a) of the target critics, both as one host pass where possible.
+    pub(super) fn target_min(&mut self, s: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let x = Tensor::cat(&[s, a], 1)?;
+        let targets = [&self.critic.target[0], &self.critic.target[1]];
+        let q = match host_forward(&targets, &x, &mut self.target_tape)? {
+            Some(q) => [q.get(0)?.squeeze(1)?, q.get(1)?.squeeze(1)?],
+            None => self.critic.targets(s, a)?,
+        };
+        TwinCritic::mix(&q, 1.0)
     }
 
     /// The critic step without the conservative term: SAC's (Haarnoja et al. 2018), what

@@ -353,19 +353,55 @@ impl BenchOptions {
                 },
             )?)?;
         }
-        for (name, hidden) in [
-            ("cql_updates_per_s", vec![256usize; 3]),
-            ("cql_updates_per_s/2x128", vec![128; 2]),
+        if want("mopo_rollout_transitions_per_s") {
+            // MOPO's rollouts at 10 000 starts × h = 5 on hopper dimensions: the untrained
+            // paper-size ensemble with its penalty (every member runs), a SAC actor acting.
+            let ds = bench_data(&mut rng, 10_000, false);
+            let fm = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 1, dev)?;
+            let model = cobimo_rollout::PenalisedModel {
+                ensemble: &fm,
+                coef: 0.5,
+            };
+            let sac = cobimo_cql::CqlConfig {
+                hidden: vec![256; 2],
+                cql_weight: 0.0,
+                ..Default::default()
+            };
+            let mut actor = cobimo_cql::Cql::new(OBS, ACT, &sac, 0, dev)?;
+            let mut act = |o: &[f32]| actor.act(o, false).map_err(|e| e.to_string());
+            let (starts, horizon) = (10_000, 5);
+            figures.push(measure(
+                dev,
+                "mopo_rollout_transitions_per_s",
+                "transitions/s",
+                (starts * horizon) as f64,
+                r.min(3),
+                || {
+                    let mut g = ChaCha8Rng::seed_from_u64(0);
+                    let nt = cobimo_env::NeverTerminal;
+                    cobimo_rollout::policy_rollouts(
+                        &ds, starts, horizon, &model, &mut act, &nt, &mut g,
+                    )?;
+                    Ok(())
+                },
+            )?)?;
+        }
+        for (name, hidden, cql_weight) in [
+            ("cql_updates_per_s", vec![256usize; 3], 5.0),
+            ("cql_updates_per_s/2x128", vec![128; 2], 5.0),
+            ("sac_updates_per_s", vec![256; 2], 0.0),
         ] {
             if !want(name) {
                 continue;
             }
             // One CQL update at batch 256 on hopper dimensions (CORL's and OfflineRL-Kit's
-            // benchmark shape is 3 × 256).
+            // benchmark shape is 3 × 256); SAC (MOPO's and MOBILE's learner) as
+            // OfflineRL-Kit's, 2 × 256.
             let ds = bench_data(&mut rng, 10_000, true);
             let sampler = cobimo_cql::UnionSampler::new(&ds, None, None, dev)?;
             let cfg = cobimo_cql::CqlConfig {
                 hidden,
+                cql_weight,
                 ..Default::default()
             };
             let mut cql = cobimo_cql::Cql::new(OBS, ACT, &cfg, 0, dev)?;

@@ -14,11 +14,14 @@ use crate::stats::{self, mean_std};
 use crate::sweep::{RunResult, RunStatus, read_results, read_sweep, sweep_dir};
 
 /// The variants in the paper's column order, with the paper's names.
-pub(super) const VARIANTS: [(&str, &str); 5] = [
+pub(super) const VARIANTS: [(&str, &str); 8] = [
     ("cobimo", "COBiMO"),
     ("bimo", "BiMO (no selection)"),
     ("backward-only", "backward-only (COBiMO-fwd)"),
     ("forward-only", "forward-only (COBiMO-bwd)"),
+    ("mopo", "MOPO"),
+    ("mobile", "MOBILE"),
+    ("combo", "COMBO"),
     ("none", "learner on D alone"),
 ];
 
@@ -26,9 +29,12 @@ pub(super) fn text(v: &Value) -> String {
     v.as_str().map_or(v.to_string(), String::from)
 }
 
-/// The variant of a run: its `variant` axis, else the base config's; a `learner.real_ratio`
-/// axis makes its own column ("cobimo, real 0.5").
+/// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
+/// config's; a `learner.real_ratio` axis makes its own column ("cobimo, real 0.5").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
+    if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
+        return m;
+    }
     let v = r
         .axes
         .get("variant")
@@ -67,6 +73,7 @@ fn row_of(r: &RunResult, base_dataset: &str) -> String {
                 k.as_str(),
                 "seed"
                     | "variant"
+                    | "method"
                     | "rollout.variant"
                     | "rollout.k1"
                     | "rollout.k2"
@@ -115,7 +122,9 @@ impl Grouped {
                 None => "dataset".into(),
             },
         };
-        let base_variant = if cfg.use_buffer {
+        let base_variant = if cfg.method.is_model_based() {
+            cfg.method.as_str().to_string()
+        } else if cfg.use_buffer {
             cfg.rollout.variant.as_str().to_string()
         } else {
             "none".into()

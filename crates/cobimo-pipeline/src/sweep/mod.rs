@@ -18,7 +18,8 @@
 //! ```
 //!
 //! `seed` sets the run seed; `variant` sets `rollout.variant`, or with `none` trains the
-//! learner on D alone (then the `rollout.*` axes do not apply and such runs are one run);
+//! learner on D alone, or with `mopo` / `mobile` / `combo` sets `method` (then the `rollout.*` axes do
+//! not apply and such runs are one run);
 //! any other axis is a dot path of the run config (`learner.algo`, `data.collect.env`, …).
 
 pub mod local;
@@ -165,8 +166,16 @@ fn interleave_upstream(points: Vec<RunPoint>, jobs: usize) -> VecDeque<RunPoint>
 
 /// Whether a point trains on D alone (then its `rollout.*` and `learner.real_ratio` values
 /// do not apply).
+/// A point without COBiMO's buffer: the learner alone (`none`) or a model-based method
+/// (`mopo`, `mobile`, `combo`), whose rollouts are its own.
 fn without_buffer(axes: &BTreeMap<String, Value>) -> bool {
-    axes.get("variant").and_then(Value::as_str) == Some("none")
+    matches!(
+        axes.get("variant").and_then(Value::as_str),
+        Some("none" | "mopo" | "mobile" | "combo")
+    ) || axes
+        .get("method")
+        .and_then(Value::as_str)
+        .is_some_and(|m| m != "cobimo")
 }
 
 /// Every combination of the axes of each grid, in a stable order; `variant = none` points
@@ -228,6 +237,9 @@ pub fn run_args(sweep: &SweepFile, point: &RunPoint) -> Vec<String> {
         match k.as_str() {
             "seed" => args.extend(["--seed".into(), v.to_string()]),
             "variant" if v == "none" => args.extend(["--set".into(), "use_buffer=false".into()]),
+            "variant" if matches!(v.as_str(), Some("mopo" | "mobile" | "combo")) => {
+                args.extend(["--set".into(), format!("method={v}")])
+            }
             "variant" => args.extend(["--set".into(), format!("rollout.variant={v}")]),
             _ if v == "-" => {}
             _ => args.extend(["--set".into(), format!("{k}={v}")]),
