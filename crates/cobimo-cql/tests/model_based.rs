@@ -205,3 +205,49 @@ fn an_update_time_penalty_sees_and_lowers_only_the_model_rows() {
         assert_eq!(v["model_penalty"], 2.0, "{line}");
     }
 }
+
+#[test]
+fn combo_takes_half_its_batch_from_the_model_and_penalises_those_states_too() {
+    // D's states are 0, the FIFO's 5: at real ratio 0.5 the batch's first half is D's, the
+    // second the model's (COMBO's mix).
+    let ds = bandit(30);
+    let mut model = Dataset::empty(ds.meta.clone());
+    for _ in 0..8 {
+        model.push(&[5.0], &[0.5], 0.0, &[5.0], true, false);
+    }
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let mut rng: rand_chacha::ChaCha8Rng = rand::SeedableRng::seed_from_u64(0);
+    let batch = sampler
+        .with_model(&model, 0.5)
+        .unwrap()
+        .sample(20, &mut rng)
+        .unwrap();
+    let obs: Vec<f32> = batch.obs.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!((&obs[..10], &obs[10..]), (&[0.0; 10][..], &[5.0; 10][..]));
+    assert_eq!(batch.model_fraction, 0.5);
+    // CQL(H)'s penalty over that mixed batch (one action per group, temperature 1): each
+    // real state's three values are 0, each model state's 2, so the log-sum-exp is ln 3 at
+    // a real state and 2 + ln 3 at a model state; the data actions are valued 0 everywhere.
+    // Penalty = mean(ln 3, ln 3, 2 + ln 3, 2 + ln 3) − 0 = 1 + ln 3: the model states are
+    // pushed down as much as the real ones.
+    let t = |v: [f32; 4]| candle_core::Tensor::new(&v, &Device::Cpu).unwrap();
+    let col = |v: [f32; 4]| t(v).reshape((4, 1)).unwrap();
+    let zero = col([0.0; 4]);
+    let q = col([0.0, 0.0, 2.0, 2.0]);
+    let p = cobimo_cql::cql_penalty(
+        &cobimo_cql::PenaltyInputs {
+            q_data: &t([0.0; 4]),
+            q_rand: &q,
+            log_uniform: 0.0,
+            q_next: &q,
+            logp_next: &zero,
+            q_curr: &q,
+            logp_curr: &zero,
+        },
+        1.0,
+    )
+    .unwrap()
+    .to_scalar::<f32>()
+    .unwrap();
+    assert!((p - (1.0 + 3f32.ln())).abs() < 1e-5, "{p}");
+}

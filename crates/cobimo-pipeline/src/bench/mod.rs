@@ -316,12 +316,13 @@ impl BenchOptions {
         }
         if want("rollout_transitions_per_s") {
             // Algorithm 4 at B = 10 000 starts, C = 5, k1 = k2 = 5, hopper dimensions, with
-            // untrained paper-size ensembles and CVAEs (the cost does not depend on training).
+            // untrained paper-size ensembles and CVAEs after one step (the cost does not depend
+            // on training).
             let ds = bench_data(&mut rng, 10_000, false);
             let fm = Ensemble::new(OBS, ACT, Direction::Forward, &paper, 1, dev)?;
             let bm = Ensemble::new(OBS, ACT, Direction::Backward, &paper, 2, dev)?;
             let cfg = CvaeConfig {
-                iterations: 0,
+                iterations: 1,
                 ..Default::default()
             };
             let fp = Cvae::train(&ds, Direction::Forward, &cfg, 3, dev)?;
