@@ -184,6 +184,24 @@ def ensemble_step(model, s, a, elites):
     return s + out[:, :OBS], out[:, OBS]
 
 
+def mopo_rollout(model, policy, starts, horizon, elites, coef=0.5):
+    """MOPO's rollouts as OfflineRL-Kit's `EnsembleDynamics.step` makes them: every member
+    on every row, each row's sample from a random elite, the reward lowered by coef times the
+    largest member's std norm."""
+    s = starts
+    for _ in range(horizon):
+        a, _ = policy(s)
+        x = torch.cat([s, a], 1).unsqueeze(0).expand(model.w[0].shape[0], -1, -1)
+        mean, lv = model(x)
+        std = torch.exp(0.5 * lv)
+        samples = mean + torch.randn_like(mean) * std
+        pick = elites[torch.randint(len(elites), (s.shape[0],))]
+        out = samples[pick, torch.arange(s.shape[0])]
+        _reward = out[:, OBS] - coef * std.norm(dim=2).amax(0)
+        s = s + out[:, :OBS]
+    return s
+
+
 def cobimo_rollout(fm, bm, fp, bp, starts, c, k1, k2, elites):
     """Algorithm 4: C candidates per start and direction, the least reconstruction error
     kept, both sides joined at the start. Returns the joined states."""
@@ -656,6 +674,17 @@ def main():
             with torch.no_grad():
                 cobimo_rollout(fm, bm, fp, bp, starts, c, k1, k2, elites)
         figs.append(measure("rollout_transitions_per_s", "transitions/s", queries, min(r, 3), work))
+
+    if want("mopo_rollout_transitions_per_s"):
+        fm, sac = Ensemble(e, OBS + ACT, OBS + 1), SacKit(OBS, ACT)
+        starts = torch.rand(10_000, OBS) * 2 - 1
+        elites = torch.arange(5)
+
+        def work():
+            with torch.no_grad():
+                mopo_rollout(fm, sac.policy, starts, 5, elites)
+        figs.append(measure("mopo_rollout_transitions_per_s", "transitions/s", 10_000 * 5,
+                            min(r, 3), work))
 
     for name, hidden in (("cql_updates_per_s", (256, 256, 256)),
                          ("cql_updates_per_s/2x128", (128, 128))):
