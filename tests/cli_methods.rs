@@ -56,6 +56,13 @@ fn the_methods_run_on_the_cached_forward_ensemble() {
         // Same seed, same policy: the second run makes nothing.
         assert_eq!(keys(&run(method)), k, "{method}: a second run moved a key");
     }
+    // The run folders say which method trained each policy.
+    let table = stdout(&in_store(s, &["runs", "ls"]));
+    for label in ["mopo (sac)", "mobile (sac)", "combo (cql)"] {
+        assert!(table.contains(label), "{table}");
+    }
+    let ls = stdout(&in_store(s, &["runs", "ls", "--json"]));
+    assert!(ls.contains(r#""method":"mobile""#), "{ls}");
     // MOPO's SAC is CQL without its penalty; another λ is another policy.
     let o = in_store(
         s,

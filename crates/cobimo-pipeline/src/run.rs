@@ -20,7 +20,7 @@ use crate::artifacts::{
 use crate::buffer::{ComponentArtifacts, buffer_from, buffer_spec};
 use crate::components::{cvae_spec, dynamics_spec, train_cvae, train_dynamics};
 use crate::config::RunConfig;
-use crate::model_based::Resolved;
+use crate::model_based::{Method, Resolved};
 use crate::policy::{ModelData, check_env_dims, learn, model_based_spec, policy_spec};
 use crate::recipe::{DatasetKind, behaviour_spec, make_behaviour, make_recipe, recipe_spec};
 
@@ -385,6 +385,10 @@ pub struct RunSummary {
     pub best_score: Option<f64>,
     /// Stage name → artifact key.
     pub keys: BTreeMap<String, String>,
+    /// COBiMO or the model-based baseline the run trained (`cobimo` in run folders from
+    /// before the field).
+    #[serde(default)]
+    pub method: Method,
     pub policy: String,
     #[serde(rename = "return")]
     pub mean_return: Option<f64>,
@@ -392,6 +396,18 @@ pub struct RunSummary {
     pub score_std: Option<f64>,
     /// Stage name → the seconds its making took (when it was made, for cached stages too).
     pub stage_seconds: BTreeMap<String, f64>,
+}
+
+impl RunSummary {
+    /// What trained the policy, for tables: the learner (`cql`, `td3bc`, …) for COBiMO, else
+    /// the method and its learner (`mopo (sac)`, `combo (cql)`).
+    pub fn learner_label(&self) -> String {
+        match self.method {
+            Method::Cobimo => self.algo.to_string(),
+            Method::Mopo | Method::Mobile => format!("{} (sac)", self.method.as_str()),
+            Method::Combo => format!("{} ({})", self.method.as_str(), self.algo),
+        }
+    }
 }
 
 /// One stage of a finished run: its artifact, and whether this run made it.
@@ -458,6 +474,7 @@ pub fn run(store: &Store, cfg: &RunConfig) -> anyhow::Result<Finished> {
     let m = &policy.manifest.metrics;
     let summary = RunSummary {
         algo: cfg.learner.algo,
+        method: cfg.method,
         best_score: m["best_score"].as_f64(),
         keys: records
             .iter()

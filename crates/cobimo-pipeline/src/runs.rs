@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::config::RunConfig;
+use crate::model_based::Method;
 use crate::run::{Finished, RunSummary};
 
 /// The run's record inside its folder.
@@ -53,13 +54,30 @@ pub fn runs_beside(store: &Path) -> PathBuf {
     store.parent().unwrap_or(Path::new(".")).join("runs")
 }
 
-/// `<config stem>-s<seed>-<UTC date>-<time>`, e.g. `quickstart-s0-20261215-134207`.
-pub fn default_name(config: &Path, seed: u64, at: SystemTime) -> String {
+/// `<config stem>[-<method>]-s<seed>-<UTC date>-<time>`, e.g. `quickstart-s0-20261215-134207`
+/// or `quickstart-mopo-s0-20261215-134207` (the method named where it is not COBiMO).
+pub fn default_name(config: &Path, method: Method, seed: u64, at: SystemTime) -> String {
     let stem = config
         .file_stem()
         .map_or_else(|| "run".to_string(), |s| s.to_string_lossy().to_string());
     let secs = at.duration_since(UNIX_EPOCH).map_or(0, |d| d.as_secs());
-    format!("{stem}-s{seed}-{}", utc_stamp(secs))
+    let method = match method {
+        Method::Cobimo => String::new(),
+        m => format!("-{}", m.as_str()),
+    };
+    format!("{stem}{method}-s{seed}-{}", utc_stamp(secs))
+}
+
+/// `name`, or where a folder of that name is already in `runs` (two runs ending within one
+/// second), `name-2`, `name-3`, …: a default name never replaces an earlier run.
+pub fn unused_name(runs: &Path, name: String) -> String {
+    if !runs.join(&name).exists() {
+        return name;
+    }
+    (2..)
+        .map(|n| format!("{name}-{n}"))
+        .find(|n| !runs.join(n).exists())
+        .expect("some suffix is free")
 }
 
 /// `YYYYmmdd-HHMMSS` of a Unix time, in UTC (the civil calendar from days since 1970).
@@ -258,12 +276,21 @@ mod tests {
         // 2000-02-29 12:34:56 (a leap day) and 2026-12-15 13:42:07.
         assert_eq!(utc_stamp(951_827_696), "20000229-123456");
         assert_eq!(utc_stamp(1_797_342_127), "20261215-134207");
-        let name = default_name(
-            Path::new("experiments/quickstart.toml"),
-            3,
-            UNIX_EPOCH + std::time::Duration::from_secs(0),
-        );
+        let at = UNIX_EPOCH + std::time::Duration::from_secs(0);
+        let config = Path::new("experiments/quickstart.toml");
+        let name = default_name(config, Method::Cobimo, 3, at);
         assert_eq!(name, "quickstart-s3-19700101-000000");
+        let name = default_name(config, Method::Mopo, 3, at);
+        assert_eq!(name, "quickstart-mopo-s3-19700101-000000");
+    }
+
+    #[test]
+    fn a_default_name_never_takes_an_existing_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        assert_eq!(unused_name(dir.path(), "a".into()), "a");
+        std::fs::create_dir(dir.path().join("a")).unwrap();
+        std::fs::create_dir(dir.path().join("a-2")).unwrap();
+        assert_eq!(unused_name(dir.path(), "a".into()), "a-3");
     }
 
     #[test]

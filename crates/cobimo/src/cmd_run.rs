@@ -6,7 +6,7 @@ use std::process::ExitCode;
 use cobimo_pipeline::config::load_config;
 use cobimo_pipeline::policy::eval_line;
 use cobimo_pipeline::run::{final_eval, plan, run};
-use cobimo_pipeline::runs::{default_name, runs_beside, write_run_folder};
+use cobimo_pipeline::runs::{default_name, runs_beside, unused_name, write_run_folder};
 use cobimo_store::Store;
 use serde_json::json;
 
@@ -94,10 +94,10 @@ impl RunCmd {
             cobimo_store::write_atomic(path, |f| std::io::Write::write_all(f, text.as_bytes()))?;
         }
         let runs = self.runs.clone().unwrap_or_else(|| runs_beside(root));
-        let name = self
-            .name
-            .clone()
-            .unwrap_or_else(|| default_name(&self.config, cfg.seed, std::time::SystemTime::now()));
+        let name = self.name.clone().unwrap_or_else(|| {
+            let at = std::time::SystemTime::now();
+            unused_name(&runs, default_name(&self.config, cfg.method, cfg.seed, at))
+        });
         let folder = write_run_folder(&runs, &name, &self.config, &cfg, &finished)?;
         eprintln!("run folder: {}", folder.display());
         let s = &finished.summary;

@@ -9,7 +9,8 @@ use cobimo_pipeline::runs::{list_runs, runs_beside};
 
 #[derive(Subcommand)]
 pub enum RunsCmd {
-    /// List the run folders, oldest first: name, learner, final score, policy key.
+    /// List the run folders, oldest first: name, learner (and method), final score, policy
+    /// key.
     #[command(after_help = "Examples:
   cobimo runs ls
   cobimo runs ls --runs sweeps/ablation-pointmaze/runs --json")]
@@ -33,8 +34,8 @@ impl RunsCmd {
             return Ok(ExitCode::SUCCESS);
         }
         println!(
-            "{:<40} {:<6} {:>16} {:>8}  policy",
-            "name", "algo", "score", "best"
+            "{:<40} {:<12} {:>16} {:>8}  policy",
+            "name", "learner", "score", "best"
         );
         for r in &list {
             let s = &r.summary;
@@ -46,9 +47,9 @@ impl RunsCmd {
             let best = s.best_score.map_or("–".into(), |b| format!("{b:.2}"));
             let key = s.policy.get(..12).unwrap_or(&s.policy);
             println!(
-                "{:<40} {:<6} {score:>16} {best:>8}  {key}",
+                "{:<40} {:<12} {score:>16} {best:>8}  {key}",
                 r.name,
-                s.algo.as_str()
+                s.learner_label()
             );
         }
         if list.is_empty() {
