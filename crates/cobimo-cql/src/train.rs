@@ -150,10 +150,9 @@ fn run(
     }
     let (mut t0, mut last) = (Instant::now(), learner.steps());
     let mut bar = cobimo_nn::Progress::new(cfg.steps, learner.steps());
-    let mut penalised = None;
     while learner.steps() < cfg.steps {
-        let batch = match rollouts.as_deref_mut() {
-            None => sampler.sample(learner.batch_size(), learner.rng())?,
+        let (batch, penalty) = match rollouts.as_deref_mut() {
+            None => (sampler.sample(learner.batch_size(), learner.rng())?, None),
             Some(r) => {
                 let step = learner.steps();
                 if step % r.every == 0 {
@@ -164,14 +163,15 @@ fn run(
                 let mut batch = sampler
                     .with_model(&r.fifo.rows, r.real_ratio)?
                     .sample(learner.batch_size(), learner.rng())?;
-                if let Some(p) = r.penalty.as_mut() {
-                    penalised = Some(penalise(&mut batch, r.real_ratio, p, learner.as_mut())?);
-                }
-                batch
+                let penalty = match r.penalty.as_mut() {
+                    Some(p) => Some(penalise(&mut batch, r.real_ratio, p, learner.as_mut())?),
+                    None => None,
+                };
+                (batch, penalty)
             }
         };
         let mut m = learner.update(&batch)?;
-        if let Some(p) = penalised.take() {
+        if let Some(p) = penalty {
             m.insert("model_penalty".into(), p);
         }
         let step = learner.steps();

@@ -555,3 +555,42 @@ fn policy_rollouts_refuse_settings_that_cannot_run() {
             .unwrap_err();
     assert!(e.to_string().contains("rollout policy: no actor"), "{e}");
 }
+
+#[test]
+fn mopo_lowers_each_reward_by_lambda_times_the_ensembles_uncertainty() {
+    // An untrained ensemble: the same generator gives the same elite and noise per row for
+    // any λ, so the states agree and the rewards differ by exactly (λ₂ − λ₁)·u(s, a).
+    let ens = cobimo_models::Ensemble::new(
+        2,
+        1,
+        cobimo_data::Direction::Forward,
+        &cobimo_models::EnsembleConfig::default(),
+        0,
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let (s, a) = ([0.1f32, -0.2, 0.5, 0.3, -1.0, 0.0], [0.4f32, -0.7, 0.1]);
+    let u = cobimo_rollout::mopo_uncertainty(&ens.predict(&s, &a).unwrap());
+    let draw = |coef: f32| {
+        let model = cobimo_rollout::PenalisedModel {
+            ensemble: &ens,
+            coef,
+        };
+        let mut rng = rand::SeedableRng::seed_from_u64(9);
+        Dynamics::sample(&model, &s, &a, &mut rng).unwrap()
+    };
+    let (low, high) = (draw(0.5), draw(2.0));
+    assert_eq!(low.states, high.states);
+    assert_eq!(low.members, high.members);
+    assert!(low.members.iter().all(|m| ens.elites.contains(m)));
+    assert_eq!(u.len(), 3);
+    for (i, u) in u.iter().enumerate() {
+        assert!(*u > 0.0);
+        let d = low.rewards[i] - high.rewards[i];
+        assert!(
+            (d - 1.5 * u).abs() < 1e-5,
+            "row {i}: {d} against {}",
+            1.5 * u
+        );
+    }
+}
