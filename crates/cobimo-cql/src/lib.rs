@@ -60,7 +60,7 @@ pub use acting::{ActingGraph, DenseLayer};
 pub use bc::{Bc, BcConfig, BcPolicy};
 pub use bcq::{Bcq, BcqConfig};
 pub use bear::{Bear, BearConfig, MmdKernel, mmd};
-pub use cql::{Cql, CqlConfig, PenaltyInputs, cql_penalty, lagrange_loss};
+pub use cql::{CosineLr, Cql, CqlConfig, PenaltyInputs, cql_penalty, lagrange_loss};
 pub use error::{LearnError, Result};
 pub use iql::{Iql, IqlConfig, IqlPolicy, advantage_weights, expectile_loss};
 pub use learner::{Algo, LearnerCore, LearnerState, Metrics, OfflineLearner};

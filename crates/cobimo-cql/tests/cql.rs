@@ -301,3 +301,41 @@ fn behaviour_cloning_warm_up_keeps_the_actor_on_the_data() {
         "SAC's actor {b} should leave the data, warm-up {a}"
     );
 }
+
+#[test]
+fn cosine_schedule_anneals_the_actor_and_then_holds_it() {
+    // Two epochs of three updates: the actor's rate runs 1e-3 (updates 0–2), 5e-4 (3–5),
+    // then 0, where the actor stops moving while the critics go on learning.
+    let cfg = CqlConfig {
+        actor_lr_cosine: Some(cobimo_cql::CosineLr {
+            epochs: 2,
+            epoch_updates: 3,
+        }),
+        ..small()
+    };
+    let ds = bandit(500);
+    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    let mut cql = Cql::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
+    let mut rates = Vec::new();
+    let (mut acts, mut qs) = (Vec::new(), Vec::new());
+    for _ in 0..9 {
+        let b = sampler.sample(cfg.batch_size, cql.rng()).unwrap();
+        cql.update(&b).unwrap();
+        let state = cql.state();
+        let (_, actor) = state
+            .optimisers
+            .into_iter()
+            .find(|(name, _)| *name == "actor")
+            .unwrap();
+        rates.push(actor.lr);
+        acts.push(cql.act(&[0.3], true).unwrap()[0]);
+        qs.push(cql.q_values(&[0.3], &[0.1]).unwrap()[0]);
+    }
+    let want = [1e-3, 1e-3, 1e-3, 5e-4, 5e-4, 5e-4, 0.0, 0.0, 0.0];
+    for (got, want) in rates.iter().zip(want) {
+        assert!((got - want).abs() < 1e-15, "rates {rates:?}");
+    }
+    assert_ne!(acts[4], acts[5], "the actor moves at half its rate");
+    assert_eq!(acts[5..], [acts[5]; 4], "at rate 0 the actor holds");
+    assert_ne!(qs[7], qs[8], "the critics keep learning");
+}

@@ -363,17 +363,37 @@ mod tests {
         let sac = method_learner(&r, &LearnerConfig::default()).unwrap();
         assert_eq!(sac.cql.cql_weight, 0.0);
         assert!(sac.cql.backup_entropy, "MOPO's SAC backs up the entropy");
+        // The actor anneals over the run's epochs of 1000 updates (2500 steps: 3 epochs).
+        let short = LearnerConfig {
+            steps: 2500,
+            ..Default::default()
+        };
+        let annealed = method_learner(&r, &short).unwrap().cql.actor_lr_cosine;
+        assert_eq!(
+            annealed,
+            Some(cobimo_cql::CosineLr {
+                epochs: 3,
+                epoch_updates: 1000
+            })
+        );
+        let mut own = short.clone();
+        own.cql.actor_lr_cosine = Some(cobimo_cql::CosineLr {
+            epochs: 7,
+            epoch_updates: 10,
+        });
+        assert_eq!(
+            method_learner(&r, &own).unwrap().cql.actor_lr_cosine,
+            own.cql.actor_lr_cosine,
+            "a schedule the config gives is kept"
+        );
         let m = Resolved::new(Method::Mobile, &all, "t").unwrap();
         let sac = method_learner(&m, &LearnerConfig::default()).unwrap();
         assert_eq!((sac.cql.cql_weight, sac.cql.backup_entropy), (0.0, false));
+        assert!(sac.cql.actor_lr_cosine.is_some());
         let c = Resolved::new(Method::Combo, &all, "t").unwrap();
-        assert_eq!(
-            method_learner(&c, &LearnerConfig::default())
-                .unwrap()
-                .cql
-                .cql_weight,
-            5.0
-        );
+        let combo = method_learner(&c, &LearnerConfig::default()).unwrap().cql;
+        assert_eq!(combo.cql_weight, 5.0);
+        assert_eq!(combo.actor_lr_cosine, None, "COMBO's actor keeps its rate");
         let bc = LearnerConfig {
             algo: Algo::Bc,
             ..Default::default()

@@ -8,8 +8,8 @@ use candle_core::Device;
 use anyhow::{Context, bail};
 use cobimo_check::{Validate, rule};
 use cobimo_cql::{
-    Algo, AlgoConfig, BcConfig, BcqConfig, BearConfig, CqlConfig, EvalPoint, IqlConfig, LoopConfig,
-    OfflineLearner, PeriodicRollouts, Td3BcConfig, UnionSampler,
+    Algo, AlgoConfig, BcConfig, BcqConfig, BearConfig, CosineLr, CqlConfig, EvalPoint, IqlConfig,
+    LoopConfig, OfflineLearner, PeriodicRollouts, Td3BcConfig, UnionSampler,
 };
 use cobimo_eval::Evaluation;
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
@@ -173,8 +173,14 @@ pub fn check_env_dims(env: &str, obs_dim: usize, act_dim: usize) -> anyhow::Resu
     }
 }
 
+/// OfflineRL-Kit's `step_per_epoch`: the updates of one epoch of MOPO's and MOBILE's actor
+/// schedule.
+pub const EPOCH_UPDATES: usize = 1000;
+
 /// The learner the method trains: CQL as configured (COMBO), or SAC — CQL with the
-/// conservative weight 0 and no Lagrange tuning (MOPO, MOBILE). Each needs `algo = "cql"`.
+/// conservative weight 0 and no Lagrange tuning, its actor's learning rate annealed by a
+/// cosine over the run's epochs unless `learner.cql.actor_lr_cosine` says otherwise
+/// (MOPO, MOBILE). Each needs `algo = "cql"`.
 pub fn method_learner(method: &Resolved, cfg: &LearnerConfig) -> anyhow::Result<LearnerConfig> {
     if cfg.algo != Algo::Cql {
         anyhow::bail!(
@@ -188,6 +194,13 @@ pub fn method_learner(method: &Resolved, cfg: &LearnerConfig) -> anyhow::Result<
     if matches!(method.method, Method::Mopo | Method::Mobile) {
         out.cql.cql_weight = 0.0;
         out.cql.with_lagrange = false;
+        // OfflineRL-Kit anneals their actors over the run's epochs of 1000 updates.
+        if out.cql.actor_lr_cosine.is_none() {
+            out.cql.actor_lr_cosine = Some(CosineLr {
+                epochs: cfg.steps.div_ceil(EPOCH_UPDATES).max(1) as u64,
+                epoch_updates: EPOCH_UPDATES as u64,
+            });
+        }
     }
     // MOBILE's critics back up without the entropy term (`deterministic_backup=True`).
     if method.method == Method::Mobile {

@@ -63,6 +63,13 @@ pub struct CqlConfig {
     #[serde(skip_serializing_if = "is_zero")]
     #[garde(skip)]
     pub policy_eval_start: u64,
+    /// None — the actor's learning rate stays `actor_lr`. Set, it anneals from `actor_lr`
+    /// to 0 along a cosine, held within each epoch (PyTorch's `CosineAnnealingLR` stepped
+    /// once per epoch, as OfflineRL-Kit's `run_mopo.py` and `run_mobile.py` anneal the
+    /// actor of MOPO and MOBILE). Left out of the key while unset.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[garde(dive)]
+    pub actor_lr_cosine: Option<CosineLr>,
     /// Actions are `max_action · tanh(u)`; none means 1 in every dimension (D4RL's bounds).
     #[garde(inner(inner(custom(rule::positive))))]
     pub max_action: Option<Vec<f32>>,
@@ -94,12 +101,59 @@ impl Default for CqlConfig {
             alpha: 0.2,
             backup_entropy: true,
             policy_eval_start: 0,
+            actor_lr_cosine: None,
             max_action: None,
             unbatched: false,
         }
     }
 }
 
+/// A cosine learning-rate schedule over whole epochs: during epoch e (updates
+/// e·`epoch_updates` to (e + 1)·`epoch_updates` − 1) the rate is
+/// lr₀ · (1 + cos(π · min(e, `epochs`) / `epochs`)) / 2, PyTorch's `CosineAnnealingLR` with
+/// `T_max = epochs` and `eta_min = 0`, stepped after every epoch.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
+#[serde(deny_unknown_fields)]
+pub struct CosineLr {
+    /// Epochs from lr₀ to 0 (`T_max`; OfflineRL-Kit: the run's epoch count).
+    #[garde(custom(rule::at_least(1)))]
+    pub epochs: u64,
+    /// Updates per epoch (OfflineRL-Kit's `step_per_epoch`, 1000).
+    #[garde(custom(rule::at_least(1)))]
+    pub epoch_updates: u64,
+}
+
+impl CosineLr {
+    /// The rate at update `step` (0-based) for a starting rate `lr0`.
+    pub fn rate(&self, lr0: f64, step: u64) -> f64 {
+        let e = (step / self.epoch_updates).min(self.epochs) as f64;
+        lr0 * 0.5 * (1.0 + (std::f64::consts::PI * e / self.epochs as f64).cos())
+    }
+}
+
 fn is_zero(n: &u64) -> bool {
     *n == 0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cosine_rate_is_pytorchs_cosine_annealing_per_epoch() {
+        // CosineAnnealingLR(T_max = 4) from lr 1: epochs 0..=4 run at 1, (1 + cos π/4)/2,
+        // 1/2, (1 + cos 3π/4)/2 and 0; past T_max the rate stays 0 here.
+        let s = CosineLr {
+            epochs: 4,
+            epoch_updates: 10,
+        };
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let want = [1.0, (1.0 + h) / 2.0, 0.5, (1.0 - h) / 2.0, 0.0, 0.0];
+        for (e, w) in want.iter().enumerate() {
+            for step in [10 * e as u64, 10 * e as u64 + 9] {
+                assert!((s.rate(1.0, step) - w).abs() < 1e-12, "step {step}");
+            }
+        }
+        assert!((s.rate(3e-4, 20) - 1.5e-4).abs() < 1e-15);
+    }
 }

@@ -19,7 +19,7 @@ mod host;
 mod penalty;
 mod update;
 
-pub use config::CqlConfig;
+pub use config::{CosineLr, CqlConfig};
 pub use penalty::{PenaltyInputs, cql_penalty, lagrange_loss};
 
 use candle_core::{Device, Tensor, Var};

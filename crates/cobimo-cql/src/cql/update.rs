@@ -87,6 +87,9 @@ impl Cql {
         let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
         let alpha = self.alpha()?.detach();
         let warm_up = self.core.steps < cfg.policy_eval_start;
+        if let Some(schedule) = &cfg.actor_lr_cosine {
+            self.actor_opt.lr = schedule.rate(cfg.actor_lr, self.core.steps);
+        }
         let host = if cfg.unbatched || warm_up {
             None
         } else {
