@@ -15,7 +15,7 @@ use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
     rows_of,
 };
-use crate::nets::{noise, scalar, sizes};
+use crate::nets::{scalar, sizes};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema)]
@@ -158,12 +158,7 @@ impl OfflineLearner for Bc {
         let a = match (deterministic, log_std) {
             (false, Some(l)) => {
                 let m = Tensor::from_slice(&self.max_action, self.core.act_dim, &self.core.device)?;
-                let eps = noise(
-                    &mut self.core.rng,
-                    rows,
-                    self.core.act_dim,
-                    &self.core.device,
-                )?;
+                let eps = self.core.noise(rows, self.core.act_dim)?;
                 (mean + (l.exp()? * eps)?)?
                     .broadcast_maximum(&m.neg()?)?
                     .broadcast_minimum(&m)?

@@ -27,7 +27,7 @@ use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
     rows_of,
 };
-use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar, sizes};
+use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, repeat_rows, scalar, sizes};
 use crate::sampler::Batch;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
@@ -222,7 +222,7 @@ impl Bcq {
         let [t_target, t_critic, t_actor] = &mut tapes;
         let mut metrics = Metrics::new();
 
-        let eps = host_values(&noise(&mut self.core.rng, b, ld, &self.core.device)?)?;
+        let eps = host_values(&self.core.noise(b, ld)?)?;
         let vae = self
             .vae
             .host_step(s, a, &eps, cfg.kl_weight as f32, &mut self.vae_tapes)
@@ -354,12 +354,7 @@ impl Bcq {
         let (s, a) = (&batch.obs, &batch.actions);
         let mut metrics = Metrics::new();
 
-        let eps = noise(
-            &mut self.core.rng,
-            b,
-            self.vae.latent_dim,
-            &self.core.device,
-        )?;
+        let eps = self.core.noise(b, self.vae.latent_dim)?;
         let (rec, kl) = self.vae.losses(s, a, &eps)?;
         self.vae_opt
             .backward_step(&(&rec + (&kl * cfg.kl_weight)?)?)?;

@@ -30,8 +30,7 @@ use crate::learner::{
     rows_of,
 };
 use crate::nets::{
-    TwinCritic, host_net, mlp_params, mlp_sizes, noise, resolve_state_norm, scalar, sizes,
-    standardise,
+    TwinCritic, host_net, mlp_params, mlp_sizes, resolve_state_norm, scalar, sizes, standardise,
 };
 use crate::sampler::Batch;
 
@@ -488,12 +487,7 @@ impl OfflineLearner for Iql {
             mean
         } else {
             let m = Tensor::from_slice(&self.max_action, self.core.act_dim, &self.core.device)?;
-            let eps = noise(
-                &mut self.core.rng,
-                rows,
-                self.core.act_dim,
-                &self.core.device,
-            )?;
+            let eps = self.core.noise(rows, self.core.act_dim)?;
             (mean + eps.broadcast_mul(&self.clamped_log_std()?.exp()?)?)?
                 .broadcast_maximum(&m.neg()?)?
                 .broadcast_minimum(&m)?

@@ -100,6 +100,15 @@ pub struct LearnerCore {
 }
 
 impl LearnerCore {
+    /// Standard normal noise `[rows, dim]` on the learner's device, from its generator.
+    pub(crate) fn noise(&mut self, rows: usize, dim: usize) -> Result<candle_core::Tensor> {
+        Ok(cobimo_nn::init::standard_normal(
+            &mut self.rng,
+            &[rows, dim],
+            &self.device,
+        )?)
+    }
+
     pub fn new(
         algo: Algo,
         obs_dim: usize,

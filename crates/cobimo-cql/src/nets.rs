@@ -4,7 +4,7 @@
 use candle_core::{D, Device, Tensor, Var};
 use cobimo_nn::host_mlp::{Tape, with_host_slices};
 pub(crate) use cobimo_nn::host_nets::{host_net, mlp_params, mlp_sizes};
-use cobimo_nn::{Activation, Mlp, Normalizer, init, softplus};
+use cobimo_nn::{Activation, Mlp, Normalizer, softplus};
 use rand::Rng;
 
 use crate::error::{LearnError, Result};
@@ -119,16 +119,6 @@ impl TanhGaussian {
         let (mu, _) = self.params(s)?;
         Ok(mu.tanh()?.broadcast_mul(&self.max_action_tensor()?)?)
     }
-}
-
-/// Standard normal noise `[rows, dim]` from the learner's generator.
-pub(crate) fn noise(
-    rng: &mut impl Rng,
-    rows: usize,
-    dim: usize,
-    device: &Device,
-) -> Result<Tensor> {
-    Ok(init::standard_normal(rng, &[rows, dim], device)?)
 }
 
 /// Two critics Q(s, a) → ℝ and their Polyak-averaged targets.

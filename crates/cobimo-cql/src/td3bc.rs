@@ -27,8 +27,7 @@ use crate::learner::{
     rows_of,
 };
 use crate::nets::{
-    TwinCritic, host_net, mlp_params, mlp_sizes, noise, resolve_state_norm, scalar, sizes,
-    standardise,
+    TwinCritic, host_net, mlp_params, mlp_sizes, resolve_state_norm, scalar, sizes, standardise,
 };
 use crate::sampler::Batch;
 
@@ -239,7 +238,7 @@ impl Td3Bc {
             &self.normalise(&batch.next_obs)?,
         )?;
         let (s, s2, a) = (&hb.s, &hb.s2, &hb.a);
-        let eps = host_values(&noise(&mut self.core.rng, b, ad, &self.core.device)?)?;
+        let eps = host_values(&self.core.noise(b, ad)?)?;
         let m = &self.max_action;
         let mut metrics = Metrics::new();
 
@@ -358,7 +357,7 @@ impl Td3Bc {
         let mut metrics = Metrics::new();
 
         // y = r + γ(1 − done)·min Q̄(s', clip(π̄(s') + clip(ε, ±c·m), ±m)), ε ~ N(0, (σm)²).
-        let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
+        let eps = self.core.noise(b, ad)?;
         let clip = (m * cfg.noise_clip)?;
         let smooth = (eps.broadcast_mul(&(m * cfg.policy_noise)?)?)
             .broadcast_maximum(&clip.neg()?)?

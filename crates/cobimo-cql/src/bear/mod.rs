@@ -32,7 +32,7 @@ use crate::learner::{
     rows_of,
 };
 pub use crate::mmd::{MmdKernel, mmd};
-use crate::nets::{TanhGaussian, TwinCritic, noise, repeat_rows};
+use crate::nets::{TanhGaussian, TwinCritic, repeat_rows};
 use crate::sampler::Batch;
 
 pub struct Bear {
@@ -181,12 +181,7 @@ impl Bear {
     /// n actor samples per state of `s` (`[B·n, …]`, rows grouped by state).
     fn sample_n(&mut self, s: &Tensor, n: usize) -> Result<crate::nets::Sample> {
         let s_rep = repeat_rows(s, n)?;
-        let eps = noise(
-            &mut self.core.rng,
-            s_rep.dims2()?.0,
-            self.core.act_dim,
-            &self.core.device,
-        )?;
+        let eps = self.core.noise(s_rep.dims2()?.0, self.core.act_dim)?;
         self.actor.sample(&s_rep, &eps)
     }
 }

@@ -13,7 +13,7 @@ use crate::host::{
 use crate::learner::Metrics;
 use crate::mmd::host_mmd;
 use crate::mmd::mmd;
-use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, noise, repeat_rows, scalar};
+use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, repeat_rows, scalar};
 use crate::sampler::Batch;
 
 impl Bear {
@@ -29,7 +29,7 @@ impl Bear {
         let [t_enc, t_dec, t_target, t_critic] = &mut tapes;
         let mut metrics = Metrics::new();
 
-        let eps = host_values(&noise(&mut self.core.rng, b, ld, &self.core.device)?)?;
+        let eps = host_values(&self.core.noise(b, ld)?)?;
         let mut vae_tapes = [std::mem::take(t_enc), std::mem::take(t_dec)];
         let vae = self
             .vae
@@ -44,7 +44,7 @@ impl Bear {
         let temperature = self.log_temperature.as_tensor().exp()?.detach();
         let temp = host_values(&temperature)?[0];
         let s2_rep = repeat_host_rows(s2, od, n);
-        let eps = host_values(&noise(&mut self.core.rng, b * n, ad, &self.core.device)?)?;
+        let eps = host_values(&self.core.noise(b * n, ad)?)?;
         let out = outputs(&[&self.actor.net], &s2_rep, b * n, t_target)?;
         let (next, logp) = tanh_gaussian(&out, &eps, &self.actor.max_action);
         let q = outputs(
@@ -80,12 +80,7 @@ impl Bear {
         let (s, a) = (&batch.obs, &batch.actions);
         let mut metrics = Metrics::new();
 
-        let eps = noise(
-            &mut self.core.rng,
-            b,
-            self.vae.latent_dim,
-            &self.core.device,
-        )?;
+        let eps = self.core.noise(b, self.vae.latent_dim)?;
         let (rec, kl) = self.vae.losses(s, a, &eps)?;
         self.vae_opt
             .backward_step(&(&rec + (&kl * cfg.kl_weight)?)?)?;
@@ -208,7 +203,7 @@ impl Bear {
         let multiplier = self.log_multiplier.as_tensor().exp()?;
         let constraint = (&dist - cfg.mmd_threshold)?.broadcast_mul(&multiplier.detach())?;
 
-        let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
+        let eps = self.core.noise(b, ad)?;
         let pi = self.actor.sample(s, &eps)?;
         let actor_loss = if self.core.steps < cfg.warmup_steps {
             constraint.mean_all()?
@@ -245,13 +240,8 @@ impl Bear {
             .host_decode_raw(&s_rep, &z, t_behaviour)
             .ok_or_else(not_host)?;
         // The k samples of every state, then one per state: [B·k + B] rows of noise.
-        let mut eps = host_values(&noise(&mut self.core.rng, b * k, ad, &self.core.device)?)?;
-        eps.extend(host_values(&noise(
-            &mut self.core.rng,
-            b,
-            ad,
-            &self.core.device,
-        )?)?);
+        let mut eps = host_values(&self.core.noise(b * k, ad)?)?;
+        eps.extend(host_values(&self.core.noise(b, ad)?)?);
         let mut rows_in = s_rep;
         rows_in.extend_from_slice(s);
         let n_rows = b * k + b;

@@ -33,7 +33,7 @@ use crate::learner::{
     Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
     rows_of,
 };
-use crate::nets::{TanhGaussian, TwinCritic, noise};
+use crate::nets::{TanhGaussian, TwinCritic};
 use crate::sampler::Batch;
 
 pub struct Cql {
@@ -108,12 +108,7 @@ impl Cql {
         let a = if deterministic {
             self.actor.mode(&s)?
         } else {
-            let eps = noise(
-                &mut self.core.rng,
-                rows,
-                self.core.act_dim,
-                &self.core.device,
-            )?;
+            let eps = self.core.noise(rows, self.core.act_dim)?;
             self.actor.sample(&s, &eps)?.action
         };
         Ok((s, a))

@@ -9,7 +9,7 @@ use super::host::PenaltyGroups;
 use super::penalty::{PenaltyInputs, cql_penalty, lagrange_loss};
 use crate::error::Result;
 use crate::learner::Metrics;
-use crate::nets::{TwinCritic, host_forward, noise, repeat_rows, scalar};
+use crate::nets::{TwinCritic, host_forward, repeat_rows, scalar};
 use crate::sampler::Batch;
 
 impl Cql {
@@ -51,7 +51,7 @@ impl Cql {
         mut metrics: Metrics,
     ) -> Result<Metrics> {
         let b = batch.rewards.dims1()?;
-        let eps = noise(&mut self.core.rng, b, self.core.act_dim, &self.core.device)?;
+        let eps = self.core.noise(b, self.core.act_dim)?;
         let next = self.actor.sample(&batch.next_obs, &eps)?;
         let (a2, logp2) = (next.action.detach(), next.log_prob.detach());
         let y = self.td_target(batch, &a2, &logp2, alpha)?;
@@ -84,7 +84,7 @@ impl Cql {
         let mut metrics = Metrics::new();
 
         // Actor and temperature (SAC), against the critics before their update.
-        let eps = noise(&mut self.core.rng, b, ad, &self.core.device)?;
+        let eps = self.core.noise(b, ad)?;
         let alpha = self.alpha()?.detach();
         let warm_up = self.core.steps < cfg.policy_eval_start;
         if let Some(schedule) = &cfg.actor_lr_cosine {
@@ -148,7 +148,7 @@ impl Cql {
         // penalty's current- and next-policy actions: [s' (B); s ×N (BN); s' ×N (BN)].
         let s_rep = repeat_rows(s, n)?;
         let s2_rep = repeat_rows(&batch.next_obs, n)?;
-        let eps = noise(&mut self.core.rng, b + 2 * b * n, ad, &self.core.device)?;
+        let eps = self.core.noise(b + 2 * b * n, ad)?;
         let (acts, logps) = if cfg.unbatched {
             let mut a = Vec::new();
             let mut l = Vec::new();
