@@ -40,7 +40,7 @@ enum Command {
     /// Install system and Python packages the tests need (idempotent).
     Setup(setup::Setup),
     /// Benchmark every stage (release build): `--out FILE`, `--only NAME`, `--repeats N`,
-    /// `--torch`.
+    /// `--torch`, `--rounds N` (ours and the reference alternated N times).
     Bench(bench::Bench),
     /// `cobimo sweep SWEEP.toml [--jobs N] [--results DIR] [--dry-run]` on the release build
     /// (global flags such as `--store` go first: `cargo xtask sweep --store S SWEEP.toml`).
