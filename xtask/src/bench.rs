@@ -181,34 +181,22 @@ fn median(mut xs: Vec<f64>) -> f64 {
 }
 
 /// One `ratio/NAME` figure per workload both sides measured (ours ÷ the reference's
-/// strongest form; above 1 means faster). The form is the one with the highest median
-/// over the rounds; each round gives one ratio of the two sides' medians in that round.
-/// One round keeps the sitting's spread as the range (our min ÷ their max, and the
-/// reverse); several give the median ratio and the range over the rounds.
+/// strongest form; above 1 means faster). Each round compares our median with the highest
+/// median among the reference's forms in that same round. One round keeps the sitting's
+/// spread as the range (our min ÷ their max, and the reverse); several give the median
+/// ratio and the range over the rounds, and name the form strongest in most rounds.
 fn ratios(rounds: &[Round]) -> Vec<Value> {
     let pooled: Vec<Value> = rounds.iter().flat_map(|r| r.theirs.clone()).collect();
-    let names: Vec<(String, String)> = strongest(&pooled)
-        .into_iter()
-        .map(|(n, _, f)| (n, f))
-        .collect();
     let mut out = Vec::new();
-    for (name, form) in names {
-        let full = |prefix: &str| {
-            if form == "-" {
-                format!("{prefix}/{name}")
-            } else {
-                format!("{prefix}/{name}@{form}")
-            }
-        };
+    for (name, _, _) in strongest(&pooled) {
         let mut per_round = Vec::new();
         for r in rounds {
             let o = r.ours.iter().find(|o| o["name"] == name.as_str());
-            let t = r
-                .theirs
-                .iter()
-                .find(|t| t["name"] == full("torch").as_str() || t["name"] == full("gym").as_str());
-            if let (Some(o), Some(t)) = (o, t) {
-                per_round.push((o, t));
+            let t = strongest(&r.theirs)
+                .into_iter()
+                .find(|(n, _, _)| *n == name);
+            if let (Some(o), Some((_, t, form))) = (o, t) {
+                per_round.push((o, t, form));
             }
         }
         if per_round.is_empty() {
@@ -216,10 +204,20 @@ fn ratios(rounds: &[Round]) -> Vec<Value> {
         }
         let each: Vec<f64> = per_round
             .iter()
-            .map(|(o, t)| median_of(o) / median_of(t))
+            .map(|(o, t, _)| median_of(o) / median_of(t))
             .collect();
+        let forms: Vec<&str> = per_round.iter().map(|(_, _, f)| f.as_str()).collect();
+        let form = forms
+            .iter()
+            .copied()
+            .max_by_key(|f| {
+                let count = forms.iter().filter(|g| *g == f).count();
+                // Most rounds first; among equals, the first seen.
+                (count, std::cmp::Reverse(forms.iter().position(|g| g == f)))
+            })
+            .unwrap_or("-");
         let (lo, hi) = if per_round.len() == 1 {
-            let (o, t) = per_round[0];
+            let (o, t, _) = per_round[0];
             (
                 o["min"].as_f64().unwrap_or(0.0) / t["max"].as_f64().unwrap_or(1.0),
                 o["max"].as_f64().unwrap_or(0.0) / t["min"].as_f64().unwrap_or(1.0),
@@ -230,8 +228,8 @@ fn ratios(rounds: &[Round]) -> Vec<Value> {
                 each.iter().copied().fold(f64::NEG_INFINITY, f64::max),
             )
         };
-        let ours_median = median(per_round.iter().map(|(o, _)| median_of(o)).collect());
-        let theirs_median = median(per_round.iter().map(|(_, t)| median_of(t)).collect());
+        let ours_median = median(per_round.iter().map(|(o, _, _)| median_of(o)).collect());
+        let theirs_median = median(per_round.iter().map(|(_, t, _)| median_of(t)).collect());
         let value = median(each.clone());
         out.push(serde_json::json!({
             "name": format!("ratio/{name}"),
@@ -244,6 +242,7 @@ fn ratios(rounds: &[Round]) -> Vec<Value> {
             "repeats": per_round[0].0["repeats"],
             "rounds": per_round.len(),
             "per_round": each,
+            "per_round_form": forms,
             "cobimo": ours_median,
             "reference": theirs_median,
         }));
@@ -363,7 +362,7 @@ mod tests {
             ],
         };
         // The machine slows down in round 2 and speeds up in round 3: each ratio is ours
-        // over the strongest form (bmm, whose best round is 60) in the same round.
+        // over the strongest form of the same round (bmm, bmm, einsum).
         let rounds = [
             round(90.0, 60.0, 50.0),
             round(60.0, 45.0, 40.0),
@@ -379,18 +378,22 @@ mod tests {
             .iter()
             .map(|v| v.as_f64().unwrap())
             .collect();
-        assert_eq!(each, [1.5, 60.0 / 45.0, 2.0]);
+        assert_eq!(each, [1.5, 60.0 / 45.0, 100.0 / 55.0]);
+        assert_eq!(
+            r["per_round_form"],
+            serde_json::json!(["bmm", "bmm", "einsum"])
+        );
         assert_eq!(r["median"].as_f64().unwrap(), 1.5);
         assert_eq!(
             (r["min"].as_f64().unwrap(), r["max"].as_f64().unwrap()),
-            (60.0 / 45.0, 2.0)
+            (60.0 / 45.0, 100.0 / 55.0)
         );
         assert_eq!(
             (
                 r["cobimo"].as_f64().unwrap(),
                 r["reference"].as_f64().unwrap()
             ),
-            (90.0, 50.0)
+            (90.0, 55.0)
         );
         assert_eq!(r["rounds"], 3);
         // One round keeps the sitting's own spread as the range.
