@@ -14,7 +14,7 @@ cargo xtask setup-mujoco
 cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
-  hopper-stream-h1; do
+  hopper-stream-h1 methods methods-hopper; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s"
 done
