@@ -217,6 +217,23 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
     }
     child.kill().unwrap();
     child.wait().unwrap();
+    // Its run folder was filled as it trained: the lines so far, as JSON and as TensorBoard
+    // events that TensorBoard's reader takes; without run.json, `runs ls` leaves it out.
+    let runs = dir.path().join("runs");
+    let partial: Vec<PathBuf> = std::fs::read_dir(&runs)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| !p.join("run.json").exists())
+        .collect();
+    assert_eq!(partial.len(), 1, "{partial:?}");
+    let lines = std::fs::read_to_string(partial[0].join("metrics.jsonl")).unwrap();
+    assert!(lines.lines().count() >= 2, "{lines}");
+    let scalars = dir.path().join("live.json");
+    common::py_fixture("read_tensorboard.py", &[&partial[0], &scalars]);
+    let scalars: Value = serde_json::from_str(&std::fs::read_to_string(&scalars).unwrap()).unwrap();
+    let loss = scalars["train/critic_loss"].as_array().unwrap();
+    assert_eq!(loss.len(), lines.lines().count(), "{scalars}");
     let st = Store::open(&killed).unwrap();
     assert!(
         st.list().unwrap().iter().all(|m| m.kind != "policy"),
@@ -261,6 +278,8 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
         policy(&whole),
         "resumed policy differs from the uninterrupted one"
     );
+    let ls = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls", "--json"]);
+    assert_eq!(stdout(&ls).lines().count(), 2, "{}", stdout(&ls));
 }
 
 /// Every file hash of every artifact in a store, by kind and key, but for the learner's

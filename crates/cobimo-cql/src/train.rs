@@ -46,6 +46,29 @@ impl EvalPoint {
 pub type EvalHook<'a> =
     dyn FnMut(&mut dyn OfflineLearner) -> std::result::Result<EvalPoint, String> + 'a;
 
+/// Sees each metrics line as the loop writes it (a live view of the run); an error stops
+/// the run.
+pub type LineHook<'a> = dyn FnMut(&Value) -> std::result::Result<(), String> + 'a;
+
+/// What the caller plugs into the loop; `Hooks::default()` for neither.
+#[derive(Default)]
+pub struct Hooks<'a> {
+    /// Runs the policy in its environment at every evaluation step.
+    pub eval: Option<&'a mut EvalHook<'a>>,
+    /// Every metrics line, a resumed run's kept lines first.
+    pub on_line: Option<&'a mut LineHook<'a>>,
+}
+
+impl<'a> Hooks<'a> {
+    /// An evaluation hook alone.
+    pub fn eval(hook: &'a mut EvalHook<'a>) -> Self {
+        Hooks {
+            eval: Some(hook),
+            on_line: None,
+        }
+    }
+}
+
 pub struct Trained {
     pub learner: Box<dyn OfflineLearner>,
     /// Best evaluation figure during training (over the whole run, resumed parts included).
@@ -76,9 +99,9 @@ pub fn train(
     sampler: &UnionSampler,
     cfg: &LoopConfig,
     workdir: &Path,
-    eval: Option<&mut EvalHook>,
+    hooks: Hooks,
 ) -> Result<Trained> {
-    run(fresh, sampler, cfg, workdir, eval, None)
+    run(fresh, sampler, cfg, workdir, hooks, None)
 }
 
 /// As [`train`], with a model buffer refilled by the learner's own policy during training
@@ -89,7 +112,7 @@ pub fn train_with_rollouts(
     sampler: &UnionSampler,
     cfg: &LoopConfig,
     workdir: &Path,
-    eval: Option<&mut EvalHook>,
+    hooks: Hooks,
     rollouts: &mut PeriodicRollouts,
 ) -> Result<Trained> {
     if rollouts.every == 0 {
@@ -98,7 +121,7 @@ pub fn train_with_rollouts(
             what: "must be at least 1".into(),
         });
     }
-    run(fresh, sampler, cfg, workdir, eval, Some(rollouts))
+    run(fresh, sampler, cfg, workdir, hooks, Some(rollouts))
 }
 
 fn run(
@@ -106,9 +129,17 @@ fn run(
     sampler: &UnionSampler,
     cfg: &LoopConfig,
     workdir: &Path,
-    mut eval: Option<&mut EvalHook>,
+    hooks: Hooks,
     mut rollouts: Option<&mut PeriodicRollouts>,
 ) -> Result<Trained> {
+    let Hooks {
+        mut eval,
+        mut on_line,
+    } = hooks;
+    let mut observe = |line: &Value| match on_line.as_deref_mut() {
+        Some(hook) => hook(line).map_err(LearnError::Live),
+        None => Ok(()),
+    };
     std::fs::create_dir_all(workdir).map_err(io(workdir))?;
     let latest = workdir.join(LATEST);
     let (mut learner, resumed_from) = match resume(workdir, sampler.device()) {
@@ -147,6 +178,7 @@ fn run(
     let mut log = std::fs::File::create(&metrics_path).map_err(io(&metrics_path))?;
     for v in &kept {
         writeln!(log, "{v}").map_err(io(&metrics_path))?;
+        observe(v)?;
     }
     let (mut t0, mut last) = (Instant::now(), learner.steps());
     let mut bar = cobimo_nn::Progress::new(cfg.steps, learner.steps());
@@ -211,6 +243,7 @@ fn run(
                 });
             }
             writeln!(log, "{line}").map_err(io(&metrics_path))?;
+            observe(&line)?;
             bar.suspend(|| {
                 tracing::info!(
                     "{} step {step}/{}: {}, {rate:.1} steps/s",

@@ -8,7 +8,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use cobimo_cql::{
     Algo, AlgoConfig, Bc, BcConfig, BcPolicy, Bcq, BcqConfig, Bear, BearConfig, CqlConfig,
-    EvalPoint, IqlConfig, LoopConfig, MmdKernel, OfflineLearner, Td3BcConfig, UnionSampler,
+    EvalPoint, Hooks, IqlConfig, LoopConfig, MmdKernel, OfflineLearner, Td3BcConfig, UnionSampler,
     WEIGHTS_FILE, build, mmd, train,
 };
 use cobimo_data::Dataset;
@@ -94,12 +94,27 @@ fn run(algo: Algo, ds: &Dataset, seed: u64, work: &Path, fail_at: Option<u64>) -
             mean_score: None,
         })
     };
+    let mut seen = Vec::new();
+    let mut on_line = |v: &serde_json::Value| -> Result<(), String> {
+        seen.push(v.clone());
+        Ok(())
+    };
     let fresh = || build(&small_config(algo), 1, 1, seed, &Device::Cpu);
-    match train(fresh, &sampler, &cfg, work, Some(&mut hook)) {
+    let hooks = Hooks {
+        eval: Some(&mut hook),
+        on_line: Some(&mut on_line),
+    };
+    match train(fresh, &sampler, &cfg, work, hooks) {
         Ok(mut t) => {
             assert_eq!(t.learner.steps(), 20);
             let lines = std::fs::read_to_string(&t.metrics).unwrap();
             assert_eq!(lines.lines().count(), 5, "one metrics line per 4 steps");
+            let seen: Vec<String> = seen.iter().map(|v| v.to_string()).collect();
+            assert_eq!(
+                seen,
+                lines.lines().collect::<Vec<_>>(),
+                "the hook sees every line, a resumed run's kept ones too"
+            );
             Some(weights(t.learner.as_mut(), &work.join("final")))
         }
         Err(e) => {
@@ -343,7 +358,7 @@ fn bad_configs_and_inputs_are_clear_errors() {
         checkpoint_every: 0,
     };
     let fresh = || build(&small_config(Algo::Bc), 1, 1, 0, &Device::Cpu);
-    let err = train(fresh, &sampler, &cfg, dir.path(), None)
+    let err = train(fresh, &sampler, &cfg, dir.path(), Hooks::default())
         .err()
         .unwrap()
         .to_string();
@@ -362,7 +377,7 @@ fn a_damaged_checkpoint_is_dropped_and_the_run_ends_in_the_bytes_of_an_unbroken_
     };
     let fresh = || build(&small_config(Algo::Bc), 1, 1, 0, &Device::Cpu);
     let weights = |work: &Path, out: &Path| {
-        let mut t = train(fresh, &sampler, &cfg, work, None).unwrap();
+        let mut t = train(fresh, &sampler, &cfg, work, Hooks::default()).unwrap();
         std::fs::create_dir_all(out).unwrap();
         cobimo_cql::save(t.learner.as_mut(), out).unwrap();
         (
@@ -406,7 +421,7 @@ fn a_non_finite_loss_stops_training() {
     let wild = AlgoConfig::Bc(BcConfig { lr: 1e30, ..bc });
     let fresh = || build(&wild, 1, 1, 0, &Device::Cpu);
     let dir = tempfile::tempdir().unwrap();
-    let err = train(fresh, &sampler, &cfg, dir.path(), None)
+    let err = train(fresh, &sampler, &cfg, dir.path(), Hooks::default())
         .err()
         .expect("weights of 1e30 give no finite loss")
         .to_string();
@@ -435,7 +450,7 @@ fn evaluations_run_on_their_own_schedule_and_best_is_their_maximum() {
     };
     let dir = tempfile::tempdir().unwrap();
     let fresh = || build(&small_config(Algo::Bc), 1, 1, 0, &Device::Cpu);
-    let t = train(fresh, &sampler, &cfg, dir.path(), Some(&mut hook)).unwrap();
+    let t = train(fresh, &sampler, &cfg, dir.path(), Hooks::eval(&mut hook)).unwrap();
     assert_eq!(t.best, Some(2.0));
     let text = std::fs::read_to_string(&t.metrics).unwrap();
     let evals = text.lines().filter(|l| l.contains("eval_figure")).count();

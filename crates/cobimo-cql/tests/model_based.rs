@@ -9,8 +9,8 @@ use std::path::Path;
 
 use candle_core::Device;
 use cobimo_cql::{
-    AlgoConfig, CqlConfig, EvalPoint, LoopConfig, ModelFifo, OfflineLearner, PeriodicRollouts,
-    UnionSampler, WEIGHTS_FILE, build, train_with_rollouts,
+    AlgoConfig, CqlConfig, EvalPoint, Hooks, LoopConfig, ModelFifo, OfflineLearner,
+    PeriodicRollouts, UnionSampler, WEIGHTS_FILE, build, train_with_rollouts,
 };
 use cobimo_data::Dataset;
 use common::bandit;
@@ -98,8 +98,14 @@ fn run(work: &Path, fail_at: Option<u64>) -> (Option<Vec<u8>>, Vec<u64>) {
         })
     };
     let fresh = || build(&sac(), 1, 1, 3, &Device::Cpu);
-    let out = match train_with_rollouts(fresh, &sampler, &cfg, work, Some(&mut hook), &mut rollouts)
-    {
+    let out = match train_with_rollouts(
+        fresh,
+        &sampler,
+        &cfg,
+        work,
+        Hooks::eval(&mut hook),
+        &mut rollouts,
+    ) {
         Ok(mut t) => {
             assert_eq!(rollouts.fifo.len(), 10, "the FIFO holds its capacity");
             let dir = work.join("final");
@@ -153,25 +159,28 @@ fn a_failed_rollout_names_its_step_and_a_zero_schedule_is_refused() {
         rollout_rows(l)
     };
     let mut rollouts = rollouts(&ds, 0.5, 10, &mut fail);
-    let fresh = || build(&sac(), 1, 1, 0, &Device::Cpu);
-    let err = train_with_rollouts(fresh, &sampler, &cfg, dir.path(), None, &mut rollouts)
+    let err = sac_without_hooks(&sampler, &cfg, dir.path(), &mut rollouts)
         .err()
         .unwrap()
         .to_string();
     assert!(err.contains("step 4") && err.contains("diverged"), "{err}");
     rollouts.every = 0;
-    let err = train_with_rollouts(
-        fresh,
-        &sampler,
-        &cfg,
-        &dir.path().join("z"),
-        None,
-        &mut rollouts,
-    )
-    .err()
-    .unwrap()
-    .to_string();
+    let err = sac_without_hooks(&sampler, &cfg, &dir.path().join("z"), &mut rollouts)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("rollout_freq"), "{err}");
+}
+
+/// SAC of seed 0 trained with `rollouts`, neither evaluated nor watched.
+fn sac_without_hooks(
+    sampler: &UnionSampler,
+    cfg: &LoopConfig,
+    dir: &Path,
+    rollouts: &mut PeriodicRollouts,
+) -> cobimo_cql::Result<cobimo_cql::Trained> {
+    let fresh = || build(&sac(), 1, 1, 0, &Device::Cpu);
+    train_with_rollouts(fresh, sampler, cfg, dir, Hooks::default(), rollouts)
 }
 
 #[test]
@@ -195,8 +204,7 @@ fn an_update_time_penalty_sees_and_lowers_only_the_model_rows() {
     let mut rollouts = rollouts(&ds, 0.25, 12, &mut generate);
     rollouts.penalty = Some(Box::new(&mut penalty));
     let dir = tempfile::tempdir().unwrap();
-    let fresh = || build(&sac(), 1, 1, 0, &Device::Cpu);
-    let t = train_with_rollouts(fresh, &sampler, &cfg, dir.path(), None, &mut rollouts).unwrap();
+    let t = sac_without_hooks(&sampler, &cfg, dir.path(), &mut rollouts).unwrap();
     drop(rollouts);
     assert_eq!(calls.get(), 8, "once per update");
     let lines = std::fs::read_to_string(&t.metrics).unwrap();

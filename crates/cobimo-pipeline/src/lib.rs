@@ -12,13 +12,13 @@
 //!   behaviour runs they collect from.
 //! - [`components`] — forward and backward dynamics ensembles and CVAEs of a dataset.
 //! - [`buffer`] — the model buffer from the four components (Algorithm 4).
-//! - [`model_based`] — the baselines MOPO and COMBO (`method`) on the same forward
+//! - [`model_based`] — the baselines MOPO, MOBILE and COMBO (`method`) on the same forward
 //!   ensemble, rolling the learner's policy out during training.
 //! - [`policy`] — the offline learner on D ∪ B and its evaluation; [`policy_files`] —
 //!   policy folders found by key or path, and exported as ONNX.
 //! - [`run`] — the stages of a run, its plan, and the whole run with its `RunSummary`;
-//!   [`runs`] — the named folder a finished run leaves (config, summary, metrics as CSV
-//!   and as a TensorBoard event file, [`tensorboard`]).
+//!   [`runs`] — the named folder a run fills as it trains and completes when it ends
+//!   (config, summary, metrics as CSV and as a TensorBoard event file, [`tensorboard`]).
 //! - [`sweep`] — grids of runs: expansion, the local runner, Slurm, the results table.
 //! - [`report`] — a sweep's tables, statistics ([`stats`]) and SVG plots ([`charts`]).
 //! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,

@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use cobimo_check::{Validate, rule};
 use cobimo_cql::{
     Algo, AlgoConfig, BcConfig, BcqConfig, BearConfig, CosineLr, CqlConfig, EvalPoint, IqlConfig,
-    LoopConfig, OfflineLearner, PeriodicRollouts, Td3BcConfig, UnionSampler,
+    LineHook, LoopConfig, OfflineLearner, PeriodicRollouts, Td3BcConfig, UnionSampler,
 };
 use cobimo_eval::Evaluation;
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
@@ -290,10 +290,12 @@ pub fn learn_policy(
     env: Option<&str>,
 ) -> anyhow::Result<Artifact> {
     let model = buffer.map_or(ModelData::None, ModelData::Buffer);
-    learn(store, data, model, cfg, seed, device, env)
+    learn(store, data, model, cfg, seed, device, env, None)
 }
 
-/// [`learn_policy`] for any [`ModelData`].
+/// [`learn_policy`] for any [`ModelData`]; `on_line` sees the learner's metrics lines as
+/// they are written (none when the policy is fetched from the store).
+#[allow(clippy::too_many_arguments)]
 pub fn learn(
     store: &Store,
     data: &Artifact,
@@ -302,6 +304,7 @@ pub fn learn(
     seed: u64,
     device: &str,
     env: Option<&str>,
+    on_line: Option<&mut LineHook>,
 ) -> anyhow::Result<Artifact> {
     let (spec, cfg) = match model {
         ModelData::None => (policy_spec(cfg, env, seed, data.key(), None)?, cfg.clone()),
@@ -351,6 +354,7 @@ pub fn learn(
                 &dev,
                 env.as_deref(),
                 dir,
+                on_line,
             )
         })
         .context("training the policy")?;
@@ -384,6 +388,7 @@ fn train(
     dev: &Device,
     env: Option<&str>,
     out: &Path,
+    on_line: Option<&mut LineHook>,
 ) -> anyhow::Result<Value> {
     let sampler = UnionSampler::new(d, b, cfg.real_ratio, dev)?;
     let mut algo_cfg = cfg.algo_config();
@@ -410,13 +415,17 @@ fn train(
         checkpoint_every: cfg.checkpoint_every as u64,
     };
     let fresh = || cobimo_cql::build(&algo_cfg, d.obs_dim(), d.act_dim(), seed, dev);
-    let hook = env
-        .is_some()
-        .then_some(&mut hook as &mut cobimo_cql::EvalHook);
+    let hooks = cobimo_cql::Hooks {
+        eval: env
+            .is_some()
+            .then_some(&mut hook as &mut cobimo_cql::EvalHook),
+        // Shortens the hook's lifetime to the evaluation hook's.
+        on_line: on_line.map(|h| h as &mut LineHook),
+    };
     let started = std::time::Instant::now();
     let mut trained = match rollouts {
-        None => cobimo_cql::train(fresh, &sampler, &loop_cfg, &work, hook)?,
-        Some(r) => cobimo_cql::train_with_rollouts(fresh, &sampler, &loop_cfg, &work, hook, r)?,
+        None => cobimo_cql::train(fresh, &sampler, &loop_cfg, &work, hooks)?,
+        Some(r) => cobimo_cql::train_with_rollouts(fresh, &sampler, &loop_cfg, &work, hooks, r)?,
     };
     // This process's updates (a resumed run counts only its own), evaluations included.
     let made = (cfg.steps as u64).saturating_sub(trained.resumed_from.unwrap_or(0));

@@ -7,7 +7,7 @@ use std::collections::{BTreeMap, BTreeSet, HashMap};
 use std::path::PathBuf;
 
 use anyhow::Context;
-use cobimo_cql::Algo;
+use cobimo_cql::{Algo, LineHook};
 use cobimo_data::Direction;
 use cobimo_store::{Artifact, Key, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
@@ -204,6 +204,7 @@ fn make_stage(
     stage: Stage,
     made: &HashMap<Stage, Artifact>,
     source: Option<Stage>,
+    on_line: Option<&mut LineHook>,
 ) -> anyhow::Result<Artifact> {
     let recipe = || {
         cfg.data
@@ -283,6 +284,7 @@ fn make_stage(
                 seed,
                 device,
                 None,
+                on_line,
             )?
         }
     })
@@ -335,7 +337,7 @@ pub fn dataset_file(store: &Store, cfg: &RunConfig) -> anyhow::Result<PathBuf> {
     let source = source_of(&list);
     let mut made = HashMap::new();
     for stage in list.into_iter().filter(|s| s.is_source()) {
-        let a = make_stage(store, cfg, stage, &made, source)?;
+        let a = make_stage(store, cfg, stage, &made, source, None)?;
         made.insert(stage, a);
     }
     let s = source.expect("load_config requires a data source");
@@ -449,13 +451,23 @@ impl Finished {
 
 /// Runs every stage of `cfg` (making what the store lacks).
 pub fn run(store: &Store, cfg: &RunConfig) -> anyhow::Result<Finished> {
+    run_with_lines(store, cfg, None)
+}
+
+/// As [`run`], with each metrics line of the learner passed to `on_line` as it is written
+/// (a live view: [`crate::runs::LiveFolder`]); a policy fetched from the store sends none.
+pub fn run_with_lines(
+    store: &Store,
+    cfg: &RunConfig,
+    mut on_line: Option<&mut LineHook>,
+) -> anyhow::Result<Finished> {
     let existed: BTreeSet<Key> = store.list()?.into_iter().map(|m| m.key).collect();
     let list = stage_list(cfg);
     let source = source_of(&list);
     let mut made = HashMap::new();
     let mut records = Vec::new();
     for stage in list {
-        let artifact = make_stage(store, cfg, stage, &made, source)?;
+        let artifact = make_stage(store, cfg, stage, &made, source, on_line.as_deref_mut())?;
         if stage == Stage::Dataset {
             preflight(cfg, &artifact)?;
         }

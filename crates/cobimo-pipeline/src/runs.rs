@@ -1,8 +1,9 @@
 //! Named run folders: what a finished run leaves for a person to find, beside the store's
 //! hashes — `runs/<name>/` with the resolved config, the summary, every stage's artifact
 //! (key and folder), and the learner's metrics as JSON lines, CSV and a TensorBoard event
-//! file. A folder is written
-//! whole or not at all (into a scratch folder, then renamed).
+//! file. A folder is written whole or not at all (into a scratch folder, then renamed);
+//! while the learner trains, [`LiveFolder`] fills it line by line for TensorBoard, and
+//! `run.json` comes only with the whole folder.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
@@ -134,19 +135,119 @@ pub fn jsonl_to_csv(text: &str) -> anyhow::Result<String> {
     Ok(out)
 }
 
+/// Refuses a run name that is not one folder's name.
+pub fn check_name(name: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !name.is_empty() && !name.contains(['/', '\\']) && name != "." && name != "..",
+        "run name '{name}': a folder name, without slashes"
+    );
+    Ok(())
+}
+
+fn unix_now() -> f64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0.0, |d| d.as_secs_f64())
+}
+
+/// A run folder filled while the learner trains: each metrics line is appended to
+/// `metrics.jsonl` and, as a TensorBoard event stamped with the time it came, to the
+/// folder's event file, so `tensorboard --logdir runs` follows the run as it goes. The
+/// folder is made at the first line; until [`write_run_folder`] completes it, it has no
+/// `run.json`, so `runs ls` leaves it out (a failed run leaves it so, with its curves up to
+/// the failure).
+pub struct LiveFolder {
+    dir: PathBuf,
+    files: Option<LiveFiles>,
+}
+
+struct LiveFiles {
+    jsonl: std::fs::File,
+    events: std::fs::File,
+    events_path: PathBuf,
+}
+
+impl LiveFolder {
+    /// The live view of `runs/<name>/`. A folder there without `run.json`, what a run that
+    /// did not end leaves, is cleared for it; a finished run's folder is kept until this
+    /// run ends and replaces it, so there is no live view then (none is returned).
+    pub fn unless_finished(runs: &Path, name: &str) -> anyhow::Result<Option<LiveFolder>> {
+        let dir = runs.join(name);
+        if dir.join(RUN_FILE).exists() {
+            return Ok(None);
+        }
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
+        }
+        Ok(Some(LiveFolder { dir, files: None }))
+    }
+
+    /// Appends one metrics line to both files (made, with the folder, at the first line).
+    pub fn push(&mut self, line: &Value) -> anyhow::Result<()> {
+        use std::io::Write;
+        let record = crate::tensorboard::line_record(line, unix_now())?;
+        let dir = &self.dir;
+        let files = match &mut self.files {
+            Some(f) => f,
+            None => {
+                if let Some(parent) = dir.parent() {
+                    std::fs::create_dir_all(parent)
+                        .with_context(|| format!("{}", parent.display()))?;
+                }
+                std::fs::create_dir(dir).with_context(|| format!("{}", dir.display()))?;
+                let now = unix_now();
+                let events_path = dir.join(events_file_name(now));
+                let mut events = std::fs::File::create(&events_path)
+                    .with_context(|| format!("{}", events_path.display()))?;
+                events
+                    .write_all(&crate::tensorboard::version_record(now))
+                    .with_context(|| format!("{}", events_path.display()))?;
+                let jsonl_path = dir.join(METRICS_FILE);
+                let jsonl = std::fs::File::create(&jsonl_path)
+                    .with_context(|| format!("{}", jsonl_path.display()))?;
+                self.files.insert(LiveFiles {
+                    jsonl,
+                    events,
+                    events_path,
+                })
+            }
+        };
+        writeln!(files.jsonl, "{line}").with_context(|| format!("{}", dir.display()))?;
+        files
+            .events
+            .write_all(&record)
+            .with_context(|| format!("{}", files.events_path.display()))?;
+        Ok(())
+    }
+
+    /// The event file written so far, if any line came.
+    pub fn events_file(&self) -> Option<&Path> {
+        self.files.as_ref().map(|f| f.events_path.as_path())
+    }
+}
+
+/// `events.out.tfevents.<seconds>.cobimo`: TensorBoard finds event files by the prefix.
+fn events_file_name(unix_s: f64) -> String {
+    format!(
+        "{}.{}.cobimo",
+        crate::tensorboard::EVENTS_PREFIX,
+        unix_s as u64
+    )
+}
+
 /// Writes the folder of a finished run as `runs/<name>/` (replacing a folder of that name)
-/// and returns its path.
+/// and returns its path. `live`, the folder's live view during training, gives its event
+/// file, kept as it is (same name, each event with the time it came), so that TensorBoard
+/// reading it on does not see the run twice.
 pub fn write_run_folder(
     runs: &Path,
     name: &str,
     config_file: &Path,
     cfg: &RunConfig,
     finished: &Finished,
+    live: Option<&LiveFolder>,
 ) -> anyhow::Result<PathBuf> {
-    anyhow::ensure!(
-        !name.is_empty() && !name.contains(['/', '\\']) && name != "." && name != "..",
-        "run name '{name}': a folder name, without slashes"
-    );
+    check_name(name)?;
     std::fs::create_dir_all(runs).with_context(|| format!("{}", runs.display()))?;
     let dir = runs.join(name);
     let scratch = runs.join(format!(".{name}.partial-{}", std::process::id()));
@@ -187,17 +288,20 @@ pub fn write_run_folder(
             std::fs::read_to_string(&metrics).with_context(|| format!("{}", metrics.display()))?;
         std::fs::write(scratch.join(METRICS_FILE), &text)?;
         std::fs::write(scratch.join(METRICS_CSV), jsonl_to_csv(&text)?)?;
-        let now = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map_or(0.0, |d| d.as_secs_f64());
-        std::fs::write(
-            scratch.join(format!(
-                "{}.{}.cobimo",
-                crate::tensorboard::EVENTS_PREFIX,
-                now as u64
-            )),
-            crate::tensorboard::events_from_jsonl(&text, now)?,
-        )?;
+        match live.and_then(LiveFolder::events_file) {
+            Some(events) => {
+                let name = events.file_name().expect("an event file's name");
+                std::fs::copy(events, scratch.join(name))
+                    .with_context(|| format!("{}", events.display()))?;
+            }
+            None => {
+                let now = unix_now();
+                std::fs::write(
+                    scratch.join(events_file_name(now)),
+                    crate::tensorboard::events_from_jsonl(&text, now)?,
+                )?;
+            }
+        }
         Ok(())
     })();
     if let Err(e) = written {
@@ -291,6 +395,60 @@ mod tests {
         std::fs::create_dir(dir.path().join("a")).unwrap();
         std::fs::create_dir(dir.path().join("a-2")).unwrap();
         assert_eq!(unused_name(dir.path(), "a".into()), "a-3");
+    }
+
+    #[test]
+    fn a_live_folder_appears_at_the_first_line_and_keeps_every_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let runs = dir.path().join("runs");
+        std::fs::create_dir_all(runs.join("finished")).unwrap();
+        std::fs::write(runs.join("finished").join(RUN_FILE), "{}").unwrap();
+        assert!(
+            LiveFolder::unless_finished(&runs, "finished")
+                .unwrap()
+                .is_none()
+        );
+        // What a killed run left is cleared; the folder comes back with the first line.
+        std::fs::create_dir_all(runs.join("new")).unwrap();
+        std::fs::write(runs.join("new").join(METRICS_FILE), "{\"step\":99}\n").unwrap();
+        let mut live = LiveFolder::unless_finished(&runs, "new").unwrap().unwrap();
+        assert!(!runs.join("new").exists() && live.events_file().is_none());
+        let lines = [
+            serde_json::json!({ "step": 10, "critic_loss": 1.5 }),
+            serde_json::json!({ "step": 20, "critic_loss": 1.0, "eval_score": 3.0 }),
+        ];
+        for l in &lines {
+            live.push(l).unwrap();
+        }
+        let text = std::fs::read_to_string(runs.join("new").join(METRICS_FILE)).unwrap();
+        let kept: Vec<Value> = text
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect();
+        assert_eq!(kept, lines);
+        let events = live.events_file().unwrap();
+        let name = events.file_name().unwrap().to_str().unwrap();
+        assert!(
+            name.starts_with(crate::tensorboard::EVENTS_PREFIX),
+            "{name}"
+        );
+        // The version record, then one record per line, each framed as TFRecord.
+        let bytes = std::fs::read(events).unwrap();
+        let mut at = 0;
+        let mut records = 0;
+        while at < bytes.len() {
+            let len = u64::from_le_bytes(bytes[at..at + 8].try_into().unwrap()) as usize;
+            let data = &bytes[at + 12..at + 12 + len];
+            let crc = u32::from_le_bytes(bytes[at + 12 + len..at + 16 + len].try_into().unwrap());
+            assert_eq!(crc, crate::tensorboard::masked_crc(data));
+            at += 16 + len;
+            records += 1;
+        }
+        assert_eq!((at, records), (bytes.len(), 3));
+        assert!(
+            live.push(&serde_json::json!([1])).is_err(),
+            "a line is an object"
+        );
     }
 
     #[test]

@@ -58,38 +58,54 @@ fn tag_of(key: &str) -> String {
     }
 }
 
-/// An event file of the learner's JSON-lines metrics: one event per line at its `step`,
-/// one scalar per numeric field; `wall_time` (seconds since the epoch) stamps them all.
-pub fn events_from_jsonl(text: &str, wall_time: f64) -> anyhow::Result<Vec<u8>> {
-    let mut out = Vec::new();
+/// The record an event file opens with: the file version.
+pub fn version_record(wall_time: f64) -> Vec<u8> {
     let version = Event {
         wall_time,
         step: 0,
         file_version: Some("brain.Event:2".into()),
         summary: None,
     };
+    let mut out = Vec::new();
     record(&version.encode_to_vec(), &mut out);
-    for line in text.lines().filter(|l| !l.trim().is_empty()) {
-        let row: serde_json::Map<String, Value> = serde_json::from_str(line)
-            .map_err(|e| anyhow::anyhow!("a metrics line is not a JSON object: {e}"))?;
-        let step = row.get("step").and_then(Value::as_i64).unwrap_or(0);
-        let value = row
-            .iter()
-            .filter(|(k, _)| k.as_str() != "step")
-            .filter_map(|(k, v)| {
-                Some(SummaryValue {
-                    tag: tag_of(k),
-                    simple_value: Some(v.as_f64()? as f32),
-                })
+    out
+}
+
+/// One metrics line's record: an event at its `step`, one scalar per numeric field.
+pub fn line_record(line: &Value, wall_time: f64) -> anyhow::Result<Vec<u8>> {
+    let row = line
+        .as_object()
+        .ok_or_else(|| anyhow::anyhow!("a metrics line is not a JSON object: {line}"))?;
+    let step = row.get("step").and_then(Value::as_i64).unwrap_or(0);
+    let value = row
+        .iter()
+        .filter(|(k, _)| k.as_str() != "step")
+        .filter_map(|(k, v)| {
+            Some(SummaryValue {
+                tag: tag_of(k),
+                simple_value: Some(v.as_f64()? as f32),
             })
-            .collect();
-        let event = Event {
-            wall_time,
-            step,
-            file_version: None,
-            summary: Some(Summary { value }),
-        };
-        record(&event.encode_to_vec(), &mut out);
+        })
+        .collect();
+    let event = Event {
+        wall_time,
+        step,
+        file_version: None,
+        summary: Some(Summary { value }),
+    };
+    let mut out = Vec::new();
+    record(&event.encode_to_vec(), &mut out);
+    Ok(out)
+}
+
+/// An event file of the learner's JSON-lines metrics: the version record, then one event
+/// per line; `wall_time` (seconds since the epoch) stamps them all.
+pub fn events_from_jsonl(text: &str, wall_time: f64) -> anyhow::Result<Vec<u8>> {
+    let mut out = version_record(wall_time);
+    for line in text.lines().filter(|l| !l.trim().is_empty()) {
+        let row: Value = serde_json::from_str(line)
+            .map_err(|e| anyhow::anyhow!("a metrics line is not a JSON object: {e}"))?;
+        out.extend(line_record(&row, wall_time)?);
     }
     Ok(out)
 }

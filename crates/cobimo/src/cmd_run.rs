@@ -5,8 +5,10 @@ use std::process::ExitCode;
 
 use cobimo_pipeline::config::load_config;
 use cobimo_pipeline::policy::eval_line;
-use cobimo_pipeline::run::{final_eval, plan, run};
-use cobimo_pipeline::runs::{default_name, runs_beside, unused_name, write_run_folder};
+use cobimo_pipeline::run::{final_eval, plan, run_with_lines};
+use cobimo_pipeline::runs::{
+    LiveFolder, check_name, default_name, runs_beside, unused_name, write_run_folder,
+};
 use cobimo_store::Store;
 use serde_json::json;
 
@@ -71,8 +73,20 @@ impl RunCmd {
             }
             return Ok(ExitCode::SUCCESS);
         }
+        let runs = self.runs.clone().unwrap_or_else(|| runs_beside(root));
+        let name = self.name.clone().unwrap_or_else(|| {
+            let at = std::time::SystemTime::now();
+            unused_name(&runs, default_name(&self.config, cfg.method, cfg.seed, at))
+        });
+        check_name(&name)?;
+        // The learner's lines go to the run folder as they come (TensorBoard follows them).
+        let mut live = LiveFolder::unless_finished(&runs, &name)?;
+        let mut push = |line: &serde_json::Value| match live.as_mut() {
+            Some(l) => l.push(line).map_err(|e| format!("{e:#}")),
+            None => Ok(()),
+        };
         let started = std::time::Instant::now();
-        let finished = run(&store, &cfg)?;
+        let finished = run_with_lines(&store, &cfg, Some(&mut push))?;
         eprintln!();
         if let Some(line) = eval_line(final_eval(&finished)) {
             eprintln!("{line}");
@@ -93,12 +107,7 @@ impl RunCmd {
             let text = finished.stage_lines();
             cobimo_store::write_atomic(path, |f| std::io::Write::write_all(f, text.as_bytes()))?;
         }
-        let runs = self.runs.clone().unwrap_or_else(|| runs_beside(root));
-        let name = self.name.clone().unwrap_or_else(|| {
-            let at = std::time::SystemTime::now();
-            unused_name(&runs, default_name(&self.config, cfg.method, cfg.seed, at))
-        });
-        let folder = write_run_folder(&runs, &name, &self.config, &cfg, &finished)?;
+        let folder = write_run_folder(&runs, &name, &self.config, &cfg, &finished, live.as_ref())?;
         eprintln!("run folder: {}", folder.display());
         let s = &finished.summary;
         if json {
