@@ -31,14 +31,27 @@ fn f32_bytes(values: &[f32]) -> Vec<u8> {
 }
 
 /// Runs a whole experiment: `config` a TOML file, `sets` its `--set key=value` overrides;
-/// returns the run summary as JSON.
+/// returns the run summary as JSON. `on_line`, if given, is called with each of the
+/// learner's metrics lines (JSON text) as it is written; an exception it raises stops the
+/// run with its message.
 #[pyfunction]
-#[pyo3(signature = (config, sets, store))]
-fn run(py: Python<'_>, config: PathBuf, sets: Vec<String>, store: PathBuf) -> PyResult<String> {
+#[pyo3(signature = (config, sets, store, on_line=None))]
+fn run(
+    py: Python<'_>,
+    config: PathBuf,
+    sets: Vec<String>,
+    store: PathBuf,
+    on_line: Option<Py<PyAny>>,
+) -> PyResult<String> {
     py.detach(|| -> anyhow::Result<String> {
         let cfg = cobimo_pipeline::config::load_config(&config, &sets, None)?;
         let store = Store::open(&store)?;
-        let finished = cobimo_pipeline::run::run(&store, &cfg)?;
+        let mut call = |line: &serde_json::Value| -> Result<(), String> {
+            let Some(f) = &on_line else { return Ok(()) };
+            Python::attach(|py| f.call1(py, (line.to_string(),)).map(drop))
+                .map_err(|e| e.to_string())
+        };
+        let finished = cobimo_pipeline::run::run_with_lines(&store, &cfg, Some(&mut call))?;
         Ok(serde_json::to_string(&finished.summary)?)
     })
     .map_err(py_err)

@@ -37,6 +37,31 @@ def test_a_run_returns_its_summary_and_caches(summary, store):
     assert again["keys"] == summary["keys"]
 
 
+def test_the_learners_lines_come_as_it_trains(summary, store):
+    lines = []
+    s = cobimo.run(SMOKE, {"seed": 3, "learner.steps": 80}, store=store, on_metrics=lines.append)
+    assert s["keys"]["dataset"] == summary["keys"]["dataset"]
+    policy = cobimo.Store(store).get(s["keys"]["policy"])
+    with open(os.path.join(policy["dir"], "metrics.jsonl")) as f:
+        assert lines == [json.loads(l) for l in f]
+    assert [l["step"] for l in lines] == [20, 40, 60, 80]
+    # A cached policy trains nothing, so nothing comes; an exception stops the run.
+    again = []
+    cobimo.run(SMOKE, {"seed": 3, "learner.steps": 80}, store=store, on_metrics=again.append)
+    assert again == []
+
+    def stop(line):
+        raise ValueError(f"enough at step {line['step']}")
+
+    def policies():
+        return sorted(m["key"] for m in cobimo.Store(store).ls() if m["kind"] == "policy")
+
+    before = policies()
+    with pytest.raises(RuntimeError, match="enough at step 20"):
+        cobimo.run(SMOKE, {"seed": 3, "learner.steps": 100}, store=store, on_metrics=stop)
+    assert policies() == before, "a stopped run leaves no policy"
+
+
 def test_the_store_lists_and_gets(summary, store):
     st = cobimo.Store(store)
     kinds = {m["kind"] for m in st.ls()}

@@ -30,11 +30,14 @@ def _value(v):
     return json.dumps(v)
 
 
-def run(config, overrides=None, store="artifacts"):
+def run(config, overrides=None, store="artifacts", on_metrics=None):
     """Runs a whole experiment (`cobimo run CONFIG --set k=v ...`); returns its summary
-    (score, keys of every artifact, stage times) as a dict."""
+    (score, keys of every artifact, stage times) as a dict. `on_metrics`, if given, is
+    called with each of the learner's metrics lines as a dict (`step`, its losses,
+    `eval_score` at evaluations) while it trains; an exception it raises stops the run."""
     sets = [f"{k}={_value(v)}" for k, v in (overrides or {}).items()]
-    return json.loads(_cobimo.run(str(config), sets, str(store)))
+    hook = None if on_metrics is None else (lambda line: on_metrics(json.loads(line)))
+    return json.loads(_cobimo.run(str(config), sets, str(store), hook))
 
 
 class Store:
