@@ -4,7 +4,7 @@
 //! latent 2·|A|, actor and critics 400-300, all learning rates 1e-3, batch 100, γ = 0.99,
 //! τ = 0.005, λ = 0.75, Φ = 0.05, 10 proposals for the target, 100 for acting.
 //!
-//! On the CPU an update runs as host passes ([`crate::host`], [`CvaeNet::host_step`]):
+//! On the CPU an update runs as host passes (the crate's host module, [`CvaeNet::host_step`]):
 //! the VAE's step, the target's proposals without gradients, both critics as one pass and
 //! the actor's loss through the frozen critic differentiated by hand; elsewhere through
 //! candle's autograd.

@@ -9,9 +9,9 @@
 //! is the authors' AntMaze setting (τ = 0.9, β = 10). The update runs in CORL's order:
 //! V, then the critics, then the actor.
 //!
-//! On the CPU an update runs as host passes ([`crate::host`]): the value network, the two
-//! critics and the actor each as one pass with its loss head differentiated by hand;
-//! elsewhere through candle's autograd.
+//! On the CPU an update runs as host passes (the crate's host module): the value network,
+//! the two critics and the actor each as one pass with its loss head differentiated by
+//! hand; elsewhere through candle's autograd.
 
 use candle_core::{D, Device, Tensor, Var};
 use cobimo_check::{Validate, rule};

@@ -146,7 +146,7 @@ pub(crate) use core_field;
 
 /// An offline learner: gradient steps on minibatches of D ∪ B, and a policy to act with.
 /// The training loop, sampling, checkpoints and evaluation are written once, outside it
-/// ([`crate::train`]).
+/// ([`crate::train()`]).
 pub trait OfflineLearner: Send {
     fn core(&self) -> &LearnerCore;
     fn core_mut(&mut self) -> &mut LearnerCore;

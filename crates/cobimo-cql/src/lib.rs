@@ -8,8 +8,9 @@
 //! - [`AlgoConfig`] ([`registry`]): each learner's typed config; [`build`] makes a learner
 //!   from one, [`save`] / [`load`] write and restore any learner exactly (weights, targets,
 //!   optimiser moments, generator position).
-//! - [`train()`] ([`train`]): the one training loop — sampling, metrics, checkpoints and
-//!   resume, with the caller's [`Hooks`]: an evaluation, and a view of each metrics line.
+//! - [`train()`] ([`train`](mod@train)): the one training loop — sampling, metrics,
+//!   checkpoints and resume, with the caller's [`Hooks`]: an evaluation, and a view of
+//!   each metrics line.
 //! - [`train_with_rollouts`] with [`PeriodicRollouts`] ([`model_buffer`]): the same loop
 //!   with a FIFO model buffer refilled by the learner's own policy (MOPO, MOBILE, COMBO).
 //! - [`UnionSampler`]: minibatches from D ∪ B without copying the union (uniform over all

@@ -5,7 +5,7 @@
 //! and targets every 2 updates, τ = 0.005, γ = 0.99, 256-256 ReLU networks, lr 3e-4,
 //! batch 256, states standardised with the training data's mean and std + 1e-3.
 //!
-//! On the CPU an update runs as host passes ([`crate::host`]): the targets without
+//! On the CPU an update runs as host passes (the crate's host module): the targets without
 //! gradients, both critics as one training pass, and the actor's loss through the frozen
 //! critic differentiated by hand; elsewhere through candle's autograd.
 

@@ -7,7 +7,7 @@
 //! candidates when acting; the imitator is BCQ's 750-750 CVAE as in the authors' code.
 //!
 //! On the CPU the imitator's step, the target and the critics' step run as host passes
-//! ([`crate::host`], [`CvaeNet::host_step`]); the actor's MMD-constrained step and the
+//! (the crate's host module, [`CvaeNet::host_step`]); the actor's MMD-constrained step and the
 //! dual variables go through candle's autograd everywhere.
 //!
 //! Here: the learner and its trait; `config.rs` its defaults; `update.rs` one update.
