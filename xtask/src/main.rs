@@ -48,7 +48,7 @@ enum Command {
         #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
         args: Vec<String>,
     },
-    /// Start a single-node Slurm under DIR (scripts/slurm-up.sh DIR [PORT]); prints the
+    /// Start a single-node Slurm under DIR (`scripts/slurm-up.sh DIR [PORT]`); prints the
     /// SLURM_CONF to export.
     SlurmUp { dir: String, port: Option<u16> },
     /// Stop the Slurm that slurm-up started under DIR (scripts/slurm-down.sh DIR).

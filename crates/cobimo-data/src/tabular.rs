@@ -7,7 +7,7 @@
 //! With `next_observations` every row is a transition, kept as it is (the layout of
 //! `d4rl.qlearning_dataset`'s output; an episode ends at a terminal, a timeout, or where a
 //! row's successor is not the next row's observation); without it the arrays are D4RL's raw layout and the
-//! rows are chosen as `qlearning_dataset` chooses them ([`crate::qlearning_rows`]).
+//! rows are chosen as `qlearning_dataset` chooses them ([`crate::import::qlearning_rows`]).
 
 use std::fs::File;
 use std::path::Path;

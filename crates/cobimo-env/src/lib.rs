@@ -10,10 +10,10 @@
 //!   [`PointMaze`] (D4RL's Maze2D layouts: `pointmaze-umaze | -medium | -large`, `-dense`).
 //! - [`Locomotion`]: hopper, walker2d, halfcheetah with the semantics of D4RL's data (gym's
 //!   v2/v3 classes, kept by Gymnasium's v4): their termination rule always, and with the
-//!   `mujoco` feature the simulator, [`MujocoEnv`] (MuJoCo 3.17 through mujoco-rs); and
-//!   D4RL's own MuJoCo maze, [`Maze2d`] (`maze2d-umaze | -medium | -large`, `-dense`).
+//!   `mujoco` feature the simulator, `MujocoEnv` (MuJoCo 3.17 through mujoco-rs); and
+//!   D4RL's own MuJoCo maze, `Maze2d` (`maze2d-umaze | -medium | -large`, `-dense`).
 //! - [`WaypointController`]: D4RL's maze controller (Q-iteration waypoints + PD).
-//! - [`collect`]: D4RL-style datasets from a behaviour policy; [`scores`]: the native
+//! - [`collect`](mod@collect): D4RL-style datasets from a behaviour policy; [`scores`]: the native
 //!   tasks' reference returns; [`synthetic_dataset`]: seeded data of any dimensions from a
 //!   smooth random system (benchmarks, paper-scale timing runs).
 //!

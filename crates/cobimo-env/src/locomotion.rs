@@ -8,7 +8,7 @@
 //! with, and which Gymnasium's v4 classes keep unchanged (README: Environments):
 //! frame skip 4 (hopper, walker2d) or 5 (halfcheetah), reward = Δx/dt + healthy bonus on
 //! every step (the episode ends on the first unhealthy step, so it is paid there too) −
-//! ctrl_cost_weight·|a|², observation = qpos[1:] ++ qvel (clipped to ±10 for hopper and
+//! ctrl_cost_weight·|a|², observation = `qpos[1:] ++ qvel` (clipped to ±10 for hopper and
 //! walker2d), reset = the model's initial state plus U(±scale) on qpos and U(±scale)
 //! (hopper, walker2d) or scale·N(0, 1) (halfcheetah) on qvel, 1000-step episodes.
 //! Gymnasium's v5 classes differ (no bonus on the unhealthy step, `walker2d_v5.xml` with a
@@ -24,8 +24,8 @@ pub enum Locomotion {
     HalfCheetah,
 }
 
-/// The healthy set of hopper and walker2d: z and pitch (qpos[1], qpos[2]) strictly inside
-/// their ranges, and (hopper) every entry of qpos[2:] ++ qvel inside ±`state`.
+/// The healthy set of hopper and walker2d: z and pitch (`qpos[1]`, `qpos[2]`) strictly inside
+/// their ranges, and (hopper) every entry of `qpos[2:] ++ qvel` inside ±`state`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HealthyRange {
     pub z: (f64, f64),
@@ -176,7 +176,7 @@ impl Locomotion {
         state_ok && inside(qpos[1], h.z) && inside(qpos[2], h.angle)
     }
 
-    /// The observation of a state: qpos[1:] ++ qvel, velocities clipped where the task does.
+    /// The observation of a state: `qpos[1:] ++ qvel`, velocities clipped where the task does.
     pub fn observation(self, qpos: &[f64], qvel: &[f64]) -> Vec<f32> {
         let clip = self.velocity_clip().unwrap_or(f64::INFINITY);
         qpos[1..]
@@ -208,7 +208,7 @@ impl Locomotion {
 }
 
 /// The task's termination rule on observations: hopper and walker2d end on an unhealthy
-/// state, halfcheetah never. From an observation the rule sees qpos[1:] and the (clipped)
+/// state, halfcheetah never. From an observation the rule sees `qpos[1:]` and the (clipped)
 /// velocities; hopper's ±100 bound on |qvel| is beyond the ±10 clip, so only the
 /// simulator can apply that part.
 #[derive(Debug, Clone, Copy)]

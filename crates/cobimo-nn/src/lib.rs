@@ -19,7 +19,7 @@
 //! - [`simd`]: the vector [`simd::Level`] (baseline, AVX2, AVX-512) picked at run time, and
 //!   the macro that compiles a loop once per level; `elementwise.rs` holds the loops
 //!   (activations, bias + activation, e^x) built with it.
-//! - [`io`]: safetensors and JSON, written atomically; [`device`]: `cpu` / `cuda:N`.
+//! - [`io`]: safetensors and JSON, written atomically; [`device`](fn@device): `cpu` / `cuda:N`.
 //!
 //! ```
 //! use cobimo_nn::{Activation, EnsembleMlp};

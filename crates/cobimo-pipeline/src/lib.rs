@@ -23,8 +23,8 @@
 //! - [`report`] — a sweep's tables, statistics ([`stats`]) and SVG plots ([`charts`]).
 //! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,
 //!   measured).
-//! - [`bench`] — the throughput of each stage, tagged with the machine it ran on.
-//! - [`reference`] — the configuration reference of the manual, from the config types.
+//! - [`bench`](mod@bench) — the throughput of each stage, tagged with the machine it ran on.
+//! - [`reference`](mod@reference) — the configuration reference of the manual, from the config types.
 
 pub mod artifacts;
 pub mod behaviour;

@@ -5,7 +5,7 @@
 //!
 //! - [`RolloutConfig`] / [`Variant`]: k1, k2, C, N and the ablation (`cobimo`, `bimo`,
 //!   `forward-only`, `backward-only`) as one field.
-//! - [`rollout`]: start states from D; C candidates per direction advance as one batch per
+//! - [`rollout`](mod@rollout): start states from D; C candidates per direction advance as one batch per
 //!   step; each is scored by its reconstruction error under the other direction's model;
 //!   the best per direction are joined at s0. Forward candidates stop at terminal states;
 //!   backward candidates end at states the environment could not be in.

@@ -1,6 +1,6 @@
 //! Short forward rollouts with the learner's own policy (MBPO's branched rollouts, as MOPO,
 //! MOBILE and COMBO make them): start states from D, one candidate per start, `horizon`
-//! steps with the forward model, in the batched code path of [`crate::rollout`] (one
+//! steps with the forward model, in the batched code path of [`crate::rollout`](mod@crate::rollout) (one
 //! elite per row, a row ends at a terminal transition or a non-finite prediction).
 //! The methods' penalties are in [`crate::penalty`].
 

@@ -31,7 +31,7 @@ pub struct FidelityCmd {
     /// `--horizon`).
     #[arg(long)]
     max_horizon: Option<usize>,
-    /// Output folder (default: fidelity/<config name>/ beside the store).
+    /// Output folder (default: `fidelity/<config name>/` beside the store).
     #[arg(long)]
     out: Option<PathBuf>,
 }

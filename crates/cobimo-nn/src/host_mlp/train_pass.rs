@@ -81,8 +81,8 @@ impl HostNet<'_> {
     /// [`HostNet::train_pass`] for a loss head that needs the whole output at once (CQL's
     /// log-sum-exp over each state's sampled actions, which lie far apart): the forward
     /// chains of every block in one parallel section, `head` on the calling thread, then
-    /// the backward chains in a second. Blocks are [`K_CHUNK`] rows; with more than
-    /// 2·[`K_CHUNK`] rows each chain also forms its block's partial weight gradients
+    /// the backward chains in a second. Blocks are `K_CHUNK` rows; with more than
+    /// 2·`K_CHUNK` rows each chain also forms its block's partial weight gradients
     /// while its gradient rows are in cache, and once a member's blocks are done one task
     /// per layer adds them in block order — the sums [`HostNet::backward`] forms, so the
     /// bytes are its bytes (with fewer rows one product per layer and member spans all

@@ -48,7 +48,7 @@ pub struct RunResult {
 }
 
 impl RunResult {
-    /// "score 12.34 in 56s", or "failed: <cause>": what a sweep prints as a run ends.
+    /// "score 12.34 in 56s", or `failed: <cause>`: what a sweep prints as a run ends.
     pub fn outcome(&self) -> String {
         match &self.error {
             Some(e) => format!("failed: {e}"),
