@@ -30,7 +30,7 @@ pub struct Bench {
     /// range. On a shared machine whose speed drifts over minutes, one sitting of each
     /// side can put them in different weather; paired rounds keep each ratio's two sides
     /// minutes apart at most.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, requires = "torch")]
     rounds: usize,
 }
 
@@ -322,6 +322,20 @@ fn strongest(theirs: &[Value]) -> Vec<(String, &Value, String)> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rounds_are_refused_without_the_reference() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            bench: Bench,
+        }
+        use clap::Parser;
+        assert!(Cli::try_parse_from(["bench", "--rounds", "3"]).is_err());
+        let ok = Cli::try_parse_from(["bench", "--torch", "--rounds", "3"]).unwrap();
+        assert_eq!(ok.bench.rounds, 3);
+        assert_eq!(Cli::try_parse_from(["bench"]).unwrap().bench.rounds, 1);
+    }
 
     #[test]
     fn each_workload_is_compared_with_its_fastest_form() {
