@@ -14,7 +14,7 @@ cargo xtask setup-mujoco
 cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
-  hopper-stream-h1 methods methods-hopper; do
+  hopper-stream-h1 methods methods-hopper methods-hopper-long; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s"
 done
@@ -30,3 +30,4 @@ python3 experiments/study/diagnostics.py "$store" "$out/variants" "$out/real-rat
 python3 experiments/study/stream.py "$out/hopper-stream" > "$out/hopper-stream/stream.md"
 python3 experiments/study/stream_h1.py "$out/hopper-stream" "$out/hopper-stream-h1" \
   > "$out/hopper-stream-h1/h1.md"
+python3 experiments/study/curves.py "$out/methods-hopper-long" > "$out/methods-hopper-long/curves.md"

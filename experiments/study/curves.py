@@ -1,0 +1,58 @@
+#!/usr/bin/env python3
+"""The evaluations during training of a sweep's runs, per variant: the mean normalised
+score over seeds at each evaluation step, and each seed's score in brackets.
+
+    python3 experiments/study/curves.py RESULTS_DIR
+
+Reads RESULTS_DIR/results.parquet (the variant and seed of each run) and each run's
+RESULTS_DIR/runs/<run_id>/metrics.jsonl (its `eval_score` lines). Prints Markdown.
+Needs pyarrow (`cargo xtask setup` installs it).
+"""
+
+import json
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+
+def main():
+    if len(sys.argv) != 2:
+        sys.exit(__doc__)
+    out = Path(sys.argv[1])
+    rows = pq.read_table(out / "results.parquet").to_pylist()
+    scores = defaultdict(dict)  # (variant, step) -> {seed: score}
+    order = []
+    for row in sorted(rows, key=lambda r: r["seed"]):
+        if row["status"] != "ok":
+            continue
+        variant = row["axis.variant"]
+        if variant not in order:
+            order.append(variant)
+        with open(out / "runs" / row["run_id"] / "metrics.jsonl") as f:
+            for line in f:
+                m = json.loads(line)
+                if m.get("eval_score") is not None:
+                    scores[(variant, m["step"])][row["seed"]] = m["eval_score"]
+    steps = sorted({s for (_, s) in scores})
+    print("| variant | " + " | ".join(f"step {s}" for s in steps) + " |")
+    print("| --- |" + " --- |" * len(steps))
+    # The grids' column order first, then any other variant as it came.
+    known = ["cobimo", "bimo", "forward", "backward", "mopo", "mobile", "combo", "none"]
+    order.sort(key=lambda v: known.index(v) if v in known else len(known))
+    for v in order:
+        cells = []
+        for s in steps:
+            by_seed = scores.get((v, s), {})
+            if not by_seed:
+                cells.append("–")
+                continue
+            each = ", ".join(f"{by_seed[k]:.1f}" for k in sorted(by_seed))
+            cells.append(f"{statistics.fmean(by_seed.values()):.1f} ({each})")
+        print(f"| {v} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
