@@ -468,6 +468,36 @@ fn a_run_leaves_a_named_folder_that_runs_ls_lists() {
     assert!(!dir.path().join("runs").join("a").exists());
 }
 
+/// Where the run folder cannot be written, training goes on without its live view and
+/// the policy is kept; the run then fails with one line naming the folder.
+#[test]
+fn an_unwritable_run_folder_loses_no_policy() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let blocked = dir.path().join("not-a-folder");
+    std::fs::write(&blocked, "a file where the runs folder would go").unwrap();
+    let config = smoke_config();
+    let o = cobimo(&[
+        "--store",
+        s.to_str().unwrap(),
+        "run",
+        &config,
+        "--runs",
+        blocked.to_str().unwrap(),
+    ]);
+    assert!(
+        stderr(&o).contains("live view stops here"),
+        "{}",
+        stderr(&o)
+    );
+    assert_clean_failure(&o, &["not-a-folder"]);
+    let st = Store::open(&s).unwrap();
+    assert!(
+        st.list().unwrap().iter().any(|m| m.kind == "policy"),
+        "the trained policy is in the store"
+    );
+}
+
 /// The hand-vectorised loops give the same bits at every vector level (`COBIMO_SIMD`), so a
 /// run capped at the baseline makes the same artifacts, byte for byte, as one at the widest
 /// level this CPU has (gemm, which does not read the variable, picks the same kernels in

@@ -26,9 +26,9 @@ pub enum LearnError {
     Checkpoint { path: PathBuf, what: String },
     #[error("evaluation: {0}")]
     Eval(String),
-    /// The caller's metrics-line hook failed (e.g. the live run folder could not be written).
-    #[error("the run's live view: {0}")]
-    Live(String),
+    /// The caller's metrics-line hook stopped the run (a Python callback raised, say).
+    #[error("the metrics hook: {0}")]
+    LineHook(String),
     /// The policy rollouts of a model-based learner failed.
     #[error("model rollouts at step {step}: {what}")]
     Rollout { step: u64, what: String },

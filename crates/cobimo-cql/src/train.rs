@@ -137,7 +137,7 @@ fn run(
         mut on_line,
     } = hooks;
     let mut observe = |line: &Value| match on_line.as_deref_mut() {
-        Some(hook) => hook(line).map_err(LearnError::Live),
+        Some(hook) => hook(line).map_err(LearnError::LineHook),
         None => Ok(()),
     };
     std::fs::create_dir_all(workdir).map_err(io(workdir))?;

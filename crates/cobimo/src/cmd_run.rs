@@ -80,10 +80,17 @@ impl RunCmd {
         });
         check_name(&name)?;
         // The learner's lines go to the run folder as they come (TensorBoard follows them).
+        // The view is a convenience: where it cannot be written, training goes on without
+        // it, and the folder is written whole when the run ends.
         let mut live = LiveFolder::unless_finished(&runs, &name)?;
-        let mut push = |line: &serde_json::Value| match live.as_mut() {
-            Some(l) => l.push(line).map_err(|e| format!("{e:#}")),
-            None => Ok(()),
+        let mut push = |line: &serde_json::Value| -> Result<(), String> {
+            if let Some(l) = live.as_mut()
+                && let Err(e) = l.push(line)
+            {
+                tracing::warn!("the run folder's live view stops here: {e:#}");
+                live = None;
+            }
+            Ok(())
         };
         let started = std::time::Instant::now();
         let finished = run_with_lines(&store, &cfg, Some(&mut push))?;
