@@ -278,8 +278,25 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
         policy(&whole),
         "resumed policy differs from the uninterrupted one"
     );
+    // `runs ls`: the two finished runs, then the killed one's folder as unfinished, at the
+    // step of its last line.
     let ls = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls", "--json"]);
-    assert_eq!(stdout(&ls).lines().count(), 2, "{}", stdout(&ls));
+    let listed: Vec<Value> = stdout(&ls)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(listed.len(), 3, "{}", stdout(&ls));
+    assert!(listed[..2].iter().all(|r| r["summary"].is_object()));
+    let last: Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    let u = &listed[2]["unfinished"];
+    assert_eq!(u["step"], last["step"], "{u}");
+    assert_eq!(u["name"].as_str(), partial[0].file_name().unwrap().to_str());
+    let table = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls"]);
+    assert!(
+        stdout(&table).contains(&format!("unfinished at step {}", last["step"])),
+        "{}",
+        stdout(&table)
+    );
 }
 
 /// Every file hash of every artifact in a store, by kind and key, but for the learner's

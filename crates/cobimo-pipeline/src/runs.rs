@@ -318,14 +318,9 @@ pub fn write_run_folder(
 /// Every run folder under `runs` (oldest first); a folder without a readable `run.json` is
 /// skipped.
 pub fn list_runs(runs: &Path) -> anyhow::Result<Vec<RunRecord>> {
-    let entries = match std::fs::read_dir(runs) {
-        Ok(e) => e,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
-        Err(e) => return Err(e).with_context(|| format!("{}", runs.display())),
-    };
     let mut out = Vec::new();
-    for e in entries {
-        let path = e?.path().join(RUN_FILE);
+    for dir in folders_in(runs)? {
+        let path = dir.join(RUN_FILE);
         if let Ok(text) = std::fs::read_to_string(&path)
             && let Ok(r) = serde_json::from_str::<RunRecord>(&text)
         {
@@ -333,6 +328,66 @@ pub fn list_runs(runs: &Path) -> anyhow::Result<Vec<RunRecord>> {
         }
     }
     out.sort_by(|a, b| (a.finished_unix_s, &a.name).cmp(&(b.finished_unix_s, &b.name)));
+    Ok(out)
+}
+
+/// The entries of `runs` (none where it does not exist).
+fn folders_in(runs: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    let entries = match std::fs::read_dir(runs) {
+        Ok(e) => e,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(e).with_context(|| format!("{}", runs.display())),
+    };
+    entries
+        .map(|e| Ok(e.with_context(|| format!("{}", runs.display()))?.path()))
+        .collect()
+}
+
+/// A run folder without `run.json`: a run still training, or one that stopped before its
+/// end; what its live view holds so far.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct UnfinishedRun {
+    pub name: String,
+    /// The last metrics line's step.
+    pub step: u64,
+    /// The last evaluation's normalised score (its return where the task has none).
+    pub eval_figure: Option<f64>,
+    /// When its metrics last grew (seconds since the epoch).
+    pub updated_unix_s: u64,
+}
+
+/// Every run folder under `runs` that has metrics but no `run.json`, by name.
+pub fn list_unfinished(runs: &Path) -> anyhow::Result<Vec<UnfinishedRun>> {
+    let mut out = Vec::new();
+    for dir in folders_in(runs)? {
+        let metrics = dir.join(METRICS_FILE);
+        // Hidden folders are the scratch of a folder being written whole.
+        let hidden = dir
+            .file_name()
+            .is_some_and(|n| n.to_string_lossy().starts_with('.'));
+        if hidden || dir.join(RUN_FILE).exists() || !metrics.is_file() {
+            continue;
+        }
+        let text = std::fs::read_to_string(&metrics).unwrap_or_default();
+        let lines: Vec<Value> = text
+            .lines()
+            .filter_map(|l| serde_json::from_str(l).ok())
+            .collect();
+        let updated = std::fs::metadata(&metrics)
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.duration_since(UNIX_EPOCH).ok())
+            .map_or(0, |d| d.as_secs());
+        out.push(UnfinishedRun {
+            name: dir
+                .file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().into()),
+            step: lines.last().and_then(|l| l["step"].as_u64()).unwrap_or(0),
+            eval_figure: lines.iter().rev().find_map(|l| l["eval_figure"].as_f64()),
+            updated_unix_s: updated,
+        });
+    }
+    out.sort_by(|a, b| a.name.cmp(&b.name));
     Ok(out)
 }
 

@@ -5,12 +5,13 @@ use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Subcommand;
-use cobimo_pipeline::runs::{list_runs, runs_beside};
+use cobimo_pipeline::runs::{list_runs, list_unfinished, runs_beside};
 
 #[derive(Subcommand)]
 pub enum RunsCmd {
     /// List the run folders, oldest first: name, learner (and method), final score, policy
-    /// key.
+    /// key; then the unfinished ones (training, or stopped before the end) with their last
+    /// step and evaluation.
     #[command(after_help = "Examples:
   cobimo runs ls
   cobimo runs ls --runs sweeps/ablation-pointmaze/runs --json")]
@@ -22,14 +23,19 @@ pub enum RunsCmd {
 }
 
 impl RunsCmd {
-    /// The table, or with `--json` one JSON line per run (its `run.json`).
+    /// The table, or with `--json` one JSON line per finished run (its `run.json`), then
+    /// one per unfinished run (`{"unfinished": {name, step, eval_figure, updated_unix_s}}`).
     pub fn run(self, store: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let RunsCmd::Ls { runs } = self;
         let dir = runs.unwrap_or_else(|| runs_beside(store));
         let list = list_runs(&dir)?;
+        let unfinished = list_unfinished(&dir)?;
         if json {
             for r in &list {
                 println!("{}", serde_json::to_string(r)?);
+            }
+            for u in &unfinished {
+                println!("{}", serde_json::json!({ "unfinished": u }));
             }
             return Ok(ExitCode::SUCCESS);
         }
@@ -52,7 +58,16 @@ impl RunsCmd {
                 s.learner_label()
             );
         }
-        if list.is_empty() {
+        for u in &unfinished {
+            let eval = u
+                .eval_figure
+                .map_or(String::new(), |e| format!(", last evaluation {e:.2}"));
+            println!(
+                "{:<40} unfinished at step {}{eval} (no run.json: training, or stopped)",
+                u.name, u.step
+            );
+        }
+        if list.is_empty() && unfinished.is_empty() {
             eprintln!("no run folders in {}", dir.display());
         }
         Ok(ExitCode::SUCCESS)
