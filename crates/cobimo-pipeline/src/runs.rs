@@ -507,6 +507,38 @@ mod tests {
     }
 
     #[test]
+    fn unfinished_folders_give_their_last_step_and_evaluation() {
+        let dir = tempfile::tempdir().unwrap();
+        let mk = |name: &str, metrics: &str, finished: bool| {
+            let d = dir.path().join(name);
+            std::fs::create_dir_all(&d).unwrap();
+            std::fs::write(d.join(METRICS_FILE), metrics).unwrap();
+            if finished {
+                std::fs::write(d.join(RUN_FILE), "{}").unwrap();
+            }
+        };
+        mk(
+            "b",
+            "{\"step\":10,\"eval_figure\":2.5}\n{\"step\":20,\"eval_figure\":1.5}\n{\"step\":30}\n",
+            false,
+        );
+        mk("a", "{\"step\":5}\n", false);
+        mk("done", "{\"step\":5}\n", true);
+        mk(".b.partial-1", "{\"step\":5}\n", false);
+        let u = list_unfinished(dir.path()).unwrap();
+        let got: Vec<(&str, u64, Option<f64>)> = u
+            .iter()
+            .map(|r| (r.name.as_str(), r.step, r.eval_figure))
+            .collect();
+        assert_eq!(got, [("a", 5, None), ("b", 30, Some(1.5))]);
+        assert!(
+            list_unfinished(&dir.path().join("none"))
+                .unwrap()
+                .is_empty()
+        );
+    }
+
+    #[test]
     fn metrics_become_one_table_with_step_first() {
         let csv = jsonl_to_csv(
             "{\"loss\":1.5,\"step\":10}\n{\"step\":20,\"loss\":1.0,\"eval_score\":3.0}\n",
