@@ -40,7 +40,7 @@ def main():
     print("| variant | " + " | ".join(f"step {s}" for s in steps) + " |")
     print("| --- |" + " --- |" * len(steps))
     # The grids' column order first, then any other variant as it came.
-    known = ["cobimo", "bimo", "forward", "backward", "mopo", "mobile", "combo", "none"]
+    known = ["cobimo", "bimo", "forward-only", "backward-only", "mopo", "mobile", "combo", "none"]
     order.sort(key=lambda v: known.index(v) if v in known else len(known))
     for v in order:
         cells = []
