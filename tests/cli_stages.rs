@@ -452,3 +452,95 @@ fn a_learner_seed_varies_the_learner_alone() {
     );
     assert_eq!(keys(&again)["policy"], second["policy"]);
 }
+
+/// `rollout.rewards = "simulator"` remakes the buffer alone, with the model rollouts'
+/// states and actions unchanged and every reward the point maze's own (0 or 1, where the
+/// models predict values between); a task without a simulator is refused before any
+/// training.
+#[test]
+fn simulator_rewards_relabel_the_same_rollouts() {
+    let dir = tempfile::tempdir().unwrap();
+    let s = dir.path().join("store");
+    let s = s.to_str().unwrap();
+    let config = smoke_config();
+    let run = |extra: &[&str]| -> (Value, String) {
+        let metrics = dir.path().join("stages.jsonl");
+        let _ = std::fs::remove_file(&metrics);
+        let args = [
+            &[
+                "--json",
+                "run",
+                &config,
+                "--metrics",
+                metrics.to_str().unwrap(),
+            ][..],
+            extra,
+        ]
+        .concat();
+        let o = in_store(s, &args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let buffer = std::fs::read_to_string(&metrics)
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<Value>(l).unwrap())
+            .find(|l| l["stage"] == "buffer")
+            .unwrap();
+        (buffer, stderr(&o))
+    };
+    let (model, _) = run(&[]);
+    let (sim, err) = run(&["--set", "rollout.rewards=simulator"]);
+    for stage in ["dataset", "dynamics", "cvae"] {
+        assert!(!err.contains(&format!("{stage}: made")), "{stage}: {err}");
+    }
+    assert!(err.contains("buffer: made") && err.contains("the simulator's rewards on 600 rows"));
+    assert_ne!(model["key"], sim["key"]);
+    let relabel = &sim["metrics"]["simulator_rewards"];
+    assert_eq!(
+        (relabel["relabelled"].as_u64(), relabel["kept"].as_u64()),
+        (Some(600), Some(0))
+    );
+    assert!(model["metrics"].get("simulator_rewards").is_none());
+
+    let st = Store::open(std::path::Path::new(s)).unwrap();
+    let buffer = |line: &Value| {
+        let key = line["key"].as_str().unwrap().parse().unwrap();
+        let a = st.get(&key).unwrap().unwrap();
+        cobimo_data::read_parquet(&a.dir.join("buffer.parquet")).unwrap()
+    };
+    let (m, r) = (buffer(&model), buffer(&sim));
+    assert_eq!(m.observations, r.observations);
+    assert_eq!(m.actions, r.actions);
+    assert_eq!(m.next_observations, r.next_observations);
+    assert!(
+        r.rewards.iter().all(|&x| x == 0.0 || x == 1.0),
+        "{:?}",
+        r.rewards
+    );
+    assert!(m.rewards.iter().any(|&x| x != 0.0 && x != 1.0));
+    let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
+    assert!((relabel["mean_after"].as_f64().unwrap() - mean(&r.rewards)).abs() < 1e-9);
+    assert!((relabel["mean_before"].as_f64().unwrap() - mean(&m.rewards)).abs() < 1e-6);
+
+    // A dataset file of an unknown task: refused before its components are trained.
+    let data = dir.path().join("elsewhere.parquet");
+    let data_str = data.to_str().unwrap();
+    assert!(collect_umaze(800, data_str).status.success());
+    let mut ds = cobimo_data::read_parquet(&data).unwrap();
+    ds.meta.env = "a-robot-we-lack".into();
+    cobimo_data::write_parquet(&ds, &data).unwrap();
+    let o = in_store(
+        s,
+        &[
+            "run",
+            &config,
+            "--set",
+            "data.collect=null",
+            "--set",
+            &format!("data.path={data_str:?}"),
+            "--set",
+            "rollout.rewards=simulator",
+        ],
+    );
+    assert_clean_failure(&o, &["rollout.rewards", "a-robot-we-lack"]);
+    assert!(!stderr(&o).contains("dynamics: made"), "{}", stderr(&o));
+}

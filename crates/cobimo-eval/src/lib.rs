@@ -6,7 +6,8 @@
 //! score `100 · (return − random) / (expert − random)` where reference scores are known
 //! (D4RL's table, or the native environments' measured ones).
 //!
-//! [`fidelity`] replays model rollouts in the simulator (the rollout-error measurement).
+//! [`fidelity`] replays model rollouts in the simulator (the rollout-error measurement);
+//! [`relabel`] gives a model buffer the simulator's rewards (a study control).
 //!
 //! ```
 //! let mut policy = |obs: &[f32]| -> Result<Vec<f32>, cobimo_env::EnvError> { Ok(vec![0.0; 2]) };
@@ -15,8 +16,10 @@
 //! ```
 
 pub mod fidelity;
+pub mod relabel;
 
 pub use fidelity::{Fidelity, FidelityError, replay};
+pub use relabel::{Relabelled, simulator_rewards};
 
 use cobimo_data::RefScores;
 use cobimo_env::{EnvError, make, reference_scores};

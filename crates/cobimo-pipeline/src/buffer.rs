@@ -179,14 +179,19 @@ pub fn buffer_from(
     let (meta, rows) = cobimo_data::read_parquet_meta(&dataset.path(DATASET_FILE))?;
     cobimo_rollout::check_buffer_fits(rollout, rows, meta.obs_dim, meta.act_dim)
         .map_err(anyhow::Error::msg)?;
+    let mut simulator = reward_simulator(rollout, &meta.env)?;
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
             let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
             let loaded = parts.load(&ds, &dev)?;
             let comps = loaded.borrow();
             let started = std::time::Instant::now();
-            let (buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
+            let (mut buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
             let secs = started.elapsed().as_secs_f64();
+            let relabelled = match simulator.as_mut() {
+                Some(env) => Some(relabel(env.as_mut(), &mut buffer)?),
+                None => None,
+            };
             cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
             tracing::info!(
                 "buffer: {} transitions from {} start states, {:.0} model transitions/s",
@@ -205,9 +210,46 @@ pub fn buffer_from(
                     e.terminal
                 );
             }
-            Ok(json!({ "stats": stats, "rows": buffer.len(), "model_transitions_per_s": stats.model_queries as f64 / secs }))
+            let mut manifest = json!({ "stats": stats, "rows": buffer.len(), "model_transitions_per_s": stats.model_queries as f64 / secs });
+            if let Some(r) = relabelled {
+                manifest["simulator_rewards"] = serde_json::to_value(r)?;
+            }
+            Ok(manifest)
         })
         .context("making the model buffer")?;
     log_outcome("buffer", &artifact, outcome);
     Ok(artifact)
+}
+
+/// The simulator a buffer's rewards are taken from (`rollout.rewards = "simulator"`), made
+/// before any rollout so that a task without one fails first; none for the model's rewards.
+pub(crate) fn reward_simulator(
+    rollout: &RolloutConfig,
+    env: &str,
+) -> anyhow::Result<Option<Box<dyn cobimo_env::Env>>> {
+    if rollout.rewards.is_model() {
+        return Ok(None);
+    }
+    cobimo_env::make(env).map(Some).with_context(|| {
+        format!("rollout.rewards = \"simulator\" needs the dataset's environment '{env}'")
+    })
+}
+
+/// Replaces the buffer's rewards by the simulator's and logs how far they moved.
+fn relabel(
+    env: &mut dyn cobimo_env::Env,
+    buffer: &mut cobimo_data::Dataset,
+) -> anyhow::Result<cobimo_eval::Relabelled> {
+    let r = cobimo_eval::simulator_rewards(env, buffer)
+        .context("giving the buffer the simulator's rewards")?;
+    tracing::info!(
+        "buffer: the simulator's rewards on {} rows ({} kept the model's): mean {:.4} against the model's {:.4}, mean change {:.4}",
+        r.relabelled,
+        r.kept,
+        r.mean_after,
+        r.mean_before,
+        r.mean_abs_change
+    );
+    buffer.rewards.clone_from(&r.rewards);
+    Ok(r)
 }

@@ -81,7 +81,7 @@ fn from_table<T: DeserializeOwned>(table: toml::Table, sets: &[String]) -> anyho
 /// Applies each `key=value` to `table`; `known` is the config before them, whose JSON form
 /// lists every field (an unset `Option` too, which the TOML form leaves out), so an
 /// unknown field is an error naming the fields there are.
-fn apply_sets<T: Serialize>(
+fn apply_sets<T: Serialize + DeserializeOwned>(
     table: &mut toml::Table,
     known: &T,
     sets: &[String],
@@ -93,32 +93,72 @@ fn apply_sets<T: Serialize>(
         };
         let value = parse_value(raw);
         let parts: Vec<&str> = path.split('.').collect();
-        let (mut fields, mut cur) = (&known, &mut *table);
-        for (i, part) in parts.iter().enumerate() {
-            let Some(obj) = fields.as_object() else {
-                bail!("--set {path}: '{}' is not a section", parts[..i].join("."));
-            };
-            let Some(next) = obj.get(*part) else {
-                let names: Vec<&String> = obj.keys().collect();
-                bail!("--set {path}: unknown field '{part}' (known: {names:?})");
-            };
-            fields = next;
-            if i + 1 == parts.len() {
-                match &value {
-                    Some(v) => cur.insert(part.to_string(), v.clone()),
-                    None => cur.remove(*part),
-                };
-                break;
-            }
-            let entry = cur
-                .entry(part.to_string())
-                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
-            let Some(sub) = entry.as_table_mut() else {
-                bail!("--set {path}: '{}' is not a section", parts[..=i].join("."));
-            };
-            cur = sub;
-        }
+        check_path::<T>(&known, table, &parts, &value)?;
+        set_path(table, &parts, value)?;
     }
+    Ok(())
+}
+
+/// Refuses a path that names no field. A field the JSON form leaves out while at its
+/// default (`skip_serializing_if`) is known when `T` reads a table that sets it; below it
+/// the typed read at the end names any field `T` lacks.
+fn check_path<T: DeserializeOwned>(
+    known: &serde_json::Value,
+    table: &toml::Table,
+    parts: &[&str],
+    value: &Option<toml::Value>,
+) -> anyhow::Result<()> {
+    let path = parts.join(".");
+    let mut fields = known;
+    for (i, part) in parts.iter().enumerate() {
+        let Some(obj) = fields.as_object() else {
+            bail!("--set {path}: '{}' is not a section", parts[..i].join("."));
+        };
+        if let Some(next) = obj.get(*part) {
+            fields = next;
+            continue;
+        }
+        // Any value tells a missing field from a mistyped one.
+        let mut probe = table.clone();
+        let probe_value = value.clone().unwrap_or_else(|| "null".into());
+        if set_path(&mut probe, parts, Some(probe_value)).is_ok() {
+            match from_table::<T>(probe, &[]) {
+                Err(e) if e.to_string().contains(&format!("unknown field `{part}`")) => {}
+                Err(e) if e.to_string().contains("unknown field") => bail!("--set {path}: {e}"),
+                _ => return Ok(()),
+            }
+        }
+        let names: Vec<&String> = obj.keys().collect();
+        bail!("--set {path}: unknown field '{part}' (known: {names:?})");
+    }
+    Ok(())
+}
+
+/// Sets (or, for none, removes) the field at `parts` in `table`, making sections on the way.
+fn set_path(
+    table: &mut toml::Table,
+    parts: &[&str],
+    value: Option<toml::Value>,
+) -> anyhow::Result<()> {
+    let (last, sections) = parts.split_last().expect("a path has a field");
+    let mut cur = table;
+    for (i, part) in sections.iter().enumerate() {
+        let entry = cur
+            .entry(part.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let Some(sub) = entry.as_table_mut() else {
+            bail!(
+                "--set {}: '{}' is not a section",
+                parts.join("."),
+                parts[..=i].join(".")
+            );
+        };
+        cur = sub;
+    }
+    match value {
+        Some(v) => cur.insert(last.to_string(), v),
+        None => cur.remove(*last),
+    };
     Ok(())
 }
 
@@ -203,6 +243,29 @@ mod tests {
         );
         let e = err("seed.x=1");
         assert!(e.contains("'seed' is not a section"), "{e}");
+        // Fields left out of the JSON form at their defaults are still known, and so are
+        // their own fields.
+        let e = err("learner.cql.actor_lr_cosine.epochz=3");
+        assert!(e.contains("unknown field `epochz`"), "{e}");
+        let e = err("learner.cql.policy_eval_startt=3");
+        assert!(e.contains("unknown field 'policy_eval_startt'"), "{e}");
+    }
+
+    #[test]
+    fn fields_left_out_at_their_defaults_can_be_set() {
+        let sets = [
+            "learner.cql.policy_eval_start=40".to_string(),
+            "learner.cql.actor_lr_cosine.epochs=3".into(),
+            "learner.cql.actor_lr_cosine.epoch_updates=10".into(),
+        ];
+        let got = with_overrides(&config(), &sets).unwrap();
+        assert_eq!(got.learner.cql.policy_eval_start, 40);
+        let cosine = got.learner.cql.actor_lr_cosine.unwrap();
+        assert_eq!((cosine.epochs, cosine.epoch_updates), (3, 10));
+        let got = with_overrides(&config(), &["rollout.rewards=simulator".into()]).unwrap();
+        assert_eq!(got.rollout.rewards, cobimo_rollout::RewardSource::Simulator);
+        let back = with_overrides(&got, &["rollout.rewards=null".into()]).unwrap();
+        assert!(back.rollout.rewards.is_model());
     }
 
     #[test]

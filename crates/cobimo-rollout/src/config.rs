@@ -61,6 +61,27 @@ impl Variant {
     }
 }
 
+/// Where a buffer's rewards come from.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum RewardSource {
+    /// The dynamics ensembles' predicted rewards, as the paper's models give them.
+    #[default]
+    Model,
+    /// The true reward at each model transition: its state set in the dataset's simulator
+    /// and its action stepped once. A control for studying what the model's rewards
+    /// contribute; it needs the simulator, which an offline user does not have.
+    Simulator,
+}
+
+impl RewardSource {
+    pub fn is_model(&self) -> bool {
+        *self == RewardSource::Model
+    }
+}
+
 impl std::str::FromStr for Variant {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
@@ -109,6 +130,13 @@ pub struct RolloutConfig {
     /// states end a backward rollout as terminal ones end a forward one).
     #[garde(custom(rule::non_negative))]
     pub range_margin: f32,
+    /// model — the buffer's rewards: `model` (the ensembles' predictions, the paper's) or
+    /// `simulator` (the true reward of each model transition, from the dataset's
+    /// environment; rows whose observation the simulator cannot take as a state keep the
+    /// model's). Left out of the buffer's key when `model`, so buffers keep their keys.
+    #[garde(skip)]
+    #[serde(skip_serializing_if = "RewardSource::is_model")]
+    pub rewards: RewardSource,
 }
 
 impl Default for RolloutConfig {
@@ -122,6 +150,7 @@ impl Default for RolloutConfig {
             recon_samples: 1,
             batch_starts: 10_000,
             range_margin: 0.1,
+            rewards: RewardSource::Model,
         }
     }
 }

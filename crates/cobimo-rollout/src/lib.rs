@@ -28,7 +28,7 @@ pub mod policy_rollout;
 pub mod rollout;
 pub mod stats;
 
-pub use config::{RolloutConfig, Variant, buffer_bytes, check_buffer_fits};
+pub use config::{RewardSource, RolloutConfig, Variant, buffer_bytes, check_buffer_fits};
 pub use error::{Result, RolloutError};
 pub use penalty::{PenalisedModel, bellman_spread, elite_next_states, mopo_uncertainty};
 pub use policy_rollout::{ActFn, policy_rollouts};

@@ -30,7 +30,8 @@ pub(super) fn text(v: &Value) -> String {
 }
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
-/// config's; a `learner.real_ratio` axis makes its own column ("cobimo, real 0.5").
+/// config's; a `learner.real_ratio` axis makes its own column ("cobimo, real 0.5"), and so
+/// does a `rollout.rewards` axis other than the model's ("cobimo, simulator rewards").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
     if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
         return m;
@@ -41,9 +42,19 @@ fn variant_of(r: &RunResult, base_variant: &str) -> String {
         .or_else(|| r.axes.get("rollout.variant"))
         .map(text)
         .unwrap_or_else(|| base_variant.to_string());
-    match r.axes.get("learner.real_ratio") {
-        Some(x) if x != "-" && !x.is_null() => format!("{v}, real {}", text(x)),
-        _ => v,
+    let given = |axis: &str| {
+        r.axes
+            .get(axis)
+            .map(text)
+            .filter(|x| !matches!(x.as_str(), "-" | "null" | "model"))
+    };
+    let v = match given("rollout.rewards") {
+        Some(source) => format!("{v}, {source} rewards"),
+        None => v,
+    };
+    match given("learner.real_ratio") {
+        Some(x) => format!("{v}, real {x}"),
+        None => v,
     }
 }
 
@@ -77,6 +88,7 @@ fn row_of(r: &RunResult, base_dataset: &str) -> String {
                     | "rollout.variant"
                     | "rollout.k1"
                     | "rollout.k2"
+                    | "rollout.rewards"
                     | "learner.real_ratio"
             ))
         {
@@ -293,4 +305,65 @@ fn curve(store: &Store, r: &RunResult, metric: &str) -> anyhow::Result<Vec<(u64,
             Some((v["step"].as_u64()?, s))
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sweep::RunStatus;
+    use serde_json::json;
+
+    fn run(axes: Value) -> RunResult {
+        RunResult {
+            run_id: "r".into(),
+            status: RunStatus::Ok,
+            error: None,
+            axes: serde_json::from_value(axes).unwrap(),
+            seed: 0,
+            score: Some(1.0),
+            score_std: None,
+            best_score: None,
+            mean_return: None,
+            wall_s: 0.0,
+            stage_seconds: BTreeMap::new(),
+            keys: BTreeMap::new(),
+            finished_unix_s: 0,
+        }
+    }
+
+    #[test]
+    fn reward_sources_and_real_ratios_make_columns_not_rows() {
+        let env = "pointmaze-medium";
+        let cases = [
+            (json!({"variant": "cobimo"}), "cobimo"),
+            (
+                json!({"variant": "cobimo", "rollout.rewards": "simulator"}),
+                "cobimo, simulator rewards",
+            ),
+            (
+                json!({"variant": "cobimo", "rollout.rewards": "model"}),
+                "cobimo",
+            ),
+            (
+                json!({"variant": "none", "rollout.rewards": "-", "learner.real_ratio": "-"}),
+                "none",
+            ),
+            (
+                json!({"variant": "cobimo", "learner.real_ratio": 0.9}),
+                "cobimo, real 0.9",
+            ),
+            (
+                json!({"variant": "bimo", "rollout.rewards": "simulator", "learner.real_ratio": 0.5}),
+                "bimo, simulator rewards, real 0.5",
+            ),
+        ];
+        for (axes, column) in cases {
+            let mut axes = axes;
+            axes["data.collect.env"] = json!(env);
+            axes["seed"] = json!(3);
+            let r = run(axes);
+            assert_eq!(variant_of(&r, "cobimo"), column);
+            assert_eq!(row_of(&r, "base"), env);
+        }
+    }
 }
