@@ -215,6 +215,26 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
         );
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
+    // While it trains, `runs ls` marks its folder as training.
+    let unfinished = || -> Option<Value> {
+        let ls = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls", "--json"]);
+        stdout(&ls)
+            .lines()
+            .map(|l| serde_json::from_str::<Value>(l).unwrap())
+            .find_map(|l| l.get("unfinished").cloned())
+    };
+    let live = loop {
+        if let Some(u) = unfinished() {
+            break u;
+        }
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no live folder appeared"
+        );
+        assert!(child.try_wait().unwrap().is_none(), "the run ended early");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    };
+    assert_eq!(live["training"], true, "{live}");
     child.kill().unwrap();
     child.wait().unwrap();
     // Its run folder was filled as it trained: the lines so far, as JSON and as TensorBoard
@@ -290,10 +310,17 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
     let last: Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
     let u = &listed[2]["unfinished"];
     assert_eq!(u["step"], last["step"], "{u}");
+    assert_eq!(
+        u["training"], false,
+        "the killed process holds no lock: {u}"
+    );
     assert_eq!(u["name"].as_str(), partial[0].file_name().unwrap().to_str());
     let table = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls"]);
     assert!(
-        stdout(&table).contains(&format!("unfinished at step {}", last["step"])),
+        stdout(&table).contains(&format!(
+            "stopped (killed or failed) at step {}",
+            last["step"]
+        )),
         "{}",
         stdout(&table)
     );

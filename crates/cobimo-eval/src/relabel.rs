@@ -142,7 +142,7 @@ mod tests {
             steps: 3000,
         };
         let data = cobimo_env::collect(&cfg, 3).unwrap();
-        assert!(data.rewards.iter().any(|&r| r == 1.0));
+        assert!(data.rewards.contains(&1.0));
         let mut env = cobimo_env::make("pointmaze-umaze").unwrap();
         let out = simulator_rewards(env.as_mut(), &data).unwrap();
         assert_eq!(out.kept, 0);

@@ -165,6 +165,20 @@ struct LiveFiles {
     jsonl: std::fs::File,
     events: std::fs::File,
     events_path: PathBuf,
+    /// Held locked while this process trains: the kernel lets go when it ends, however it
+    /// ends, so a locked file means the run is alive.
+    _lock: std::fs::File,
+}
+
+/// The lock file of a live run folder.
+const LIVE_LOCK: &str = "live.lock";
+
+/// Whether the run that fills `dir` is still alive (it holds the folder's lock).
+fn is_training(dir: &Path) -> bool {
+    let Ok(file) = std::fs::File::open(dir.join(LIVE_LOCK)) else {
+        return false;
+    };
+    matches!(file.try_lock(), Err(std::fs::TryLockError::WouldBlock))
 }
 
 impl LiveFolder {
@@ -175,6 +189,12 @@ impl LiveFolder {
         let dir = runs.join(name);
         if dir.join(RUN_FILE).exists() {
             return Ok(None);
+        }
+        if is_training(&dir) {
+            anyhow::bail!(
+                "{}: a run of that name is still training; give this one another --name",
+                dir.display()
+            );
         }
         if dir.exists() {
             std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
@@ -195,6 +215,11 @@ impl LiveFolder {
                         .with_context(|| format!("{}", parent.display()))?;
                 }
                 std::fs::create_dir(dir).with_context(|| format!("{}", dir.display()))?;
+                let lock_path = dir.join(LIVE_LOCK);
+                let lock = std::fs::File::create(&lock_path)
+                    .with_context(|| format!("{}", lock_path.display()))?;
+                lock.try_lock()
+                    .with_context(|| format!("locking {}", lock_path.display()))?;
                 let now = unix_now();
                 let events_path = dir.join(events_file_name(now));
                 let mut events = std::fs::File::create(&events_path)
@@ -209,6 +234,7 @@ impl LiveFolder {
                     jsonl,
                     events,
                     events_path,
+                    _lock: lock,
                 })
             }
         };
@@ -354,6 +380,9 @@ pub struct UnfinishedRun {
     pub eval_figure: Option<f64>,
     /// When its metrics last grew (seconds since the epoch).
     pub updated_unix_s: u64,
+    /// Whether its process is alive (holds the folder's lock); else it stopped before
+    /// its end (killed, or failed).
+    pub training: bool,
 }
 
 /// Every run folder under `runs` that has metrics but no `run.json`, by name.
@@ -385,6 +414,7 @@ pub fn list_unfinished(runs: &Path) -> anyhow::Result<Vec<UnfinishedRun>> {
             step: lines.last().and_then(|l| l["step"].as_u64()).unwrap_or(0),
             eval_figure: lines.iter().rev().find_map(|l| l["eval_figure"].as_f64()),
             updated_unix_s: updated,
+            training: is_training(&dir),
         });
     }
     out.sort_by(|a, b| a.name.cmp(&b.name));
@@ -504,6 +534,17 @@ mod tests {
             live.push(&serde_json::json!([1])).is_err(),
             "a line is an object"
         );
+        // While it trains, the folder is listed as training and no run takes its name;
+        // once its process lets go, it is a stopped run, cleared for the next.
+        let listed = |runs: &Path| list_unfinished(runs).unwrap()[0].training;
+        assert!(listed(&runs));
+        let e = LiveFolder::unless_finished(&runs, "new").err().unwrap();
+        assert!(e.to_string().contains("still training"), "{e}");
+        assert!(runs.join("new").join(METRICS_FILE).exists());
+        drop(live);
+        assert!(!listed(&runs));
+        assert!(LiveFolder::unless_finished(&runs, "new").unwrap().is_some());
+        assert!(!runs.join("new").exists());
     }
 
     #[test]

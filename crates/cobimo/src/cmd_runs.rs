@@ -24,7 +24,7 @@ pub enum RunsCmd {
 
 impl RunsCmd {
     /// The table, or with `--json` one JSON line per finished run (its `run.json`), then
-    /// one per unfinished run (`{"unfinished": {name, step, eval_figure, updated_unix_s}}`).
+    /// one per unfinished run (`{"unfinished": {name, step, eval_figure, updated_unix_s, training}}`).
     pub fn run(self, store: &Path, json: bool) -> anyhow::Result<ExitCode> {
         let RunsCmd::Ls { runs } = self;
         let dir = runs.unwrap_or_else(|| runs_beside(store));
@@ -62,10 +62,12 @@ impl RunsCmd {
             let eval = u
                 .eval_figure
                 .map_or(String::new(), |e| format!(", last evaluation {e:.2}"));
-            println!(
-                "{:<40} unfinished at step {}{eval} (no run.json: training, or stopped)",
-                u.name, u.step
-            );
+            let state = if u.training {
+                "training"
+            } else {
+                "stopped (killed or failed)"
+            };
+            println!("{:<40} {state} at step {}{eval}", u.name, u.step);
         }
         if list.is_empty() && unfinished.is_empty() {
             eprintln!("no run folders in {}", dir.display());
