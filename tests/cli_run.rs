@@ -264,6 +264,37 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
         "the kill left the store inconsistent"
     );
 
+    // `runs ls`: the finished run, then the killed one's folder as stopped, at the step of
+    // its last line.
+    let ls = |root: &Path| -> Vec<Value> {
+        let o = cobimo(&["--store", root.to_str().unwrap(), "runs", "ls", "--json"]);
+        stdout(&o)
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .collect()
+    };
+    let listed = ls(&killed);
+    assert_eq!(listed.len(), 2, "{listed:?}");
+    assert!(listed[0]["summary"].is_object());
+    let last: Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
+    let u = &listed[1]["unfinished"];
+    assert_eq!(u["step"], last["step"], "{u}");
+    assert_eq!(
+        u["training"], false,
+        "the killed process holds no lock: {u}"
+    );
+    let killed_name = partial[0].file_name().unwrap().to_str().unwrap();
+    assert_eq!(u["name"].as_str(), Some(killed_name));
+    let table = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls"]);
+    assert!(
+        stdout(&table).contains(&format!(
+            "stopped (killed or failed) at step {}",
+            last["step"]
+        )),
+        "{}",
+        stdout(&table)
+    );
+
     let o = cobimo(
         &[
             &[
@@ -298,32 +329,36 @@ fn a_killed_run_resumes_to_the_same_artifacts() {
         policy(&whole),
         "resumed policy differs from the uninterrupted one"
     );
-    // `runs ls`: the two finished runs, then the killed one's folder as unfinished, at the
-    // step of its last line.
-    let ls = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls", "--json"]);
-    let listed: Vec<Value> = stdout(&ls)
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
-    assert_eq!(listed.len(), 3, "{}", stdout(&ls));
-    assert!(listed[..2].iter().all(|r| r["summary"].is_object()));
-    let last: Value = serde_json::from_str(lines.lines().last().unwrap()).unwrap();
-    let u = &listed[2]["unfinished"];
-    assert_eq!(u["step"], last["step"], "{u}");
-    assert_eq!(
-        u["training"], false,
-        "the killed process holds no lock: {u}"
-    );
-    assert_eq!(u["name"].as_str(), partial[0].file_name().unwrap().to_str());
-    let table = cobimo(&["--store", killed.to_str().unwrap(), "runs", "ls"]);
+    // The resumed run continued the stopped run's folder: two finished runs, nothing
+    // unfinished, and the folder holds every line of the whole run.
     assert!(
-        stdout(&table).contains(&format!(
-            "stopped (killed or failed) at step {}",
-            last["step"]
+        stderr(&o).contains(&format!(
+            "continuing the run folder of the stopped run: {killed_name}"
         )),
         "{}",
-        stdout(&table)
+        stderr(&o)
     );
+    let listed = ls(&killed);
+    assert_eq!(listed.len(), 2, "{listed:?}");
+    assert!(
+        listed.iter().all(|r| r["summary"].is_object()),
+        "{listed:?}"
+    );
+    assert!(
+        listed.iter().any(|r| r["name"] == killed_name),
+        "{listed:?}"
+    );
+    let whole_lines = std::fs::read_to_string(
+        listed
+            .iter()
+            .map(|r| runs.join(r["name"].as_str().unwrap()).join("metrics.jsonl"))
+            .find(|p| !p.starts_with(&partial[0]))
+            .unwrap(),
+    )
+    .unwrap();
+    let resumed_lines = std::fs::read_to_string(partial[0].join("metrics.jsonl")).unwrap();
+    assert_eq!(resumed_lines.lines().count(), whole_lines.lines().count());
+    assert!(!partial[0].join("live.lock").exists());
 }
 
 /// Every file hash of every artifact in a store, by kind and key, but for the learner's

@@ -30,6 +30,17 @@ def mean(xs):
     return statistics.fmean(xs) if xs else float("nan")
 
 
+def label_of(r, mix=True):
+    """A run's variant with the settings that make their own report column (its buffer's
+    alone without `mix`: the real fraction does not change the buffer)."""
+    label = r.get("axis.variant") or "?"
+    if r.get("axis.rollout.rewards") not in (None, "-", "model"):
+        label += f", {r['axis.rollout.rewards']} rewards"
+    if mix and r.get("axis.learner.real_ratio") not in (None, "-"):
+        label += f", real {r['axis.learner.real_ratio']}"
+    return label
+
+
 def main():
     if len(sys.argv) < 3:
         sys.exit(__doc__)
@@ -73,17 +84,21 @@ def main():
 
     # Buffers against their data: rewards and the selection's effect on reconstruction.
     buf = defaultdict(lambda: defaultdict(list))
+    relabelled = defaultdict(list)
     data_reward = defaultdict(dict)
     seen = set()
     for r in rows:
         key = r.get("key.buffer")
-        variant = r.get("axis.variant")
+        variant = label_of(r, mix=False)
         if not key or key in seen:
             continue
         seen.add(key)
         m = manifest(store, "buffer", key)
         if m is None:
             continue
+        sim = m["metrics"].get("simulator_rewards")
+        if sim:
+            relabelled[task(r)].append(sim)
         st = m["metrics"]["stats"]
         for direction in ("forward", "backward"):
             s = st.get(direction, {})
@@ -105,13 +120,22 @@ def main():
             print(f"| {t} | {variant} | {dr:.4f} | {direction} | {mean([x[0] for x in v]):.4f} "
                   f"| {mean([x[1] for x in v]):.4f} | {mean([x[2] for x in v]):.4f} |")
 
+    if relabelled:
+        print("\n## The simulator's rewards against the models' (buffers relabelled by "
+              "`rollout.rewards = \"simulator\"`, means over seeds)\n")
+        print("| task | buffers | rows relabelled | rows kept | models' mean reward "
+              "| simulator's mean reward | mean change per row |")
+        print("| --- | --- | --- | --- | --- | --- | --- |")
+        for t, v in sorted(relabelled.items()):
+            print(f"| {t} | {len(v)} | {mean([x['relabelled'] for x in v]):.0f} "
+                  f"| {mean([x['kept'] for x in v]):.0f} | {mean([x['mean_before'] for x in v]):.4f} "
+                  f"| {mean([x['mean_after'] for x in v]):.4f} "
+                  f"| {mean([x['mean_abs_change'] for x in v]):.4f} |")
+
     # Scores and wall time by task and variant (learner settings as columns of the label).
     scores = defaultdict(list)
     for r in rows:
-        label = r.get("axis.variant") or "?"
-        if r.get("axis.learner.real_ratio") not in (None, "-"):
-            label += f", real {r['axis.learner.real_ratio']}"
-        scores[(r["sweep"], task(r), label)].append(
+        scores[(r["sweep"], task(r), label_of(r))].append(
             (r["score"], r["wall_s"], r.get("seconds.policy")))
     print("\n## Final score and compute per run\n")
     print("| sweep | task | variant | runs | mean score | mean wall (s) | mean learner stage (s) |")

@@ -159,6 +159,8 @@ fn unix_now() -> f64 {
 pub struct LiveFolder {
     dir: PathBuf,
     files: Option<LiveFiles>,
+    /// The policy the run trains, recorded in the folder so that a resumed run finds it.
+    policy: Option<String>,
 }
 
 struct LiveFiles {
@@ -172,6 +174,8 @@ struct LiveFiles {
 
 /// The lock file of a live run folder.
 const LIVE_LOCK: &str = "live.lock";
+/// What a live run folder records of its run: `{"policy": key}`.
+const LIVE_FILE: &str = "live.json";
 
 /// Whether the run that fills `dir` is still alive (it holds the folder's lock).
 fn is_training(dir: &Path) -> bool {
@@ -199,7 +203,22 @@ impl LiveFolder {
         if dir.exists() {
             std::fs::remove_dir_all(&dir).with_context(|| format!("clearing {}", dir.display()))?;
         }
-        Ok(Some(LiveFolder { dir, files: None }))
+        Ok(Some(LiveFolder {
+            dir,
+            files: None,
+            policy: None,
+        }))
+    }
+
+    /// Whether the folder has been made (at the first line).
+    pub fn started(&self) -> bool {
+        self.files.is_some()
+    }
+
+    /// The key of the policy the run trains, recorded in the folder when it is made:
+    /// [`stopped_folder_of`] finds the folder by it when the run is resumed.
+    pub fn record_policy(&mut self, key: String) {
+        self.policy = Some(key);
     }
 
     /// Appends one metrics line to both files (made, with the folder, at the first line).
@@ -220,6 +239,11 @@ impl LiveFolder {
                     .with_context(|| format!("{}", lock_path.display()))?;
                 lock.try_lock()
                     .with_context(|| format!("locking {}", lock_path.display()))?;
+                if let Some(key) = &self.policy {
+                    let path = dir.join(LIVE_FILE);
+                    std::fs::write(&path, serde_json::json!({ "policy": key }).to_string())
+                        .with_context(|| format!("{}", path.display()))?;
+                }
                 let now = unix_now();
                 let events_path = dir.join(events_file_name(now));
                 let mut events = std::fs::File::create(&events_path)
@@ -250,6 +274,31 @@ impl LiveFolder {
     pub fn events_file(&self) -> Option<&Path> {
         self.files.as_ref().map(|f| f.events_path.as_path())
     }
+}
+
+/// The name of the folder a stopped run of `policy` left under `runs` (no `run.json`, no
+/// live process; the latest of them if several), for its resumed run to continue.
+pub fn stopped_folder_of(runs: &Path, policy: &str) -> anyhow::Result<Option<String>> {
+    let mut found: Option<(std::time::SystemTime, String)> = None;
+    for dir in folders_in(runs)? {
+        let Ok(text) = std::fs::read_to_string(dir.join(LIVE_FILE)) else {
+            continue;
+        };
+        let recorded: Value = serde_json::from_str(&text).unwrap_or(Value::Null);
+        if recorded["policy"] != policy || dir.join(RUN_FILE).exists() || is_training(&dir) {
+            continue;
+        }
+        let modified = std::fs::metadata(dir.join(LIVE_FILE))
+            .and_then(|m| m.modified())
+            .unwrap_or(UNIX_EPOCH);
+        let name = dir
+            .file_name()
+            .map_or(String::new(), |n| n.to_string_lossy().into());
+        if found.as_ref().is_none_or(|(t, _)| modified > *t) {
+            found = Some((modified, name));
+        }
+    }
+    Ok(found.map(|(_, name)| name))
 }
 
 /// `events.out.tfevents.<seconds>.cobimo`: TensorBoard finds event files by the prefix.
@@ -497,6 +546,7 @@ mod tests {
         std::fs::create_dir_all(runs.join("new")).unwrap();
         std::fs::write(runs.join("new").join(METRICS_FILE), "{\"step\":99}\n").unwrap();
         let mut live = LiveFolder::unless_finished(&runs, "new").unwrap().unwrap();
+        live.record_policy("k1".into());
         assert!(!runs.join("new").exists() && live.events_file().is_none());
         let lines = [
             serde_json::json!({ "step": 10, "critic_loss": 1.5 }),
@@ -541,8 +591,19 @@ mod tests {
         let e = LiveFolder::unless_finished(&runs, "new").err().unwrap();
         assert!(e.to_string().contains("still training"), "{e}");
         assert!(runs.join("new").join(METRICS_FILE).exists());
+        assert_eq!(
+            stopped_folder_of(&runs, "k1").unwrap(),
+            None,
+            "still training"
+        );
         drop(live);
         assert!(!listed(&runs));
+        // Stopped, the folder is found by its policy's key, and by no other.
+        assert_eq!(
+            stopped_folder_of(&runs, "k1").unwrap().as_deref(),
+            Some("new")
+        );
+        assert_eq!(stopped_folder_of(&runs, "k2").unwrap(), None);
         assert!(LiveFolder::unless_finished(&runs, "new").unwrap().is_some());
         assert!(!runs.join("new").exists());
     }

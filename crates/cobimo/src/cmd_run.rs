@@ -3,11 +3,13 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
+use cobimo_pipeline::config::RunConfig;
 use cobimo_pipeline::config::load_config;
 use cobimo_pipeline::policy::eval_line;
-use cobimo_pipeline::run::{final_eval, plan, run_with_lines};
+use cobimo_pipeline::run::{PlanRow, final_eval, plan, run_with_lines};
 use cobimo_pipeline::runs::{
-    LiveFolder, check_name, default_name, runs_beside, unused_name, write_run_folder,
+    LiveFolder, check_name, default_name, runs_beside, stopped_folder_of, unused_name,
+    write_run_folder,
 };
 use cobimo_store::Store;
 use serde_json::json;
@@ -34,8 +36,8 @@ pub struct RunCmd {
     /// policy's metrics.jsonl).
     #[arg(long)]
     metrics: Option<PathBuf>,
-    /// The run folder's name (default: `<config>-s<seed>-<UTC time>`); a folder of that name
-    /// is replaced.
+    /// The run folder's name (default: `<config>-s<seed>-<UTC time>`, or, for a run that
+    /// resumes a stopped one, the folder that one left); a folder of that name is replaced.
     #[arg(long)]
     name: Option<String>,
     /// Where run folders go (default: `runs/` beside the store).
@@ -74,7 +76,16 @@ impl RunCmd {
             return Ok(ExitCode::SUCCESS);
         }
         let runs = self.runs.clone().unwrap_or_else(|| runs_beside(root));
-        let name = self.name.clone().unwrap_or_else(|| {
+        let policy = policy_of(&rows);
+        // A run resumed without a name continues the folder its stopped run left.
+        let resumed = match (&self.name, &policy) {
+            (None, Some(key)) => stopped_folder_of(&runs, key)?,
+            _ => None,
+        };
+        if let Some(name) = &resumed {
+            eprintln!("continuing the run folder of the stopped run: {name}");
+        }
+        let name = self.name.clone().or(resumed).unwrap_or_else(|| {
             let at = std::time::SystemTime::now();
             unused_name(&runs, default_name(&self.config, cfg.method, cfg.seed, at))
         });
@@ -84,11 +95,18 @@ impl RunCmd {
         // it, and the folder is written whole when the run ends.
         let mut live = LiveFolder::unless_finished(&runs, &name)?;
         let mut push = |line: &serde_json::Value| -> Result<(), String> {
-            if let Some(l) = live.as_mut()
-                && let Err(e) = l.push(line)
-            {
-                tracing::warn!("the run folder's live view stops here: {e:#}");
-                live = None;
+            if let Some(l) = live.as_mut() {
+                // By the first line the upstream artifacts are made, so the policy's key
+                // is known even where the plan could not tell it.
+                if !l.started()
+                    && let Some(key) = policy.clone().or_else(|| policy_key(&store, &cfg))
+                {
+                    l.record_policy(key);
+                }
+                if let Err(e) = l.push(line) {
+                    tracing::warn!("the run folder's live view stops here: {e:#}");
+                    live = None;
+                }
             }
             Ok(())
         };
@@ -132,4 +150,17 @@ impl RunCmd {
         }
         Ok(ExitCode::SUCCESS)
     }
+}
+
+/// The policy's key in a plan, where the plan can tell it.
+fn policy_of(rows: &[PlanRow]) -> Option<String> {
+    rows.iter()
+        .find(|r| r.stage == "policy")
+        .and_then(|r| r.key)
+        .map(|k| k.to_string())
+}
+
+/// The policy's key of a run whose upstream artifacts are made.
+fn policy_key(store: &Store, cfg: &RunConfig) -> Option<String> {
+    plan(store, cfg).ok().as_deref().and_then(policy_of)
 }
