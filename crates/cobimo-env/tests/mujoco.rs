@@ -163,6 +163,10 @@ fn set_state_of_state_round_trips_and_replays_exactly() {
             for (p, q) in x.observation.iter().zip(&y.observation) {
                 assert!((p - q).abs() < 1e-4, "{}: {p} vs {q}", task.name());
             }
+            // And the same reward (what `rollout.rewards = "simulator"` relies on): the
+            // forward reward is a difference of x, whatever x starts at.
+            let (p, q) = (x.reward, y.reward);
+            assert!((p - q).abs() < 1e-3, "{}: reward {p} vs {q}", task.name());
         }
         let err = env.set_state(&state[1..]).unwrap_err().to_string();
         assert!(err.contains("expected"), "{err}");
