@@ -4,7 +4,8 @@
 //! 3.2, A.1, A.2; Algorithms 1 and 4), and the model buffer they fill.
 //!
 //! - [`RolloutConfig`] / [`Variant`]: k1, k2, C, N and the ablation (`cobimo`, `bimo`,
-//!   `forward-only`, `backward-only`) as one field.
+//!   `forward-only`, `backward-only`) as one field; [`RewardSource`]: the models' rewards
+//!   or, as a study control, the simulator's.
 //! - [`rollout`](mod@rollout): start states from D; C candidates per direction advance as one batch per
 //!   step; each is scored by its reconstruction error under the other direction's model;
 //!   the best per direction are joined at s0. Forward candidates stop at terminal states;
