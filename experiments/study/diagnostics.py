@@ -30,6 +30,37 @@ def mean(xs):
     return statistics.fmean(xs) if xs else float("nan")
 
 
+def goal_rewards(store, rows, task):
+    """Where a sparse reward goes: per task, the share of buffer rows the simulator pays
+    (reward 1) and the models' mean reward on those rows and on the others, from each
+    seed's two buffers of the same rollouts (the models' rewards and the simulator's)."""
+    twins = defaultdict(dict)  # (sweep, task, seed) -> {source: buffer key}
+    for r in rows:
+        if r.get("axis.variant") == "cobimo" and r.get("key.buffer"):
+            source = r.get("axis.rollout.rewards") or "model"
+            twins[(r["sweep"], task(r), r["seed"])][source] = r["key.buffer"]
+    per_task = defaultdict(list)
+    for (_, t, _), keys in sorted(twins.items()):
+        if {"model", "simulator"} - keys.keys():
+            continue
+        read = lambda k: pq.read_table(Path(store) / "buffer" / k / "buffer.parquet",
+                                       columns=["rewards"]).column("rewards").to_pylist()
+        model, sim = read(keys["model"]), read(keys["simulator"])
+        paid = [m for m, s in zip(model, sim) if s == 1.0]
+        unpaid = [m for m, s in zip(model, sim) if s == 0.0]
+        if len(paid) + len(unpaid) == len(sim):
+            per_task[t].append((len(paid) / len(sim), mean(paid), mean(unpaid)))
+    if not per_task:
+        return
+    print("\nWhere the goal's reward goes (sparse tasks: the simulator pays 0 or 1):\n")
+    print("| task | buffers | rows the simulator pays | models' mean reward there "
+          "| models' mean reward elsewhere |")
+    print("| --- | --- | --- | --- | --- |")
+    for t, v in sorted(per_task.items()):
+        print(f"| {t} | {len(v)} | {100 * mean([x[0] for x in v]):.2f} % "
+              f"| {mean([x[1] for x in v]):.3f} | {mean([x[2] for x in v]):.4f} |")
+
+
 def label_of(r, mix=True):
     """A run's variant with the settings that make their own report column (its buffer's
     alone without `mix`: the real fraction does not change the buffer)."""
@@ -98,7 +129,10 @@ def main():
             continue
         sim = m["metrics"].get("simulator_rewards")
         if sim:
+            # The rollout's statistics are the models' (the rewards are replaced after
+            # it): this buffer's rollouts are its model-reward twin's, listed there.
             relabelled[task(r)].append(sim)
+            continue
         st = m["metrics"]["stats"]
         for direction in ("forward", "backward"):
             s = st.get(direction, {})
@@ -131,6 +165,7 @@ def main():
                   f"| {mean([x['kept'] for x in v]):.0f} | {mean([x['mean_before'] for x in v]):.4f} "
                   f"| {mean([x['mean_after'] for x in v]):.4f} "
                   f"| {mean([x['mean_abs_change'] for x in v]):.4f} |")
+        goal_rewards(store, rows, task)
 
     # Scores and wall time by task and variant (learner settings as columns of the label).
     scores = defaultdict(list)
