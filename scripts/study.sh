@@ -14,7 +14,8 @@ cargo xtask setup-mujoco
 cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
-  hopper-stream-h1 methods methods-hopper methods-hopper-long; do
+  hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
+  maze-stream; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s"
 done
@@ -31,3 +32,5 @@ python3 experiments/study/stream.py "$out/hopper-stream" > "$out/hopper-stream/s
 python3 experiments/study/stream_h1.py "$out/hopper-stream" "$out/hopper-stream-h1" \
   > "$out/hopper-stream-h1/h1.md"
 python3 experiments/study/curves.py "$out/methods-hopper-long" > "$out/methods-hopper-long/curves.md"
+python3 experiments/study/diagnostics.py "$store" "$out/sim-rewards" > "$out/sim-rewards/diagnostics.md"
+python3 experiments/study/stream_maze.py "$out/maze-stream" > "$out/maze-stream/stream.md"
