@@ -136,6 +136,7 @@ pub struct RolloutConfig {
     /// model's). Left out of the buffer's key when `model`, so buffers keep their keys.
     #[garde(skip)]
     #[serde(skip_serializing_if = "RewardSource::is_model")]
+    #[schemars(extend("default" = "model"))]
     pub rewards: RewardSource,
 }
 

@@ -61,6 +61,7 @@ pub struct CqlConfig {
     /// over (the original CQL code's `policy_eval_start`, 40 000 in its Gym runs; CORL's
     /// `bc_steps` and OfflineRL-Kit have none, hence 0). Left out of the key while 0.
     #[serde(skip_serializing_if = "is_zero")]
+    #[schemars(extend("default" = 0))]
     #[garde(skip)]
     pub policy_eval_start: u64,
     /// None — the actor's learning rate stays `actor_lr`. Set, it anneals from `actor_lr`
