@@ -3,8 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use cobimo_pipeline::config::RunConfig;
-use cobimo_pipeline::config::load_config;
+use cobimo_pipeline::config::{RunConfig, load_config};
 use cobimo_pipeline::policy::eval_line;
 use cobimo_pipeline::run::{PlanRow, final_eval, plan, run_with_lines};
 use cobimo_pipeline::runs::{
