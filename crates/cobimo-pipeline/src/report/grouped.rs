@@ -315,19 +315,9 @@ mod tests {
 
     fn run(axes: Value) -> RunResult {
         RunResult {
-            run_id: "r".into(),
             status: RunStatus::Ok,
-            error: None,
-            axes: serde_json::from_value(axes).unwrap(),
-            seed: 0,
             score: Some(1.0),
-            score_std: None,
-            best_score: None,
-            mean_return: None,
-            wall_s: 0.0,
-            stage_seconds: BTreeMap::new(),
-            keys: BTreeMap::new(),
-            finished_unix_s: 0,
+            ..RunResult::not_yet_run("r".into(), serde_json::from_value(axes).unwrap(), 0)
         }
     }
 

@@ -1,6 +1,6 @@
 //! The local backend: `jobs` runs at a time, each a `cobimo run` process, from one queue.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::VecDeque;
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::sync::Mutex;
@@ -37,21 +37,7 @@ pub fn run_one(
     let started = std::time::Instant::now();
     let log_path = dir.join("logs").join(format!("{}.log", point.run_id));
     let seed = point.axes.get("seed").and_then(Value::as_u64).unwrap_or(0);
-    let mut result = RunResult {
-        run_id: point.run_id.clone(),
-        status: RunStatus::Failed,
-        error: None,
-        axes: point.axes.clone(),
-        seed,
-        score: None,
-        score_std: None,
-        best_score: None,
-        mean_return: None,
-        wall_s: 0.0,
-        stage_seconds: BTreeMap::new(),
-        keys: BTreeMap::new(),
-        finished_unix_s: 0,
-    };
+    let mut result = RunResult::not_yet_run(point.run_id.clone(), point.axes.clone(), seed);
     let outcome = (|| -> anyhow::Result<RunSummary> {
         let log =
             std::fs::File::create(&log_path).with_context(|| format!("{}", log_path.display()))?;

@@ -48,6 +48,25 @@ pub struct RunResult {
 }
 
 impl RunResult {
+    /// A run with its identity and nothing yet measured: failed until it reports.
+    pub fn not_yet_run(run_id: String, axes: BTreeMap<String, Value>, seed: u64) -> RunResult {
+        RunResult {
+            run_id,
+            status: RunStatus::Failed,
+            error: None,
+            axes,
+            seed,
+            score: None,
+            score_std: None,
+            best_score: None,
+            mean_return: None,
+            wall_s: 0.0,
+            stage_seconds: BTreeMap::new(),
+            keys: BTreeMap::new(),
+            finished_unix_s: 0,
+        }
+    }
+
     /// "score 12.34 in 56s", or `failed: <cause>`: what a sweep prints as a run ends.
     pub fn outcome(&self) -> String {
         match &self.error {
@@ -212,19 +231,11 @@ mod tests {
 
     fn result(id: &str, score: f64, at: u64) -> RunResult {
         RunResult {
-            run_id: id.into(),
             status: RunStatus::Ok,
-            error: None,
-            axes: BTreeMap::new(),
-            seed: 0,
             score: Some(score),
-            score_std: None,
-            best_score: None,
-            mean_return: None,
             wall_s: 1.0,
-            stage_seconds: BTreeMap::new(),
-            keys: BTreeMap::new(),
             finished_unix_s: at,
+            ..RunResult::not_yet_run(id.into(), BTreeMap::new(), 0)
         }
     }
 
