@@ -43,45 +43,53 @@ def verdict(lo, hi):
     return "not resolved"
 
 
-def main():
-    if len(sys.argv) != 3:
-        sys.exit(__doc__)
-    scores = defaultdict(dict)  # (run seed, arm) -> {learner seed: score}
-    for folder in sys.argv[1:]:
-        read(folder, scores)
-    seeds = sorted({s for s, _ in scores})
-    arms = ["D alone", "COBiMO uniform", "COBiMO real 0.9"]
+def print_table(scores, arms):
+    """Each arm's final score per learner seed and their mean, one row per run seed."""
     print("Final score per learner seed (1000, 1001, 1002) and their mean, per run seed\n")
     print("| run seed | " + " | ".join(arms) + " |")
     print("| --- |" + " --- |" * len(arms))
-    for s in seeds:
+    for s in sorted({s for s, _ in scores}):
         cells = []
         for a in arms:
             xs = [scores[(s, a)][k] for k in sorted(scores.get((s, a), {}))]
             mean = f" (mean {statistics.fmean(xs):.1f})" if len(xs) == LEARNER_SEEDS else ""
             cells.append((", ".join(f"{x:.1f}" for x in xs) or "–") + mean)
         print(f"| {s} | " + " | ".join(cells) + " |")
+
+
+def compare(name, scores, a, b):
+    """A − B per run seed between the arms' means over the learner seeds (run seeds where
+    both have every learner seed), its bootstrap interval and H1's verdict, as one line."""
+    seeds = sorted({s for s, _ in scores})
+    both = [
+        s
+        for s in seeds
+        if len(scores.get((s, a), {})) == LEARNER_SEEDS
+        and len(scores.get((s, b), {})) == LEARNER_SEEDS
+    ]
+    if len(both) < 2:
+        return f"{name}: {a} − {b}: {len(both)} complete run seeds, no interval"
+    diffs = [
+        statistics.fmean(scores[(s, a)].values()) - statistics.fmean(scores[(s, b)].values())
+        for s in both
+    ]
+    lo, hi = bootstrap(diffs)
+    return (
+        f"{name}: {a} − {b}, averaged over the learner seeds per run seed: "
+        f"{statistics.fmean(diffs):+.2f} [{lo:+.2f}, {hi:+.2f}] over {len(both)} run seeds "
+        f"(per seed: {', '.join(f'{d:+.1f}' for d in diffs)}): {verdict(lo, hi)}"
+    )
+
+
+def main():
+    if len(sys.argv) != 3:
+        sys.exit(__doc__)
+    scores = defaultdict(dict)  # (run seed, arm) -> {learner seed: score}
+    for folder in sys.argv[1:]:
+        read(folder, scores)
+    print_table(scores, ["D alone", "COBiMO uniform", "COBiMO real 0.9"])
     for name, a in [("H1s-a", "COBiMO uniform"), ("H1s-b", "COBiMO real 0.9")]:
-        both = [
-            s
-            for s in seeds
-            if len(scores.get((s, a), {})) == LEARNER_SEEDS
-            and len(scores.get((s, "D alone"), {})) == LEARNER_SEEDS
-        ]
-        if len(both) < 2:
-            print(f"\n{name}: {a} − D alone: {len(both)} complete run seeds, no interval")
-            continue
-        diffs = [
-            statistics.fmean(scores[(s, a)].values())
-            - statistics.fmean(scores[(s, "D alone")].values())
-            for s in both
-        ]
-        lo, hi = bootstrap(diffs)
-        print(
-            f"\n{name}: {a} − D alone, averaged over the learner seeds per run seed: "
-            f"{statistics.fmean(diffs):+.2f} [{lo:+.2f}, {hi:+.2f}] over {len(both)} run seeds "
-            f"(per seed: {', '.join(f'{d:+.1f}' for d in diffs)}): {verdict(lo, hi)}"
-        )
+        print("\n" + compare(name, scores, a, "D alone"))
 
 
 if __name__ == "__main__":

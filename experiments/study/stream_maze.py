@@ -10,17 +10,13 @@ both arms of a comparison have every learner seed count); the paired difference'
 and H1's verdict. Prints Markdown.
 """
 
-import statistics
 import sys
 from collections import defaultdict
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from stream import bootstrap
-from stream_h1 import verdict
-
-LEARNER_SEEDS = 3
+from stream_h1 import compare, print_table
 ARMS = ["D alone", "COBiMO, models' rewards", "COBiMO, simulator's rewards"]
 COMPARISONS = [
     ("H1s-m", ARMS[1], ARMS[0]),
@@ -42,38 +38,10 @@ def main():
     for r in pq.read_table(Path(sys.argv[1]) / "results.parquet").to_pylist():
         if r["status"] == "ok" and r["score"] is not None:
             scores[(r["seed"], arm(r))][r["axis.learner.seed"]] = r["score"]
-    seeds = sorted({s for s, _ in scores})
-    print("Final score per learner seed (1000, 1001, 1002) and their mean, per run seed\n")
-    print("| run seed | " + " | ".join(ARMS) + " |")
-    print("| --- |" + " --- |" * len(ARMS))
-    for s in seeds:
-        cells = []
-        for a in ARMS:
-            xs = [scores[(s, a)][k] for k in sorted(scores.get((s, a), {}))]
-            mean = f" (mean {statistics.fmean(xs):.1f})" if len(xs) == LEARNER_SEEDS else ""
-            cells.append((", ".join(f"{x:.1f}" for x in xs) or "–") + mean)
-        print(f"| {s} | " + " | ".join(cells) + " |")
+    print_table(scores, ARMS)
     print()
     for name, a, b in COMPARISONS:
-        both = [
-            s
-            for s in seeds
-            if len(scores.get((s, a), {})) == LEARNER_SEEDS
-            and len(scores.get((s, b), {})) == LEARNER_SEEDS
-        ]
-        if len(both) < 2:
-            print(f"- {name}: {a} − {b}: {len(both)} complete run seeds, no interval")
-            continue
-        diffs = [
-            statistics.fmean(scores[(s, a)].values()) - statistics.fmean(scores[(s, b)].values())
-            for s in both
-        ]
-        lo, hi = bootstrap(diffs)
-        print(
-            f"- {name}: {a} − {b}, averaged over the learner seeds per run seed: "
-            f"{statistics.fmean(diffs):+.2f} [{lo:+.2f}, {hi:+.2f}] over {len(both)} run seeds "
-            f"(per seed: {', '.join(f'{d:+.1f}' for d in diffs)}): {verdict(lo, hi)}"
-        )
+        print("- " + compare(name, scores, a, b))
 
 
 if __name__ == "__main__":
