@@ -1,6 +1,8 @@
 #!/usr/bin/env python3
 """The evaluations during training of a sweep's runs, per variant: the mean normalised
-score over seeds at each evaluation step, and each seed's score in brackets.
+score over seeds at each evaluation step, and each seed's score in brackets; then, where the
+sweep has D alone (variant none), each variant's paired difference from it at each step:
+the mean over the seeds both have and its 95 % percentile bootstrap interval (stream.py's).
 
     python3 experiments/study/curves.py RESULTS_DIR
 
@@ -16,6 +18,8 @@ from collections import defaultdict
 from pathlib import Path
 
 import pyarrow.parquet as pq
+
+from stream import bootstrap
 
 
 def main():
@@ -51,6 +55,26 @@ def main():
                 continue
             each = ", ".join(f"{by_seed[k]:.1f}" for k in sorted(by_seed))
             cells.append(f"{statistics.fmean(by_seed.values()):.1f} ({each})")
+        print(f"| {v} | " + " | ".join(cells) + " |")
+    if "none" in order and len(order) > 1:
+        print_differences(scores, [v for v in order if v != "none"], steps)
+
+
+def print_differences(scores, variants, steps):
+    """Each variant − D alone at each step, paired by seed."""
+    print("\nPaired difference from D alone (mean [95 % interval])\n")
+    print("| variant − D alone | " + " | ".join(f"step {s}" for s in steps) + " |")
+    print("| --- |" + " --- |" * len(steps))
+    for v in variants:
+        cells = []
+        for s in steps:
+            a, b = scores.get((v, s), {}), scores.get(("none", s), {})
+            diffs = [a[k] - b[k] for k in sorted(a.keys() & b.keys())]
+            if len(diffs) < 2:
+                cells.append("–")
+                continue
+            lo, hi = bootstrap(diffs)
+            cells.append(f"{statistics.fmean(diffs):+.1f} [{lo:+.1f}, {hi:+.1f}]")
         print(f"| {v} | " + " | ".join(cells) + " |")
 
 
