@@ -455,8 +455,8 @@ fn a_learner_seed_varies_the_learner_alone() {
 
 /// `rollout.rewards = "simulator"` remakes the buffer alone, with the model rollouts'
 /// states and actions unchanged and every reward the point maze's own (0 or 1, where the
-/// models predict values between); a task without a simulator is refused before any
-/// training.
+/// models predict values between); `"task"` pays each row the goal test on its own next
+/// state; a task without a simulator is refused before any training.
 #[test]
 fn simulator_rewards_relabel_the_same_rollouts() {
     let dir = tempfile::tempdir().unwrap();
@@ -500,6 +500,13 @@ fn simulator_rewards_relabel_the_same_rollouts() {
         (Some(600), Some(0))
     );
     assert!(model["metrics"].get("simulator_rewards").is_none());
+    let (task, err) = run(&["--set", "rollout.rewards=task"]);
+    assert!(err.contains("buffer: made") && err.contains("the task's rewards on 600 rows"));
+    assert_eq!(
+        task["metrics"]["task_rewards"]["relabelled"].as_u64(),
+        Some(600)
+    );
+    assert!(task["metrics"].get("simulator_rewards").is_none());
 
     let st = Store::open(std::path::Path::new(s)).unwrap();
     let buffer = |line: &Value| {
@@ -520,6 +527,18 @@ fn simulator_rewards_relabel_the_same_rollouts() {
     let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len() as f64;
     assert!((relabel["mean_after"].as_f64().unwrap() - mean(&r.rewards)).abs() < 1e-9);
     assert!((relabel["mean_before"].as_f64().unwrap() - mean(&m.rewards)).abs() < 1e-6);
+    let t = buffer(&task);
+    assert_eq!(t.observations, m.observations);
+    assert_eq!(t.next_observations, m.next_observations);
+    let maze = cobimo_env::make_pointmaze("pointmaze-umaze").unwrap();
+    for (i, &r) in t.rewards.iter().enumerate() {
+        let next = t.next_observation(i);
+        assert_eq!(
+            r as f64,
+            maze.reward_of([next[0] as f64, next[1] as f64]),
+            "row {i}"
+        );
+    }
 
     // A dataset file of an unknown task: refused before its components are trained.
     let data = dir.path().join("elsewhere.parquet");

@@ -83,6 +83,15 @@ pub trait Env: Send {
         None
     }
     fn termination(&self) -> Box<dyn Termination>;
+    /// The task's reward for the transition (s, a, s′) as a function of observations, where
+    /// they determine it (a point maze pays the goal test on s′; the pendulum its cost at s
+    /// and a). None where the reward needs more than the observations (the locomotion
+    /// tasks pay the change of an x position they leave out). A model transition priced
+    /// by it is paid as the true task would pay that same transition.
+    fn reward_of_transition(&self, obs: &[f32], action: &[f32], next_obs: &[f32]) -> Option<f32> {
+        let _ = (obs, action, next_obs);
+        None
+    }
 }
 
 /// Checks an action's length and finiteness; the shared first line of every `step`.

@@ -201,4 +201,7 @@ impl Env for Maze2d {
     fn termination(&self) -> Box<dyn Termination> {
         Box::new(NeverTerminal)
     }
+    fn reward_of_transition(&self, obs: &[f32], action: &[f32], next_obs: &[f32]) -> Option<f32> {
+        self.maze.reward_of_transition(obs, action, next_obs)
+    }
 }

@@ -22,10 +22,16 @@ pub fn angle_normalize(x: f64) -> f64 {
     (x + std::f64::consts::PI).rem_euclid(2.0 * std::f64::consts::PI) - std::f64::consts::PI
 }
 
+/// Gymnasium's cost of torque `u` (clipped) at (θ, θ̇), the state before the step.
+pub fn cost(th: f64, thdot: f64, u: f64) -> f64 {
+    let u = u.clamp(-MAX_TORQUE, MAX_TORQUE);
+    angle_normalize(th).powi(2) + 0.1 * thdot * thdot + 0.001 * u * u
+}
+
 /// One step of the dynamics from (θ, θ̇) under torque `u` (clipped): new state and reward.
 pub fn dynamics(th: f64, thdot: f64, u: f64) -> ((f64, f64), f64) {
+    let cost = cost(th, thdot, u);
     let u = u.clamp(-MAX_TORQUE, MAX_TORQUE);
-    let cost = angle_normalize(th).powi(2) + 0.1 * thdot * thdot + 0.001 * u * u;
     let (m, l) = (1.0, 1.0);
     let newthdot = (thdot + (3.0 * G / (2.0 * l) * th.sin() + 3.0 / (m * l * l) * u) * DT)
         .clamp(-MAX_SPEED, MAX_SPEED);
@@ -121,6 +127,10 @@ impl Env for Pendulum {
     }
     fn termination(&self) -> Box<dyn Termination> {
         Box::new(NeverTerminal)
+    }
+    fn reward_of_transition(&self, obs: &[f32], action: &[f32], _: &[f32]) -> Option<f32> {
+        let state = self.state_of_observation(obs)?;
+        Some(-cost(state[0], state[1], *action.first()? as f64) as f32)
     }
 }
 

@@ -281,4 +281,8 @@ impl Env for PointMaze {
     fn termination(&self) -> Box<dyn Termination> {
         Box::new(NeverTerminal)
     }
+    fn reward_of_transition(&self, _: &[f32], _: &[f32], next_obs: &[f32]) -> Option<f32> {
+        (next_obs.len() == 4)
+            .then(|| self.reward_of([next_obs[0] as f64, next_obs[1] as f64]) as f32)
+    }
 }

@@ -144,6 +144,49 @@ fn the_ball_never_passes_through_a_wall() {
     }
 }
 
+/// The reward of a transition, from its observations alone, is the one the step paid: on
+/// every task whose observations determine it (the mazes, sparse and dense, and the
+/// pendulum), over random actions from random resets, and a sparse maze pays 1 for a next
+/// state at its goal; the locomotion tasks have none.
+#[test]
+fn reward_of_transition_is_what_the_step_paid() {
+    for id in cobimo_env::known_ids() {
+        let mut env = make(id).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut obs = env.reset(Some(11));
+        let mut priced = 0;
+        for _ in 0..3000 {
+            let a: Vec<f32> = (0..env.action_space().dim())
+                .map(|_| rng.random_range(-1.5..1.5f32))
+                .collect();
+            let step = env.step(&a).unwrap();
+            if let Some(r) = env.reward_of_transition(&obs, &a, &step.observation) {
+                // The pendulum's θ comes back through atan2 of f32 cos and sin.
+                let tol = 1e-5 * (1.0 + step.reward.abs());
+                assert!(
+                    (r - step.reward).abs() <= tol,
+                    "{id}: {r} against {}",
+                    step.reward
+                );
+                priced += 1;
+            }
+            obs = if step.truncated || step.terminated {
+                env.reset(None)
+            } else {
+                step.observation
+            };
+        }
+        let mazes_or_pendulum = id.contains("maze") || id == "pendulum";
+        assert_eq!(priced, if mazes_or_pendulum { 3000 } else { 0 }, "{id}");
+        if id.contains("maze") && !id.ends_with("dense") {
+            let [x, y] = make_pointmaze(id).unwrap().target().map(|v| v as f32);
+            let r = |next: [f32; 4]| env.reward_of_transition(&[0.0; 4], &[0.0; 2], &next);
+            assert_eq!(r([x + 0.3, y - 0.3, 1.0, 0.0]), Some(1.0), "{id}");
+            assert_eq!(r([x + 0.6, y, 0.0, 0.0]), Some(0.0), "{id}");
+        }
+    }
+}
+
 #[test]
 fn set_state_round_trips() {
     for id in cobimo_env::known_ids() {

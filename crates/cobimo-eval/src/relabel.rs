@@ -1,26 +1,29 @@
-//! The simulator's rewards for a model buffer: each row's observation set as the simulator's
-//! state and its action stepped once, the step's reward kept. A buffer relabelled so has
-//! the model's states and actions with the true MDP's rewards, which separates what a
-//! model's reward errors cost a learner from what its states cost.
+//! True rewards for a model buffer, two ways. [`simulator_rewards`]: each row's observation
+//! set as the simulator's state and its action stepped once, the step's reward kept (the
+//! reward of the true successor of the model's (s, a)). [`task_rewards`]: the task's reward
+//! function applied to the row's own (s, a, s′), so the reward belongs to the next state
+//! the critic bootstraps from. A buffer relabelled either way has the model's states and
+//! actions with the true MDP's rewards, which separates what a model's reward errors cost a
+//! learner from what its states cost.
 
 use cobimo_data::Dataset;
 use cobimo_env::{Env, EnvError};
 use serde::Serialize;
 
-/// A buffer's rewards from the simulator, and how far they moved.
+/// A buffer's true rewards, and how far they moved.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Relabelled {
-    /// One reward per row: the simulator's, or the buffer's own where the simulator could
-    /// not take the row's observation as a state.
+    /// One reward per row: the true one, or the buffer's own where the task could not price
+    /// the row (an observation the simulator cannot take as a state).
     #[serde(skip)]
     pub rewards: Vec<f32>,
-    /// Rows given the simulator's reward.
+    /// Rows given the true reward.
     pub relabelled: usize,
     /// Rows that kept the buffer's reward (an observation the simulator cannot take:
     /// hopper's clipped velocities).
     pub kept: usize,
-    /// The buffer's and the simulator's mean reward over the relabelled rows, and the
-    /// mean absolute change.
+    /// The buffer's and the true mean reward over the relabelled rows, and the mean
+    /// absolute change.
     pub mean_before: f64,
     pub mean_after: f64,
     pub mean_abs_change: f64,
@@ -29,6 +32,33 @@ pub struct Relabelled {
 /// The simulator's reward for every row of `buffer`, in row order.
 pub fn simulator_rewards(env: &mut dyn Env, buffer: &Dataset) -> Result<Relabelled, EnvError> {
     env.reset(Some(0));
+    relabel(buffer, |i| {
+        let Some(state) = env.state_of_observation(buffer.observation(i)) else {
+            return Ok(None);
+        };
+        env.set_state(&state)?;
+        Ok(Some(env.step(buffer.action(i))?.reward))
+    })
+}
+
+/// The task's reward ([`Env::reward_of_transition`]) of every row's own (s, a, s′), in row
+/// order; rows it cannot price keep the buffer's reward.
+pub fn task_rewards(env: &dyn Env, buffer: &Dataset) -> Relabelled {
+    let Ok(out) = relabel(buffer, |i| {
+        Ok::<_, std::convert::Infallible>(env.reward_of_transition(
+            buffer.observation(i),
+            buffer.action(i),
+            buffer.next_observation(i),
+        ))
+    });
+    out
+}
+
+/// Each row's true reward from `truth` (none: keep the buffer's), with the tallies.
+fn relabel<E>(
+    buffer: &Dataset,
+    mut truth: impl FnMut(usize) -> Result<Option<f32>, E>,
+) -> Result<Relabelled, E> {
     let mut out = Relabelled {
         rewards: Vec::with_capacity(buffer.len()),
         relabelled: 0,
@@ -38,13 +68,11 @@ pub fn simulator_rewards(env: &mut dyn Env, buffer: &Dataset) -> Result<Relabell
         mean_abs_change: 0.0,
     };
     for (i, &before) in buffer.rewards.iter().enumerate() {
-        let Some(state) = env.state_of_observation(buffer.observation(i)) else {
+        let Some(after) = truth(i)? else {
             out.rewards.push(before);
             out.kept += 1;
             continue;
         };
-        env.set_state(&state)?;
-        let after = env.step(buffer.action(i))?.reward;
         out.rewards.push(after);
         out.relabelled += 1;
         out.mean_before += before as f64;
@@ -148,5 +176,47 @@ mod tests {
         assert_eq!(out.kept, 0);
         assert_eq!(out.rewards, data.rewards);
         assert_eq!(out.mean_abs_change, 0.0);
+        assert_eq!(task_rewards(env.as_ref(), &data), out);
+    }
+
+    #[test]
+    fn task_rewards_pay_the_rows_own_next_state() {
+        // Two made-up maze transitions: one that jumps from far away onto the goal, one
+        // that steps onto the goal and is carried off it. The simulator pays where its
+        // own step lands; the task's reward pays where the row says it lands.
+        let maze = cobimo_env::make_pointmaze("pointmaze-umaze").unwrap();
+        let [gx, gy] = maze.target().map(|v| v as f32);
+        let mut buffer = Dataset::empty(cobimo_data::DatasetMeta::new(
+            "pointmaze-umaze",
+            4,
+            2,
+            "test",
+        ));
+        buffer.push(
+            &[3.0, 1.0, 0.0, 0.0],
+            &[0.0, 0.0],
+            0.3,
+            &[gx, gy, 0.0, 0.0],
+            false,
+            false,
+        );
+        buffer.push(
+            &[gx, gy, 0.0, 0.0],
+            &[0.0, 0.0],
+            0.6,
+            &[3.0, 3.0, 0.0, 0.0],
+            false,
+            false,
+        );
+        let task = task_rewards(&maze, &buffer);
+        assert_eq!(task.rewards, vec![1.0, 0.0]);
+        assert_eq!((task.relabelled, task.kept), (2, 0));
+        assert!((task.mean_before - 0.45).abs() < 1e-7);
+        assert_eq!(task.mean_after, 0.5);
+        let mut env = cobimo_env::make("pointmaze-umaze").unwrap();
+        assert_eq!(
+            simulator_rewards(env.as_mut(), &buffer).unwrap().rewards,
+            vec![0.0, 1.0]
+        );
     }
 }

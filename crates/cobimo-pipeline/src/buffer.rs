@@ -7,7 +7,7 @@ use cobimo_cvae::{Cvae, CvaeConfig};
 use cobimo_data::Direction;
 use cobimo_env::{NeverTerminal, Termination};
 use cobimo_models::{Ensemble, EnsembleConfig};
-use cobimo_rollout::{Components, RolloutConfig};
+use cobimo_rollout::{Components, RewardSource, RolloutConfig};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -179,7 +179,7 @@ pub fn buffer_from(
     let (meta, rows) = cobimo_data::read_parquet_meta(&dataset.path(DATASET_FILE))?;
     cobimo_rollout::check_buffer_fits(rollout, rows, meta.obs_dim, meta.act_dim)
         .map_err(anyhow::Error::msg)?;
-    let mut simulator = reward_simulator(rollout, &meta.env)?;
+    let mut truth = reward_simulator(rollout, &meta.env)?;
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
             let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
@@ -188,8 +188,8 @@ pub fn buffer_from(
             let started = std::time::Instant::now();
             let (mut buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
             let secs = started.elapsed().as_secs_f64();
-            let relabelled = match simulator.as_mut() {
-                Some(env) => Some(relabel(env.as_mut(), &mut buffer)?),
+            let relabelled = match truth.as_mut() {
+                Some(env) => Some(relabel(rollout.rewards, env.as_mut(), &mut buffer)?),
                 None => None,
             };
             cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
@@ -212,7 +212,8 @@ pub fn buffer_from(
             }
             let mut manifest = json!({ "stats": stats, "rows": buffer.len(), "model_transitions_per_s": stats.model_queries as f64 / secs });
             if let Some(r) = relabelled {
-                manifest["simulator_rewards"] = serde_json::to_value(r)?;
+                manifest[format!("{}_rewards", rollout.rewards.name())] =
+                    serde_json::to_value(r)?;
             }
             Ok(manifest)
         })
@@ -221,29 +222,49 @@ pub fn buffer_from(
     Ok(artifact)
 }
 
-/// The simulator a buffer's rewards are taken from (`rollout.rewards = "simulator"`), made
-/// before any rollout so that a task without one fails first; none for the model's rewards.
+/// The simulator a buffer's true rewards are taken from (`rollout.rewards = "simulator"` or
+/// `"task"`), made before any rollout so that a task without one (or, for `"task"`, without
+/// a reward function of its observations) fails first; none for the model's rewards.
 pub(crate) fn reward_simulator(
     rollout: &RolloutConfig,
     env: &str,
 ) -> anyhow::Result<Option<Box<dyn cobimo_env::Env>>> {
+    let source = rollout.rewards.name();
     if rollout.rewards.is_model() {
         return Ok(None);
     }
-    cobimo_env::make(env).map(Some).with_context(|| {
-        format!("rollout.rewards = \"simulator\" needs the dataset's environment '{env}'")
-    })
+    let mut sim = cobimo_env::make(env).with_context(|| {
+        format!("rollout.rewards = \"{source}\" needs the dataset's environment '{env}'")
+    })?;
+    if rollout.rewards == RewardSource::Task {
+        let obs = sim.reset(Some(0));
+        let action = vec![0.0; sim.action_space().dim()];
+        anyhow::ensure!(
+            sim.reward_of_transition(&obs, &action, &obs).is_some(),
+            "rollout.rewards = \"task\": '{env}' pays rewards its observations do not \
+             determine (\"simulator\" steps the simulator instead)"
+        );
+    }
+    Ok(Some(sim))
 }
 
-/// Replaces the buffer's rewards by the simulator's and logs how far they moved.
+/// Replaces the buffer's rewards by the true ones `source` names and logs how far they
+/// moved.
 fn relabel(
+    source: RewardSource,
     env: &mut dyn cobimo_env::Env,
     buffer: &mut cobimo_data::Dataset,
 ) -> anyhow::Result<cobimo_eval::Relabelled> {
-    let r = cobimo_eval::simulator_rewards(env, buffer)
-        .context("giving the buffer the simulator's rewards")?;
+    let (r, whose) = match source {
+        RewardSource::Task => (cobimo_eval::task_rewards(env, buffer), "the task's"),
+        RewardSource::Simulator | RewardSource::Model => (
+            cobimo_eval::simulator_rewards(env, buffer)
+                .context("giving the buffer the simulator's rewards")?,
+            "the simulator's",
+        ),
+    };
     tracing::info!(
-        "buffer: the simulator's rewards on {} rows ({} kept the model's): mean {:.4} against the model's {:.4}, mean change {:.4}",
+        "buffer: {whose} rewards on {} rows ({} kept the model's): mean {:.4} against the model's {:.4}, mean change {:.4}",
         r.relabelled,
         r.kept,
         r.mean_after,
@@ -252,4 +273,60 @@ fn relabel(
     );
     buffer.rewards.clone_from(&r.rewards);
     Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rewards(source: RewardSource) -> RolloutConfig {
+        RolloutConfig {
+            rewards: source,
+            ..RolloutConfig::default()
+        }
+    }
+
+    /// The true rewards' simulator is made only when asked for; `"task"` is refused, naming
+    /// the field, where the task's reward is not a function of its observations (the
+    /// locomotion tasks, present in a build with MuJoCo), and every task is refused an
+    /// unknown environment.
+    #[test]
+    fn true_rewards_need_a_simulator_and_for_task_a_reward_function() {
+        let model = rewards(RewardSource::Model);
+        assert!(
+            reward_simulator(&model, "a-robot-we-lack")
+                .unwrap()
+                .is_none()
+        );
+        for source in [RewardSource::Simulator, RewardSource::Task] {
+            let cfg = rewards(source);
+            assert!(reward_simulator(&cfg, "pointmaze-umaze").unwrap().is_some());
+            assert!(reward_simulator(&cfg, "pendulum").unwrap().is_some());
+            let err = format!(
+                "{:#}",
+                reward_simulator(&cfg, "a-robot-we-lack").err().unwrap()
+            );
+            let named = format!("rollout.rewards = \"{}\"", source.name());
+            assert!(
+                err.contains(&named) && err.contains("a-robot-we-lack"),
+                "{err}"
+            );
+        }
+        let task = rewards(RewardSource::Task);
+        let simulator = rewards(RewardSource::Simulator);
+        for id in cobimo_env::known_ids()
+            .into_iter()
+            .filter(|id| !id.contains("maze"))
+        {
+            if id == "pendulum" {
+                continue;
+            }
+            let err = format!("{:#}", reward_simulator(&task, id).err().unwrap());
+            assert!(
+                err.contains("rollout.rewards = \"task\"") && err.contains(id),
+                "{err}"
+            );
+            assert!(reward_simulator(&simulator, id).unwrap().is_some(), "{id}");
+        }
+    }
 }

@@ -74,11 +74,24 @@ pub enum RewardSource {
     /// and its action stepped once. A control for studying what the model's rewards
     /// contribute; it needs the simulator, which an offline user does not have.
     Simulator,
+    /// The task's reward function at each model transition's own (s, a, s′) (a maze's goal
+    /// test on the model's next state), so the reward goes with the state the critic
+    /// bootstraps from. A control like `simulator`, for tasks whose reward is a function
+    /// of the observations (the mazes, the pendulum).
+    Task,
 }
 
 impl RewardSource {
     pub fn is_model(&self) -> bool {
         *self == RewardSource::Model
+    }
+    /// Its name in configs (and in a buffer manifest's `<name>_rewards`).
+    pub fn name(self) -> &'static str {
+        match self {
+            RewardSource::Model => "model",
+            RewardSource::Simulator => "simulator",
+            RewardSource::Task => "task",
+        }
     }
 }
 
@@ -130,10 +143,12 @@ pub struct RolloutConfig {
     /// states end a backward rollout as terminal ones end a forward one).
     #[garde(custom(rule::non_negative))]
     pub range_margin: f32,
-    /// model — the buffer's rewards: `model` (the ensembles' predictions, the paper's) or
-    /// `simulator` (the true reward of each model transition, from the dataset's
-    /// environment; rows whose observation the simulator cannot take as a state keep the
-    /// model's). Left out of the buffer's key when `model`, so buffers keep their keys.
+    /// model — the buffer's rewards: `model` (the ensembles' predictions, the paper's),
+    /// `simulator` (the true reward of each model transition's state and action, stepped in
+    /// the dataset's environment; rows whose observation the simulator cannot take as a
+    /// state keep the model's) or `task` (the task's reward function at each row's own
+    /// (s, a, s′): the mazes and the pendulum). Left out of the buffer's key when `model`,
+    /// so buffers keep their keys.
     #[garde(skip)]
     #[serde(skip_serializing_if = "RewardSource::is_model")]
     #[schemars(extend("default" = "model"))]
@@ -203,5 +218,23 @@ pub fn check_buffer_fits(
             gib(have)
         )),
         _ => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reward_sources_are_named_as_configs_spell_them() {
+        for source in [
+            RewardSource::Model,
+            RewardSource::Simulator,
+            RewardSource::Task,
+        ] {
+            assert_eq!(serde_json::to_value(source).unwrap(), source.name());
+            let back: RewardSource = serde_json::from_value(source.name().into()).unwrap();
+            assert_eq!(back, source);
+        }
     }
 }
