@@ -7,7 +7,9 @@ manifests (nothing is recomputed).
 
 Prints a Markdown table per question: the dynamics ensembles (epochs to early stopping,
 held-out MSE of the elites), the buffers against the data (mean reward, reconstruction
-error of the kept candidates against all candidates), and the final score by variant.
+error of the kept candidates against all candidates), buffers given true rewards
+(`rollout.rewards = "simulator"` or `"task"`) against their models' twins, and the final
+score by variant.
 Needs pyarrow (`cargo xtask setup` installs it).
 """
 
@@ -30,35 +32,71 @@ def mean(xs):
     return statistics.fmean(xs) if xs else float("nan")
 
 
-def goal_rewards(store, rows, task):
-    """Where a sparse reward goes: per task, the share of buffer rows the simulator pays
-    (reward 1) and the models' mean reward on those rows and on the others, from each
-    seed's two buffers of the same rollouts (the models' rewards and the simulator's)."""
+# The true-reward sources of `rollout.rewards`, as the manifests and tables name them.
+WHO = {"simulator": "the simulator", "task": "the task"}
+
+
+def twin_buffers(rows, task):
+    """Per (sweep, task, seed), the buffer key of each reward source's COBiMO buffer: the
+    same rollouts, priced by the models, the simulator or the task."""
     twins = defaultdict(dict)  # (sweep, task, seed) -> {source: buffer key}
     for r in rows:
         if r.get("axis.variant") == "cobimo" and r.get("key.buffer"):
             source = r.get("axis.rollout.rewards") or "model"
             twins[(r["sweep"], task(r), r["seed"])][source] = r["key.buffer"]
+    return twins
+
+
+def buffer_rewards(store, key):
+    path = Path(store) / "buffer" / key / "buffer.parquet"
+    return pq.read_table(path, columns=["rewards"]).column("rewards").to_pylist()
+
+
+def goal_rewards(store, rows, task, source):
+    """Where a sparse reward goes: per task, the share of buffer rows `source` pays
+    (reward 1) and the models' mean reward on those rows and on the others, from each
+    seed's two buffers of the same rollouts (the models' rewards and the source's)."""
     per_task = defaultdict(list)
-    for (_, t, _), keys in sorted(twins.items()):
-        if {"model", "simulator"} - keys.keys():
+    for (_, t, _), keys in sorted(twin_buffers(rows, task).items()):
+        if {"model", source} - keys.keys():
             continue
-        read = lambda k: pq.read_table(Path(store) / "buffer" / k / "buffer.parquet",
-                                       columns=["rewards"]).column("rewards").to_pylist()
-        model, sim = read(keys["model"]), read(keys["simulator"])
-        paid = [m for m, s in zip(model, sim) if s == 1.0]
-        unpaid = [m for m, s in zip(model, sim) if s == 0.0]
-        if len(paid) + len(unpaid) == len(sim):
-            per_task[t].append((len(paid) / len(sim), mean(paid), mean(unpaid)))
+        model, true = buffer_rewards(store, keys["model"]), buffer_rewards(store, keys[source])
+        paid = [m for m, s in zip(model, true) if s == 1.0]
+        unpaid = [m for m, s in zip(model, true) if s == 0.0]
+        if len(paid) + len(unpaid) == len(true):
+            per_task[t].append((len(paid) / len(true), mean(paid), mean(unpaid)))
     if not per_task:
         return
-    print("\nWhere the goal's reward goes (sparse tasks: the simulator pays 0 or 1):\n")
-    print("| task | buffers | rows the simulator pays | models' mean reward there "
+    print(f"\nWhere the goal's reward goes (sparse tasks: {WHO[source]} pays 0 or 1):\n")
+    print(f"| task | buffers | rows {WHO[source]} pays | models' mean reward there "
           "| models' mean reward elsewhere |")
     print("| --- | --- | --- | --- | --- |")
     for t, v in sorted(per_task.items()):
         print(f"| {t} | {len(v)} | {100 * mean([x[0] for x in v]):.2f} % "
               f"| {mean([x[1] for x in v]):.3f} | {mean([x[2] for x in v]):.4f} |")
+
+
+def task_against_simulator(store, rows, task):
+    """How often the reward of the row's own next state (the task's) differs from that of
+    the true successor (the simulator's), per task, over the seeds with both buffers."""
+    per_task = defaultdict(list)
+    for (_, t, _), keys in sorted(twin_buffers(rows, task).items()):
+        if {"simulator", "task"} - keys.keys():
+            continue
+        sim, own = buffer_rewards(store, keys["simulator"]), buffer_rewards(store, keys["task"])
+        per_task[t].append((
+            mean([s != o for s, o in zip(sim, own)]),
+            mean([s > o for s, o in zip(sim, own)]),
+            mean([s < o for s, o in zip(sim, own)]),
+        ))
+    if not per_task:
+        return
+    print("\nThe task's rewards against the simulator's (the same rows; share of rows):\n")
+    print("| task | buffers | rewards differ | only the simulator pays | only the task pays |")
+    print("| --- | --- | --- | --- | --- |")
+    for t, v in sorted(per_task.items()):
+        print(f"| {t} | {len(v)} | " + " | ".join(
+            f"{100 * mean([x[i] for x in v]):.2f} %" for i in range(3)) + " |")
 
 
 def label_of(r, mix=True):
@@ -127,11 +165,12 @@ def main():
         m = manifest(store, "buffer", key)
         if m is None:
             continue
-        sim = m["metrics"].get("simulator_rewards")
-        if sim:
+        true = [(s, m["metrics"].get(f"{s}_rewards")) for s in WHO]
+        true = [(s, x) for s, x in true if x]
+        if true:
             # The rollout's statistics are the models' (the rewards are replaced after
             # it): this buffer's rollouts are its model-reward twin's, listed there.
-            relabelled[task(r)].append(sim)
+            relabelled[(task(r), true[0][0])].append(true[0][1])
             continue
         st = m["metrics"]["stats"]
         for direction in ("forward", "backward"):
@@ -154,18 +193,22 @@ def main():
             print(f"| {t} | {variant} | {dr:.4f} | {direction} | {mean([x[0] for x in v]):.4f} "
                   f"| {mean([x[1] for x in v]):.4f} | {mean([x[2] for x in v]):.4f} |")
 
-    if relabelled:
-        print("\n## The simulator's rewards against the models' (buffers relabelled by "
-              "`rollout.rewards = \"simulator\"`, means over seeds)\n")
+    for source, who in WHO.items():
+        found = {t: v for (t, s), v in relabelled.items() if s == source}
+        if not found:
+            continue
+        print(f"\n## {who[0].upper() + who[1:]}'s rewards against the models' (buffers "
+              f"relabelled by `rollout.rewards = \"{source}\"`, means over seeds)\n")
         print("| task | buffers | rows relabelled | rows kept | models' mean reward "
-              "| simulator's mean reward | mean change per row |")
+              f"| {who}'s mean reward | mean change per row |")
         print("| --- | --- | --- | --- | --- | --- | --- |")
-        for t, v in sorted(relabelled.items()):
+        for t, v in sorted(found.items()):
             print(f"| {t} | {len(v)} | {mean([x['relabelled'] for x in v]):.0f} "
                   f"| {mean([x['kept'] for x in v]):.0f} | {mean([x['mean_before'] for x in v]):.4f} "
                   f"| {mean([x['mean_after'] for x in v]):.4f} "
                   f"| {mean([x['mean_abs_change'] for x in v]):.4f} |")
-        goal_rewards(store, rows, task)
+        goal_rewards(store, rows, task, source)
+    task_against_simulator(store, rows, task)
 
     # Scores and wall time by task and variant (learner settings as columns of the label).
     scores = defaultdict(list)
