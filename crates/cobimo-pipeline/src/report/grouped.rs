@@ -109,6 +109,13 @@ pub(super) struct Grouped {
     pub(super) results: Vec<RunResult>,
 }
 
+/// A sweep's base config with its fixed overrides (`[set]`) applied: what every run shares,
+/// and so the row and column a run gets for what its axes leave out.
+fn base_config(sweep_path: &Path) -> anyhow::Result<crate::config::RunConfig> {
+    let (sweep, base) = read_sweep(sweep_path)?;
+    load_config(&base, &crate::sweep::fixed_sets(&sweep), None)
+}
+
 impl Grouped {
     /// The sweep at `sweep_path` and its results in `results` (else `sweeps/<name>/` beside
     /// the store); an error when there are none yet.
@@ -117,8 +124,7 @@ impl Grouped {
         sweep_path: &Path,
         results: Option<&Path>,
     ) -> anyhow::Result<Self> {
-        let (_sweep, base) = read_sweep(sweep_path)?;
-        let cfg = load_config(&base, &[], None)?;
+        let cfg = base_config(sweep_path)?;
         let base_dataset = match (&cfg.data.collect, &cfg.data.path) {
             (Some(c), _) => c.env.clone(),
             (None, Some(p)) => p
@@ -319,6 +325,30 @@ mod tests {
             score: Some(1.0),
             ..RunResult::not_yet_run("r".into(), serde_json::from_value(axes).unwrap(), 0)
         }
+    }
+
+    /// A sweep that fixes its task in `[set]` and its axes leave out labels its rows by
+    /// that task, not the base config's.
+    #[test]
+    fn the_sweeps_fixed_overrides_name_its_rows() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(
+            dir.path().join("base.toml"),
+            "[data.collect]\nenv = \"pointmaze-umaze\"\npolicy = \"controller\"\nnoise = 0.5\nsteps = 1000\n",
+        )
+        .unwrap();
+        let sweep = dir.path().join("sweep.toml");
+        std::fs::write(
+            &sweep,
+            "base = \"base.toml\"\n[set]\n\"data.collect.env\" = \"pointmaze-medium\"\n[axes]\nseed = [0, 1]\n",
+        )
+        .unwrap();
+        let cfg = base_config(&sweep).unwrap();
+        assert_eq!(cfg.data.collect.unwrap().env, "pointmaze-medium");
+        let err = Grouped::read(dir.path(), &sweep, Some(dir.path()))
+            .err()
+            .unwrap();
+        assert!(format!("{err:#}").contains("no results yet"), "{err:#}");
     }
 
     #[test]

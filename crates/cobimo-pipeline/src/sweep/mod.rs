@@ -227,11 +227,20 @@ pub fn expand(sweep: &SweepFile, base: &Path) -> anyhow::Result<Vec<RunPoint>> {
     Ok(out)
 }
 
+/// The sweep's fixed overrides (its `[set]` table) as `--set` values, `path=json`.
+pub fn fixed_sets(sweep: &SweepFile) -> Vec<String> {
+    sweep
+        .set
+        .iter()
+        .map(|(k, v)| format!("{k}={}", to_json(v)))
+        .collect()
+}
+
 /// The `cobimo run` arguments of a point: `--set` for the fixed overrides and each axis.
 pub fn run_args(sweep: &SweepFile, point: &RunPoint) -> Vec<String> {
     let mut args = Vec::new();
-    for (k, v) in &sweep.set {
-        args.extend(["--set".into(), format!("{k}={}", to_json(v))]);
+    for set in fixed_sets(sweep) {
+        args.extend(["--set".into(), set]);
     }
     for (k, v) in &point.axes {
         match k.as_str() {
