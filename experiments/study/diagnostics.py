@@ -120,10 +120,15 @@ def main():
             r["sweep"] = Path(d).name
             rows.append(r)
     rows = [r for r in rows if r["status"] == "ok"]
-    # The maze sweeps name their task on an axis; the hopper sweeps' base config is hopper.
-    task = lambda r: r.get("axis.data.collect.env") or (
-        "hopper-medium" if r["sweep"].startswith("hopper") else "base"
-    )
+    # The maze sweeps name their task on an axis or fix it in [set] (then the dataset's
+    # manifest names it); the hopper sweeps' base config is hopper.
+    def task(r):
+        if r.get("axis.data.collect.env"):
+            return r["axis.data.collect.env"]
+        if r["sweep"].startswith("hopper"):
+            return "hopper-medium"
+        m = manifest(store, "dataset", r.get("key.dataset"))
+        return (m or {}).get("metrics", {}).get("env", "base")
 
     # Dynamics: one forward and one backward ensemble per (task, seed).
     dyn = defaultdict(lambda: defaultdict(list))
