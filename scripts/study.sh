@@ -15,7 +15,7 @@ cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
-  maze-stream; do
+  maze-stream budget task-rewards budget-iql; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s"
 done
@@ -34,3 +34,14 @@ python3 experiments/study/stream_h1.py "$out/hopper-stream" "$out/hopper-stream-
 python3 experiments/study/curves.py "$out/methods-hopper-long" > "$out/methods-hopper-long/curves.md"
 python3 experiments/study/diagnostics.py "$store" "$out/sim-rewards" > "$out/sim-rewards/diagnostics.md"
 python3 experiments/study/stream_maze.py "$out/maze-stream" > "$out/maze-stream/stream.md"
+for s in budget budget-iql; do
+  python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
+  python3 experiments/study/rescore.py "$bin" "$store" "$out/$s" > "$out/$s/rescore.md"
+  python3 experiments/study/diagnostics.py "$store" "$out/$s" > "$out/$s/diagnostics.md"
+done
+python3 experiments/study/diagnostics.py "$store" "$out/task-rewards" > "$out/task-rewards/diagnostics.md"
+r="$out/task-rewards"
+for pair in "cobimo, task rewards|cobimo, simulator rewards" "cobimo, task rewards|none" \
+  "cobimo, task rewards|cobimo"; do
+  python3 experiments/study/paired.py "$r" "${pair%%|*}" "${pair##*|}"
+done > "$r/paired.md"
