@@ -31,11 +31,15 @@ def main():
     seeds = sorted(s for (arm, s) in scores if arm == a and (b, s) in scores)
     if len(seeds) < 2:
         sys.exit(f"{out}: {len(seeds)} seeds with both '{a}' and '{b}'")
-    diffs = [scores[(a, s)] - scores[(b, s)] for s in seeds]
+    print(describe(f"{a} − {b}", [scores[(a, s)] - scores[(b, s)] for s in seeds]))
+
+
+def describe(name, diffs):
+    """One Markdown line: the paired differences' mean, interval, per-seed values, verdict."""
     lo, hi = bootstrap(diffs)
-    print(
-        f"- {a} − {b}: {statistics.fmean(diffs):+.2f} [{lo:+.2f}, {hi:+.2f}] over "
-        f"{len(seeds)} seeds (per seed: {', '.join(f'{d:+.1f}' for d in diffs)}): {verdict(lo, hi)}"
+    return (
+        f"- {name}: {statistics.fmean(diffs):+.2f} [{lo:+.2f}, {hi:+.2f}] over "
+        f"{len(diffs)} seeds (per seed: {', '.join(f'{d:+.1f}' for d in diffs)}): {verdict(lo, hi)}"
     )
 
 

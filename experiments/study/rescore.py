@@ -12,15 +12,13 @@ episodes). The interval is stream.py's bootstrap. Prints Markdown.
 """
 
 import json
-import statistics
 import subprocess
 import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from stream import bootstrap
-from stream_h1 import verdict
+from paired import describe
 
 
 def main():
@@ -56,14 +54,8 @@ def main():
         both = [s for s in seeds if (v, s) in scores and ("none", s) in scores]
         for which, name in ((0, "the sweep's episodes"), (1, f"{episodes} episodes")):
             diffs = [scores[(v, s)][which] - scores[("none", s)][which] for s in both]
-            if len(diffs) < 2:
-                continue
-            lo, hi = bootstrap(diffs)
-            print(
-                f"- {v} − D alone on {name}: {statistics.fmean(diffs):+.2f} [{lo:+.2f}, {hi:+.2f}]"
-                f" over {len(diffs)} seeds (per seed: {', '.join(f'{d:+.1f}' for d in diffs)}):"
-                f" {verdict(lo, hi)}"
-            )
+            if len(diffs) >= 2:
+                print(describe(f"{v} − D alone on {name}", diffs))
 
 
 if __name__ == "__main__":
