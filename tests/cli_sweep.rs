@@ -26,11 +26,12 @@ fn a_sweep_shares_components_records_results_and_reports() {
         ),
     )
     .unwrap();
-    let args = |extra: &[&str]| {
+    // `cobimo sweep` or `report` of this grid and its results folder, then `extra`.
+    let on_grid = |command: &str, extra: &[&str]| {
         let mut a = vec![
             "--store",
             store.to_str().unwrap(),
-            "sweep",
+            command,
             sweep.to_str().unwrap(),
             "--results",
             out.to_str().unwrap(),
@@ -39,6 +40,8 @@ fn a_sweep_shares_components_records_results_and_reports() {
         a.into_iter().map(String::from).collect::<Vec<_>>()
     };
     let run = |a: Vec<String>| cobimo(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let args = |extra: &[&str]| on_grid("sweep", extra);
+    let report = |extra: &[&str]| run(on_grid("report", extra));
     let o = run(args(&["--jobs", "2"]));
     assert!(o.status.success(), "{}", stderr(&o));
 
@@ -111,14 +114,7 @@ fn a_sweep_shares_components_records_results_and_reports() {
     );
 
     // The report: the paper's layout with both variants, and the learning-curve plot.
-    let o = cobimo(&[
-        "--store",
-        store.to_str().unwrap(),
-        "report",
-        sweep.to_str().unwrap(),
-        "--results",
-        out.to_str().unwrap(),
-    ]);
+    let o = report(&[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(
@@ -141,6 +137,23 @@ fn a_sweep_shares_components_records_results_and_reports() {
     }
     let svg = std::fs::read_to_string(out.join("curves-pointmaze-umaze.svg")).unwrap();
     assert!(svg.contains("<polyline") && svg.contains("COBiMO"), "{svg}");
+
+    // `--compare A B` adds a pair the report does not make on its own; a name that is no
+    // column is refused, naming it, and the report already written is left as it was.
+    let pair = "| pointmaze-umaze | cobimo, real 0.5 | BiMO (no selection) | 2 |";
+    assert!(!md.contains(pair), "{md}");
+    let o = report(&["--compare", "cobimo, real 0.5", "bimo"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains(pair), "{md}");
+    let o = report(&["--compare", "cobimo, real 0.7", "bimo"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("no column 'cobimo, real 0.7'"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read_to_string(out.join("report.md")).unwrap(), md);
 
     // `plot` draws any logged metric of the sweep: a band per variant with its run count.
     let chart = dir.path().join("critic.svg");

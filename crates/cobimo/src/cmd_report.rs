@@ -10,7 +10,8 @@ use cobimo_pipeline::report::write_report;
 #[derive(clap::Args)]
 #[command(after_help = "Examples:
   cobimo report experiments/study/variants.toml
-  cobimo report experiments/study/hopper.toml --results experiments/results/study/hopper")]
+  cobimo report experiments/study/hopper.toml --results experiments/results/study/hopper
+  cobimo report experiments/study/task-rewards.toml --compare 'cobimo, task rewards' 'cobimo, simulator rewards'")]
 pub struct ReportCmd {
     /// The sweep file whose results to report.
     sweep: PathBuf,
@@ -21,6 +22,12 @@ pub struct ReportCmd {
     /// Folder for `report.md` and its plots (default: the results folder).
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Two columns to compare, A then B: the paired rows A − B beside those the report
+    /// makes on its own (each column against D alone and against COBiMO). Name a column as
+    /// the report heads it ('cobimo, simulator rewards') or by its variant key ('none').
+    /// Repeatable.
+    #[arg(long, num_args = 2, value_names = ["A", "B"], action = clap::ArgAction::Append)]
+    compare: Vec<String>,
 }
 
 impl ReportCmd {
@@ -36,6 +43,11 @@ impl ReportCmd {
             &self.sweep,
             self.results.as_deref(),
             self.out.as_deref(),
+            &self
+                .compare
+                .chunks(2)
+                .map(|p| (p[0].clone(), p[1].clone()))
+                .collect::<Vec<_>>(),
         )?;
         println!("{}", path.display());
         Ok(ExitCode::SUCCESS)

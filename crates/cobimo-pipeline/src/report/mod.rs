@@ -24,12 +24,15 @@ use grouped::{Grouped, text};
 
 /// Reads the sweep's results (`results`, else `sweeps/<name>/` beside the store), writes
 /// `report.md` and its SVG plots into `out` (else the results folder) and returns the
-/// report's path.
+/// report's path. Each `compare` pair (A, B), columns named as the report heads them or by
+/// their variant key, adds the paired rows A − B to those the report makes on its own
+/// (every column against D alone and against COBiMO).
 pub fn write_report(
     store_root: &Path,
     sweep_path: &Path,
     results: Option<&Path>,
     out: Option<&Path>,
+    compare: &[(String, String)],
 ) -> anyhow::Result<PathBuf> {
     let g = Grouped::read(store_root, sweep_path, results)?;
     let results = &g.results;
@@ -54,6 +57,10 @@ pub fn write_report(
         }
     }
     let (rows, columns) = g.layout();
+    let asked = compare
+        .iter()
+        .map(|(a, b)| Ok((column(&columns, a)?, column(&columns, b)?)))
+        .collect::<anyhow::Result<Vec<_>>>()?;
 
     let mut md = String::new();
     writeln!(md, "# Sweep report: {}\n", sweep_path.display())?;
@@ -130,7 +137,7 @@ pub fn write_report(
             .map(|m| m.iter().map(|(s, xs)| (*s, mean_std(xs).0)).collect())
             .unwrap_or_default()
     };
-    statistics(&mut md, &rows, &columns, &seeds_of)?;
+    statistics(&mut md, &rows, &columns, &asked, &seeds_of)?;
 
     // k1 × k2 grids (mean final score), a table and a heat map per variant.
     let k = |r: &RunResult, axis: &str, fallback: usize| -> Option<String> {
@@ -301,12 +308,34 @@ pub fn write_report(
 /// (seed, final score) of one cell.
 type SeedScores = Vec<(u64, f64)>;
 
-/// The study's statistics: a 95 % bootstrap interval per cell, COBiMO against every other
-/// variant paired by seed, and the IQM of each variant across the rows (tasks).
+/// A report column, (variant key, heading), named by either.
+type Column = (String, String);
+
+/// The column `name` names, by its heading or its variant key; else an error listing the
+/// headings.
+fn column(columns: &[Column], name: &str) -> anyhow::Result<Column> {
+    let name = name.trim();
+    columns
+        .iter()
+        .find(|(key, heading)| key == name || heading == name)
+        .cloned()
+        .ok_or_else(|| {
+            let known: Vec<&str> = columns.iter().map(|(_, h)| h.as_str()).collect();
+            anyhow::anyhow!(
+                "--compare: no column '{name}' in this sweep's report (columns: {})",
+                known.join("; ")
+            )
+        })
+}
+
+/// The study's statistics: a 95 % bootstrap interval per cell, every variant with a buffer
+/// against D alone and COBiMO against every other, then the `asked` pairs, paired by seed;
+/// and the IQM of each variant across the rows (tasks).
 fn statistics(
     md: &mut String,
     rows: &BTreeSet<String>,
-    columns: &[(String, String)],
+    columns: &[Column],
+    asked: &[(Column, Column)],
     seeds_of: &dyn Fn(&str, &str) -> SeedScores,
 ) -> anyhow::Result<()> {
     let fmt_ci = |ci: Option<(f64, f64)>| {
@@ -355,6 +384,12 @@ fn statistics(
             .filter(|(v, _)| !matches!(v.as_str(), "cobimo" | "none"))
         {
             comparisons.push(("cobimo", "COBiMO", v, name));
+        }
+    }
+    for ((a, a_name), (b, b_name)) in asked {
+        let pair = (a.as_str(), a_name.as_str(), b.as_str(), b_name.as_str());
+        if a != b && !comparisons.iter().any(|c| (c.0, c.2) == (pair.0, pair.2)) {
+            comparisons.push(pair);
         }
     }
     if comparisons.is_empty() {
@@ -443,4 +478,75 @@ fn buffer_stats(store: &Store, r: &RunResult) -> anyhow::Result<Option<Value>> {
     Ok(store
         .get(&key)?
         .map(|a| a.manifest.metrics["stats"].clone()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn columns() -> Vec<Column> {
+        [
+            "cobimo",
+            "cobimo, task rewards",
+            "cobimo, simulator rewards",
+            "none",
+        ]
+        .iter()
+        .map(|v| {
+            let heading = if *v == "cobimo" { "COBiMO" } else { v };
+            (v.to_string(), heading.to_string())
+        })
+        .collect()
+    }
+
+    /// Scores by seed: task rewards beat simulator rewards by 1, 2 and 3 points.
+    fn seeds_of(_: &str, v: &str) -> SeedScores {
+        let base = [10.0, 20.0, 30.0];
+        let lift = match v {
+            "cobimo, task rewards" => [1.0, 2.0, 3.0],
+            _ => [0.0; 3],
+        };
+        (0..3).map(|i| (i as u64, base[i] + lift[i])).collect()
+    }
+
+    #[test]
+    fn an_asked_pair_gets_its_paired_row_once() {
+        let cols = columns();
+        let rows: BTreeSet<String> = ["maze".to_string()].into();
+        let pair = |a: &str, b: &str| (column(&cols, a).unwrap(), column(&cols, b).unwrap());
+        let task_vs_sim = "| maze | cobimo, task rewards | cobimo, simulator rewards | 3 | +2.0 |";
+        let mut md = String::new();
+        statistics(&mut md, &rows, &cols, &[], &seeds_of).unwrap();
+        assert!(!md.contains(task_vs_sim), "{md}");
+        // Named by heading or by key; a pair the report already makes is not repeated.
+        let asked = [
+            pair("cobimo, task rewards", "cobimo, simulator rewards"),
+            pair("COBiMO", "none"),
+            pair("cobimo", "cobimo, task rewards"),
+        ];
+        let mut md = String::new();
+        statistics(&mut md, &rows, &cols, &asked, &seeds_of).unwrap();
+        assert_eq!(md.matches(task_vs_sim).count(), 1, "{md}");
+        assert_eq!(
+            md.matches("| maze | COBiMO | D alone | 3 | +0.0 |").count(),
+            1
+        );
+        assert_eq!(
+            md.matches("| maze | COBiMO | cobimo, task rewards | 3 | -2.0 |")
+                .count(),
+            1
+        );
+    }
+
+    #[test]
+    fn an_unknown_column_is_refused_with_the_known_ones() {
+        let e = column(&columns(), "cobimo, model rewards")
+            .unwrap_err()
+            .to_string();
+        assert_eq!(
+            e,
+            "--compare: no column 'cobimo, model rewards' in this sweep's report (columns: \
+             COBiMO; cobimo, task rewards; cobimo, simulator rewards; none)"
+        );
+    }
 }
