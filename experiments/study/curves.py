@@ -6,8 +6,10 @@ the mean over the seeds both have and its 95 % percentile bootstrap interval (st
 
     python3 experiments/study/curves.py RESULTS_DIR
 
-Reads RESULTS_DIR/results.parquet (the variant and seed of each run) and each run's
-RESULTS_DIR/runs/<run_id>/metrics.jsonl (its `eval_score` lines). Prints Markdown.
+Reads RESULTS_DIR/results.parquet (the arm and seed of each run: its variant with its
+reward source and real fraction, as diagnostics.py labels them; one task per sweep) and
+each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl (its `eval_score` lines). Prints
+Markdown.
 Needs pyarrow (`cargo xtask setup` installs it).
 """
 
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from diagnostics import label_of
 from stream import bootstrap
 
 
@@ -32,7 +35,7 @@ def main():
     for row in sorted(rows, key=lambda r: r["seed"]):
         if row["status"] != "ok":
             continue
-        variant = row["axis.variant"]
+        variant = label_of(row)
         if variant not in order:
             order.append(variant)
         with open(out / "runs" / row["run_id"] / "metrics.jsonl") as f:
@@ -45,7 +48,11 @@ def main():
     print("| --- |" + " --- |" * len(steps))
     # The grids' column order first, then any other variant as it came.
     known = ["cobimo", "bimo", "forward-only", "backward-only", "mopo", "mobile", "combo", "none"]
-    order.sort(key=lambda v: known.index(v) if v in known else len(known))
+    def rank(arm):
+        variant = arm.split(",")[0]
+        return (known.index(variant) if variant in known else len(known), arm)
+
+    order.sort(key=rank)
     for v in order:
         cells = []
         for s in steps:

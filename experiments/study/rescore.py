@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
+from diagnostics import label_of
 from paired import describe
 
 
@@ -29,13 +30,13 @@ def main():
     seed = int(sys.argv[5]) if len(sys.argv) > 5 else 5_000_000
     rows = [r for r in pq.read_table(out / "results.parquet").to_pylist() if r["status"] == "ok"]
     scores = {}  # (variant, seed) -> (score on the sweep's episodes, score on these)
-    for r in sorted(rows, key=lambda r: (r["seed"], r["axis.variant"])):
+    for r in sorted(rows, key=lambda r: (r["seed"], label_of(r))):
         e = subprocess.run(
             [cobimo, "--store", store, "eval", r["key.policy"], "--episodes", str(episodes),
              "--seed", str(seed), "--json", "--log-level", "error"],
             check=True, capture_output=True, text=True,
         )
-        scores[(r["axis.variant"], r["seed"])] = (r["score"], json.loads(e.stdout)["mean_score"])
+        scores[(label_of(r), r["seed"])] = (r["score"], json.loads(e.stdout)["mean_score"])
     variants = sorted({v for v, _ in scores}, key=lambda v: (v == "none", v))
     seeds = sorted({s for _, s in scores})
     print(f"Final policies on {episodes} episodes (resets from {seed}), beside the sweep's score\n")
