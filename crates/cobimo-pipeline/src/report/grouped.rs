@@ -10,6 +10,7 @@ use serde_json::Value;
 
 use crate::charts::band_chart;
 use crate::config::load_config;
+use crate::runs::METRICS_FILE;
 use crate::stats::{self, mean_std};
 use crate::sweep::{RunResult, RunStatus, read_results, read_sweep, sweep_dir};
 
@@ -219,7 +220,7 @@ impl Grouped {
                     .iter()
                     .filter(|r| self.variant(r) == *v && self.row(r) == *row)
                 {
-                    let points = curve(store, r, metric)?;
+                    let points = curve(store, &self.dir, r, metric)?;
                     runs += usize::from(!points.is_empty());
                     for (step, s) in points {
                         by_step.entry(step).or_default().push(s);
@@ -290,16 +291,22 @@ pub fn plot_sweep(
     )
 }
 
-/// (step, `metric`) of a run's learner, from its metrics in the store; the evaluation
-/// score falls back to the return where an environment has no reference scores.
-fn curve(store: &Store, r: &RunResult, metric: &str) -> anyhow::Result<Vec<(u64, f64)>> {
-    let Some(key) = r.keys.get("policy").and_then(|k| k.parse::<Key>().ok()) else {
-        return Ok(Vec::new());
+/// (step, `metric`) of a run's learner, from its policy's metrics in the store, else from
+/// the run's folder in the sweep's results folder `dir` (where a sweep resumed from another
+/// grid's log keeps the runs it did not make); the evaluation score falls back to the
+/// return where an environment has no reference scores.
+fn curve(
+    store: &Store,
+    dir: &Path,
+    r: &RunResult,
+    metric: &str,
+) -> anyhow::Result<Vec<(u64, f64)>> {
+    let in_store = match r.keys.get("policy").and_then(|k| k.parse::<Key>().ok()) {
+        Some(key) => store.get(&key)?.map(|a| a.path(METRICS_FILE)),
+        None => None,
     };
-    let Some(a) = store.get(&key)? else {
-        return Ok(Vec::new());
-    };
-    let text = std::fs::read_to_string(a.path("metrics.jsonl")).unwrap_or_default();
+    let path = in_store.unwrap_or_else(|| dir.join("runs").join(&r.run_id).join(METRICS_FILE));
+    let text = std::fs::read_to_string(path).unwrap_or_default();
     Ok(text
         .lines()
         .filter_map(|l| serde_json::from_str::<Value>(l).ok())
@@ -349,6 +356,29 @@ mod tests {
             .err()
             .unwrap();
         assert!(format!("{err:#}").contains("no results yet"), "{err:#}");
+    }
+
+    /// A run whose policy the store lacks draws its curve from its folder in the results.
+    #[test]
+    fn a_curve_comes_from_the_store_else_from_the_runs_folder() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path().join("store")).unwrap();
+        let mut r = run(json!({"seed": 0}));
+        r.keys.insert("policy".into(), "ab".repeat(32));
+        assert!(
+            curve(&store, dir.path(), &r, "eval_score")
+                .unwrap()
+                .is_empty()
+        );
+        let folder = dir.path().join("runs").join(&r.run_id);
+        std::fs::create_dir_all(&folder).unwrap();
+        std::fs::write(
+            folder.join(METRICS_FILE),
+            "{\"step\": 10, \"eval_score\": 2.5}\n{\"step\": 20, \"loss\": 1.0}\n{\"step\": 30, \"eval_return\": 4.0}\n",
+        )
+        .unwrap();
+        let points = curve(&store, dir.path(), &r, "eval_score").unwrap();
+        assert_eq!(points, vec![(10, 2.5), (30, 4.0)]);
     }
 
     #[test]
