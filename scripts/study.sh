@@ -17,7 +17,12 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
-  "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s"
+  # budget-why.toml's pairs in its hypotheses' direction (H6c, H6d).
+  extra=()
+  [ "$s" = budget-why ] && extra=(--compare 'cobimo, simulator rewards' COBiMO \
+    --compare 'cobimo, real 0.9' COBiMO)
+  "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s" \
+    ${extra[@]+"${extra[@]}"}
 done
 for task in pointmaze-umaze pointmaze-medium pointmaze-large; do
   "$bin" --store "$store" fidelity experiments/study/base.toml --set "data.collect.env=$task" \
@@ -34,9 +39,6 @@ python3 experiments/study/stream_h1.py "$out/hopper-stream" "$out/hopper-stream-
 python3 experiments/study/curves.py "$out/methods-hopper-long" > "$out/methods-hopper-long/curves.md"
 python3 experiments/study/diagnostics.py "$store" "$out/sim-rewards" > "$out/sim-rewards/diagnostics.md"
 python3 experiments/study/stream_maze.py "$out/maze-stream" > "$out/maze-stream/stream.md"
-# budget-why.toml's pairs in its hypotheses' direction (H6c, H6d).
-"$bin" --store "$store" report experiments/study/budget-why.toml --results "$out/budget-why" \
-  --compare 'cobimo, simulator rewards' COBiMO --compare 'cobimo, real 0.9' COBiMO
 python3 experiments/study/diagnostics.py "$store" "$out/budget-why" > "$out/budget-why/diagnostics.md"
 for s in budget-why budget-iql-5; do
   python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
