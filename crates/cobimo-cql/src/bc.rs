@@ -146,7 +146,7 @@ impl OfflineLearner for Bc {
         self.core.steps += 1;
         let mut metrics = Metrics::new();
         metrics.insert("bc_loss".into(), scalar(&loss)?);
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         Ok(metrics)
     }
 

@@ -24,8 +24,8 @@ use crate::host::{
     repeat_host_rows, soft_clipped,
 };
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
-    rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, insert_by_origin,
+    resolve_max_action, rows_of,
 };
 use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, repeat_rows, scalar, sizes};
 use crate::sampler::Batch;
@@ -270,6 +270,7 @@ impl Bcq {
         self.critic_opt.apply_host_grads(step.grads, &none)?;
         metrics.insert("q1".into(), step.q_mean[0]);
         metrics.insert("q2".into(), step.q_mean[1]);
+        insert_by_origin(&mut metrics, "q1", &step.q1, &batch.from_model);
         metrics.insert("critic_loss".into(), step.loss);
 
         // Actor: maximise Q1 of the perturbed proposal; the VAE is not trained by it.
@@ -286,7 +287,7 @@ impl Bcq {
 
         self.critic.soft_update(cfg.tau)?;
         self.actor.target.soft_update(&self.actor.net, cfg.tau)?;
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         self.core.steps += 1;
         self.tapes = tapes;
         Ok(metrics)
@@ -381,6 +382,7 @@ impl Bcq {
         self.critic_opt.backward_step(&critic_loss)?;
         metrics.insert("q1".into(), scalar(&q1.mean_all()?)?);
         metrics.insert("q2".into(), scalar(&q2.mean_all()?)?);
+        insert_by_origin(&mut metrics, "q1", &q1.to_vec1::<f32>()?, &batch.from_model);
         metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
 
         // Actor: maximise Q1 of the perturbed proposal; the VAE is not trained by it.
@@ -397,7 +399,7 @@ impl Bcq {
 
         self.critic.soft_update(cfg.tau)?;
         self.actor.target.soft_update(&self.actor.net, cfg.tau)?;
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         self.core.steps += 1;
         Ok(metrics)
     }

@@ -110,6 +110,8 @@ pub(crate) fn member_grads(g: &HostGrads, sizes: &[usize], m: usize) -> Vec<Vec<
 pub(crate) struct CriticStep {
     /// Mean Q of each critic on the batch.
     pub q_mean: [f64; 2],
+    /// Q1 per row, for the metrics by origin ([`crate::learner::insert_by_origin`]).
+    pub q1: Vec<f32>,
     /// `scale` · (mean (Q1 − y)² + mean (Q2 − y)²).
     pub loss: f64,
     /// Both critics' gradients in [`TwinCritic::vars`]' order.
@@ -140,17 +142,22 @@ pub(crate) fn critic_step(
                 sum += *q as f64;
                 *d = k * err;
             }
-            (blk.member, sq, sum)
+            let q1 = (blk.member == 0).then(|| (blk.first_row, blk.output.to_vec()));
+            (blk.member, sq, sum, q1)
         });
-        let (mut sq, mut q_mean) = ([0f64; 2], [0f64; 2]);
-        for (m, s, q) in blocks {
+        let (mut sq, mut q_mean, mut q1) = ([0f64; 2], [0f64; 2], vec![0f32; rows]);
+        for (m, s, q, out) in blocks {
             sq[m] += s;
             q_mean[m] += q / rows as f64;
+            if let Some((first, values)) = out {
+                q1[first..first + values.len()].copy_from_slice(&values);
+            }
         }
         let mut grads = member_grads(&g, &sizes, 0);
         grads.extend(member_grads(&g, &sizes, 1));
         CriticStep {
             q_mean,
+            q1,
             loss: scale as f64 * (sq[0] + sq[1]) / rows as f64,
             grads,
         }

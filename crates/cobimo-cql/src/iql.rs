@@ -26,8 +26,8 @@ use crate::host::{
     HostBatch, cat_rows, critic_step, host_path, member_grads, not_host, outputs, target_min,
 };
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
-    rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, insert_by_origin,
+    resolve_max_action, rows_of,
 };
 use crate::nets::{
     TwinCritic, host_net, mlp_params, mlp_sizes, resolve_state_norm, scalar, sizes, standardise,
@@ -318,6 +318,7 @@ impl Iql {
         self.critic.soft_update(cfg.tau)?;
         metrics.insert("q1".into(), step.q_mean[0]);
         metrics.insert("q2".into(), step.q_mean[1]);
+        insert_by_origin(&mut metrics, "q1", &step.q1, &batch.from_model);
         metrics.insert("critic_loss".into(), step.loss);
 
         // Advantage-weighted regression of the policy on the data's actions.
@@ -332,7 +333,7 @@ impl Iql {
         self.actor_opt.apply_host_grads(grads, &none)?;
         metrics.insert("actor_loss".into(), actor_loss);
         metrics.insert("actor_lr".into(), self.actor_opt.lr);
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         self.core.steps += 1;
         self.tapes = tapes;
         Ok(metrics)
@@ -432,6 +433,7 @@ impl Iql {
         self.critic.soft_update(cfg.tau)?;
         metrics.insert("q1".into(), scalar(&q1.mean_all()?)?);
         metrics.insert("q2".into(), scalar(&q2.mean_all()?)?);
+        insert_by_origin(&mut metrics, "q1", &q1.to_vec1::<f32>()?, &batch.from_model);
         metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
 
         // Advantage-weighted regression of the policy on the data's actions.
@@ -453,7 +455,7 @@ impl Iql {
         self.actor_opt.backward_step(&actor_loss)?;
         metrics.insert("actor_loss".into(), scalar(&actor_loss)?);
         metrics.insert("actor_lr".into(), self.actor_opt.lr);
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         self.core.steps += 1;
         Ok(metrics)
     }

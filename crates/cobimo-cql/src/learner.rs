@@ -77,6 +77,23 @@ impl std::fmt::Display for Algo {
 /// Per-step metrics: name → value (JSON lines in the training loop).
 pub type Metrics = BTreeMap<String, f64>;
 
+/// Inserts the means of per-row `values` over a batch's rows from D and from B as
+/// `<name>_data` and `<name>_model` (`from_model` as [`Batch::from_model`]); a part with
+/// no rows gets no entry. They tell how a learner's values on the buffer's states differ
+/// from those on the data's.
+pub fn insert_by_origin(metrics: &mut Metrics, name: &str, values: &[f32], from_model: &[bool]) {
+    let (mut sum, mut rows) = ([0f64; 2], [0usize; 2]);
+    for (v, &m) in values.iter().zip(from_model) {
+        sum[m as usize] += *v as f64;
+        rows[m as usize] += 1;
+    }
+    for (part, suffix) in ["data", "model"].iter().enumerate() {
+        if rows[part] > 0 {
+            metrics.insert(format!("{name}_{suffix}"), sum[part] / rows[part] as f64);
+        }
+    }
+}
+
 /// What a checkpoint holds, borrowed from a learner: every parameter (networks, targets,
 /// learned temperatures) by name, every optimiser by name, the generator and the step count.
 pub struct LearnerState<'a> {

@@ -64,7 +64,7 @@ pub use bear::{Bear, BearConfig, MmdKernel, mmd};
 pub use cql::{CosineLr, Cql, CqlConfig, PenaltyInputs, cql_penalty, lagrange_loss};
 pub use error::{LearnError, Result};
 pub use iql::{Iql, IqlConfig, IqlPolicy, advantage_weights, expectile_loss};
-pub use learner::{Algo, LearnerCore, LearnerState, Metrics, OfflineLearner};
+pub use learner::{Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, insert_by_origin};
 pub use model_buffer::{ModelFifo, PenaltyFn, PeriodicRollouts, RolloutFn};
 pub use online::{
     CheckpointRecord, EnvStep, Interaction, OnlineConfig, OnlineRun, pick_medium, train_online,

@@ -17,7 +17,16 @@ pub struct Batch {
     pub rewards: Tensor,
     pub next_obs: Tensor,
     pub dones: Tensor,
-    pub model_fraction: f64,
+    /// Per row: true where it came from B, false where from D.
+    pub from_model: Vec<bool>,
+}
+
+impl Batch {
+    /// The share of the batch's rows that came from B.
+    pub fn model_fraction(&self) -> f64 {
+        let n = self.from_model.len().max(1);
+        self.from_model.iter().filter(|&&m| m).count() as f64 / n as f64
+    }
 }
 
 pub struct UnionSampler<'a> {
@@ -142,14 +151,14 @@ impl<'a> UnionSampler<'a> {
             Vec::with_capacity(n * od),
             Vec::with_capacity(n),
         );
-        let mut from_model = 0;
+        let mut from_model = Vec::with_capacity(n);
         for (is_model, i) in picks {
             let src = if is_model {
                 self.model.expect("model rows only with a buffer")
             } else {
                 self.real
             };
-            from_model += is_model as usize;
+            from_model.push(is_model);
             s.extend_from_slice(src.observation(i));
             a.extend_from_slice(src.action(i));
             r.push(src.rewards[i]);
@@ -163,7 +172,7 @@ impl<'a> UnionSampler<'a> {
             rewards: Tensor::from_vec(r, n, dev)?,
             next_obs: Tensor::from_vec(s2, (n, od), dev)?,
             dones: Tensor::from_vec(d, n, dev)?,
-            model_fraction: from_model as f64 / n as f64,
+            from_model,
         })
     }
 }

@@ -23,8 +23,8 @@ use crate::host::{
     target_min,
 };
 use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, resolve_max_action,
-    rows_of,
+    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, insert_by_origin,
+    resolve_max_action, rows_of,
 };
 use crate::nets::{
     TwinCritic, host_net, mlp_params, mlp_sizes, resolve_state_norm, scalar, sizes, standardise,
@@ -226,6 +226,21 @@ pub fn td3bc_actor_loss(q: &Tensor, pi: &Tensor, a: &Tensor, alpha: f64) -> Resu
     Ok((((q.mean_all()? * -lambda)? + bc)?, lambda))
 }
 
+/// Per row of the actor's batch: Q1(s, π(s)) and the behaviour-cloning error
+/// mean_j (π(s)_j − a_j)², logged by origin ([`insert_by_origin`]).
+struct ActorRows {
+    q: Vec<f32>,
+    bc: Vec<f32>,
+}
+
+/// mean_j (π_j − a_j)² per row of `[B, ad]` actions.
+fn bc_per_row(pi: &[f32], a: &[f32], ad: usize) -> Vec<f32> {
+    pi.chunks(ad)
+        .zip(a.chunks(ad))
+        .map(|(p, x)| p.iter().zip(x).map(|(p, x)| (p - x) * (p - x)).sum::<f32>() / ad as f32)
+        .collect()
+}
+
 impl Td3Bc {
     /// The update of [`OfflineLearner::update`] on host buffers: the same arithmetic as the
     /// tensor path, in the same order, drawing the same noise.
@@ -268,11 +283,14 @@ impl Td3Bc {
         self.critic_opt.apply_host_grads(step.grads, &none)?;
         metrics.insert("q1".into(), step.q_mean[0]);
         metrics.insert("q2".into(), step.q_mean[1]);
+        insert_by_origin(&mut metrics, "q1", &step.q1, &batch.from_model);
         metrics.insert("critic_loss".into(), step.loss);
 
         self.core.steps += 1;
         if self.core.steps.is_multiple_of(cfg.policy_freq.max(1)) {
-            let (loss, lambda, grads) = self.host_actor_step(s, a, b)?;
+            let (loss, lambda, grads, rows) = self.host_actor_step(s, a, b)?;
+            insert_by_origin(&mut metrics, "q_pi", &rows.q, &batch.from_model);
+            insert_by_origin(&mut metrics, "bc", &rows.bc, &batch.from_model);
             let none = vec![0.0; grads.len()];
             self.actor_opt.apply_host_grads(grads, &none)?;
             self.critic.soft_update(cfg.tau)?;
@@ -280,19 +298,20 @@ impl Td3Bc {
             metrics.insert("actor_loss".into(), loss);
             metrics.insert("lambda".into(), lambda);
         }
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         Ok(metrics)
     }
 
     /// [`td3bc_actor_loss`] of π(s) = m·tanh(f(s)) through Q1 held constant, and the
     /// actor's gradients: ∂/∂Q1 = −λ/B per row, ∂/∂π = ∂Q1/∂a·(−λ/B) + 2(π − a)/(B·ad),
-    /// then through the squash, m(1 − tanh²). Returns (loss, λ, gradients).
+    /// then through the squash, m(1 − tanh²). Returns (loss, λ, gradients, the rows' Q1 and
+    /// behaviour-cloning errors).
     fn host_actor_step(
         &mut self,
         s: &[f32],
         a: &[f32],
         b: usize,
-    ) -> Result<(f64, f64, Vec<Vec<f32>>)> {
+    ) -> Result<(f64, f64, Vec<Vec<f32>>, ActorRows)> {
         let (od, ad) = (self.core.obs_dim, self.core.act_dim);
         let nets = [&self.actor.net, &self.critic.q[0]];
         let (a_sizes, c_sizes) = (mlp_sizes(nets[0], od), mlp_sizes(nets[1], od + ad));
@@ -318,7 +337,7 @@ impl Td3Bc {
                 })
                 .unzip();
             critic.forward(&cat_rows(s, od, &pi, ad), b, false, tape_c);
-            let q = tape_c.output();
+            let q = tape_c.output().to_vec();
             let abs_mean = q.iter().map(|v| v.abs()).sum::<f32>() / b as f32;
             let lambda = alpha / abs_mean as f64;
             let q_mean = q.iter().sum::<f32>() / b as f32;
@@ -339,7 +358,11 @@ impl Td3Bc {
                 })
                 .collect();
             let g = actor.backward(tape_a, d_out, false);
-            (loss, lambda, member_grads(&g, &a_sizes, 0))
+            let rows = ActorRows {
+                q,
+                bc: bc_per_row(&pi, a, ad),
+            };
+            (loss, lambda, member_grads(&g, &a_sizes, 0), rows)
         })
         .ok_or_else(not_host)
     }
@@ -373,6 +396,7 @@ impl Td3Bc {
         self.critic_opt.backward_step(&critic_loss)?;
         metrics.insert("q1".into(), scalar(&q1.mean_all()?)?);
         metrics.insert("q2".into(), scalar(&q2.mean_all()?)?);
+        insert_by_origin(&mut metrics, "q1", &q1.to_vec1::<f32>()?, &batch.from_model);
         metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
 
         self.core.steps += 1;
@@ -381,13 +405,22 @@ impl Td3Bc {
             let x = Tensor::cat(&[&s, &pi], 1)?;
             let q = self.critic.q[0].forward_frozen(&x)?.squeeze(1)?;
             let (actor_loss, lambda) = td3bc_actor_loss(&q, &pi, &batch.actions, cfg.alpha)?;
+            let pi_rows = host_values(&pi)?;
+            let bc = bc_per_row(&pi_rows, &host_values(&batch.actions)?, ad);
+            insert_by_origin(
+                &mut metrics,
+                "q_pi",
+                &q.to_vec1::<f32>()?,
+                &batch.from_model,
+            );
+            insert_by_origin(&mut metrics, "bc", &bc, &batch.from_model);
             self.actor_opt.backward_step(&actor_loss)?;
             self.critic.soft_update(cfg.tau)?;
             self.actor_target.soft_update(&self.actor.net, cfg.tau)?;
             metrics.insert("actor_loss".into(), scalar(&actor_loss)?);
             metrics.insert("lambda".into(), lambda);
         }
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         Ok(metrics)
     }
 }

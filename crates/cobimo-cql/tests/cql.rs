@@ -146,15 +146,15 @@ fn union_sampling_and_bad_inputs() {
     let batch = s.sample(4000, &mut rng).unwrap();
     // Uniform over D ∪ B: 300 of 400 rows are the buffer's.
     assert!(
-        (batch.model_fraction - 0.75).abs() < 0.03,
+        (batch.model_fraction() - 0.75).abs() < 0.03,
         "{}",
-        batch.model_fraction
+        batch.model_fraction()
     );
     let fixed = UnionSampler::new(&d, Some(&b), Some(0.5), &Device::Cpu)
         .unwrap()
         .sample(256, &mut rng)
         .unwrap();
-    assert_eq!(fixed.model_fraction, 0.5);
+    assert_eq!(fixed.model_fraction(), 0.5);
     let other = Dataset::empty(DatasetMeta::new("x", 3, 1, "test"));
     assert!(UnionSampler::new(&d, Some(&other), None, &Device::Cpu).is_err());
     assert!(UnionSampler::new(&d, None, Some(1.5), &Device::Cpu).is_err());

@@ -51,7 +51,9 @@ fn same_updates(
     actions: bool,
 ) {
     let d = random_transitions(1000, OBS, &MAX_ACTION);
-    let sampler = UnionSampler::new(&d, None, None, &Device::Cpu).unwrap();
+    // A model buffer too, so that the metrics by origin have both parts.
+    let buffer = random_transitions(400, OBS, &MAX_ACTION);
+    let sampler = UnionSampler::new(&d, Some(&buffer), None, &Device::Cpu).unwrap();
     gradient_descent(host);
     gradient_descent(auto);
     for step in 0..updates {

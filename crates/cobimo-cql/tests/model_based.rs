@@ -232,7 +232,7 @@ fn combo_takes_half_its_batch_from_the_model_and_penalises_those_states_too() {
         .unwrap();
     let obs: Vec<f32> = batch.obs.flatten_all().unwrap().to_vec1().unwrap();
     assert_eq!((&obs[..10], &obs[10..]), (&[0.0; 10][..], &[5.0; 10][..]));
-    assert_eq!(batch.model_fraction, 0.5);
+    assert_eq!(batch.model_fraction(), 0.5);
     // CQL(H)'s penalty over that mixed batch (one action per group, temperature 1): each
     // real state's three values are 0, each model state's 2, so the log-sum-exp is ln 3 at
     // a real state and 2 + ln 3 at a model state; the data actions are valued 0 everywhere.

@@ -6,7 +6,7 @@ mod common;
 use candle_core::{Device, Tensor, Var};
 use cobimo_cql::{
     Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler, advantage_weights,
-    expectile_loss, lagrange_loss, td3bc_actor_loss,
+    expectile_loss, insert_by_origin, lagrange_loss, td3bc_actor_loss,
 };
 use cobimo_data::Dataset;
 use common::two_state_mdp;
@@ -207,4 +207,82 @@ fn normalised_learners_need_a_standardisation_of_the_right_width() {
         ..Default::default()
     };
     assert!(Td3Bc::new(3, 1, &cfg, 0, &Device::Cpu).is_ok());
+}
+
+#[test]
+fn metrics_by_origin_are_the_means_of_each_part() {
+    let mut m = cobimo_cql::Metrics::new();
+    insert_by_origin(
+        &mut m,
+        "q",
+        &[1.0, 2.0, 4.0, 8.0],
+        &[false, true, false, true],
+    );
+    assert_eq!((m["q_data"], m["q_model"]), (2.5, 5.0));
+    let mut only_d = cobimo_cql::Metrics::new();
+    insert_by_origin(&mut only_d, "q", &[1.0, 3.0], &[false, false]);
+    assert_eq!(only_d.len(), 1, "no B rows, no q_model: {only_d:?}");
+    assert_eq!(only_d["q_data"], 2.0);
+}
+
+/// A TD3+BC update on D ∪ B logs Q1(s, a) of the critic before its step, Q1(s, π(s)) of
+/// the critic the actor steps through, and the cloning error of the actor before its
+/// step, each averaged over the batch's D rows and its B rows, as recomputed here.
+#[test]
+fn td3bc_logs_its_values_and_cloning_error_by_origin() {
+    let ds = mdp();
+    let mut buffer = two_state_mdp(600);
+    buffer.rewards.iter_mut().for_each(|r| *r += 5.0);
+    let sampler = UnionSampler::new(&ds, Some(&buffer), None, &Device::Cpu).unwrap();
+    let cfg = Td3BcConfig {
+        hidden: vec![16, 16],
+        state_norm: Some(sampler.state_norm()),
+        ..Default::default()
+    };
+    let mut l = Td3Bc::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
+    let mean_by = |values: &[f32], from_model: &[bool], model: bool| {
+        let part: Vec<f64> = values
+            .iter()
+            .zip(from_model)
+            .filter(|(_, m)| **m == model)
+            .map(|(v, _)| *v as f64)
+            .collect();
+        part.iter().sum::<f64>() / part.len() as f64
+    };
+    let close = |what: &str, got: f64, want: f64| {
+        assert!(
+            (got - want).abs() < 1e-5,
+            "{what}: logged {got}, recomputed {want}"
+        )
+    };
+    // Update 1: the critics' step only.
+    let b1 = sampler.sample(256, l.rng()).unwrap();
+    let (s1, a1) = (vec1(&b1.obs), vec1(&b1.actions));
+    let q_before = l.q1(&s1, &a1).unwrap();
+    let m1 = l.update(&b1).unwrap();
+    assert!(b1.from_model.iter().any(|m| *m) && b1.from_model.iter().any(|m| !*m));
+    close(
+        "q1_data",
+        m1["q1_data"],
+        mean_by(&q_before, &b1.from_model, false),
+    );
+    close(
+        "q1_model",
+        m1["q1_model"],
+        mean_by(&q_before, &b1.from_model, true),
+    );
+    assert!(!m1.contains_key("q_pi_data"), "no actor step at update 1");
+    // Update 2: the critics' step, then the actor's through the stepped critic.
+    let b2 = sampler.sample(256, l.rng()).unwrap();
+    let (s2, a2) = (vec1(&b2.obs), vec1(&b2.actions));
+    let pi = l.act(&s2, true).unwrap();
+    let bc: Vec<f32> = pi.iter().zip(&a2).map(|(p, a)| (p - a) * (p - a)).collect();
+    let m2 = l.update(&b2).unwrap();
+    let q_pi = l.q1(&s2, &pi).unwrap();
+    for (name, values) in [("q_pi", &q_pi), ("bc", &bc)] {
+        for (part, model) in [("data", false), ("model", true)] {
+            let key = format!("{name}_{part}");
+            close(&key, m2[&key], mean_by(values, &b2.from_model, model));
+        }
+    }
 }

@@ -10,7 +10,7 @@ use crate::host::{
     HostBatch, cat_rows, critic_step, host_values, member_grads, not_host, outputs,
     repeat_host_rows, soft_clipped, tanh_gaussian,
 };
-use crate::learner::Metrics;
+use crate::learner::{Metrics, insert_by_origin};
 use crate::mmd::host_mmd;
 use crate::mmd::mmd;
 use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, repeat_rows, scalar};
@@ -68,6 +68,7 @@ impl Bear {
         self.critic_opt.apply_host_grads(step.grads, &none)?;
         metrics.insert("q1".into(), step.q_mean[0]);
         metrics.insert("q2".into(), step.q_mean[1]);
+        insert_by_origin(&mut metrics, "q1", &step.q1, &batch.from_model);
         metrics.insert("critic_loss".into(), step.loss);
         self.tapes = tapes;
         self.actor_step(batch, &temperature, true, metrics)
@@ -111,6 +112,7 @@ impl Bear {
         self.critic_opt.backward_step(&critic_loss)?;
         metrics.insert("q1".into(), scalar(&q1.mean_all()?)?);
         metrics.insert("q2".into(), scalar(&q2.mean_all()?)?);
+        insert_by_origin(&mut metrics, "q1", &q1.to_vec1::<f32>()?, &batch.from_model);
         metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
 
         self.actor_step(batch, &temperature, false, metrics)
@@ -169,7 +171,7 @@ impl Bear {
         );
 
         self.critic.soft_update(cfg.tau)?;
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         self.core.steps += 1;
         Ok(metrics)
     }

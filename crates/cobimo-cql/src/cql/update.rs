@@ -69,7 +69,7 @@ impl Cql {
         let grads = critic_loss.backward()?;
         self.critic_opt.apply(&grads)?;
         self.critic.soft_update(self.config.tau)?;
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         self.core.steps += 1;
         Ok(metrics)
     }
@@ -296,7 +296,7 @@ impl Cql {
             metrics.insert("cql_alpha".into(), scalar(&cql_alpha)?);
         }
         self.critic.soft_update(cfg.tau)?;
-        metrics.insert("model_fraction".into(), batch.model_fraction);
+        metrics.insert("model_fraction".into(), batch.model_fraction());
         self.core.steps += 1;
         Ok(metrics)
     }
