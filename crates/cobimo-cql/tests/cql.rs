@@ -232,7 +232,10 @@ fn same_bytes_on_any_thread_count() {
 
 fn batched_equals_straightforward(with_lagrange: bool, batch_size: usize) {
     let ds = bandit(500);
-    let sampler = UnionSampler::new(&ds, None, None, &Device::Cpu).unwrap();
+    // A buffer of other actions, so that Q1 by origin has two parts to tell apart.
+    let mut buffer = bandit(200);
+    buffer.actions.iter_mut().for_each(|a| *a = -*a);
+    let sampler = UnionSampler::new(&ds, Some(&buffer), None, &Device::Cpu).unwrap();
     // Learning rates high enough that an error in any gradient shows within five
     // updates (the actor's through μ and log σ, the temperature's).
     let cfg = CqlConfig {
@@ -259,6 +262,8 @@ fn batched_equals_straightforward(with_lagrange: bool, batch_size: usize) {
             "cql_penalty1",
             "cql_penalty2",
             "q1",
+            "q1_data",
+            "q1_model",
             "entropy",
             "alpha",
         ] {

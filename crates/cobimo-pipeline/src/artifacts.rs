@@ -14,7 +14,7 @@ pub const DYNAMICS_SCHEMA: u32 = 2;
 pub const CVAE_SCHEMA: u32 = 1;
 /// 2: swish's polynomial exp uses fused multiply-adds.
 pub const BUFFER_SCHEMA: u32 = 2;
-/// 7: TD3+BC's, IQL's, BCQ's and BEAR's metrics split by the rows' origin (`q1_data`,
+/// 7: the metrics of every learner with a critic split by the rows' origin (`q1_data`,
 /// `q1_model`; TD3+BC's `q_pi_*` and `bc_*`); 6: TD3+BC's, IQL's and BCQ's updates by
 /// host passes; 5: CQL's Lagrange multiplier steps on −½ α′ Σ(penalty − threshold) (its
 /// gradient had an extra factor α′); 4: CQL's update by host passes.

@@ -28,6 +28,8 @@ pub(super) struct PenaltyGroups<'a> {
 /// [`TwinCritic::vars`]' order.
 pub(super) struct HostCritic {
     pub(super) q_data_mean: [f64; 2],
+    /// Q1 on the batch's own rows, for the metrics by origin.
+    pub(super) q1: Vec<f32>,
     pub(super) penalty: [f32; 2],
     /// The weighted penalty minus the Lagrange threshold, per critic (Lagrange only).
     pub(super) gap: [f32; 2],
@@ -186,6 +188,7 @@ impl Cql {
             let net = host_net(&nets, &sizes, &sl[1..]);
             let mut out = HostCritic {
                 q_data_mean: [0.0; 2],
+                q1: Vec::new(),
                 penalty: [0.0; 2],
                 gap: [0.0; 2],
                 loss: 0.0,
@@ -232,6 +235,9 @@ impl Cql {
                         None => pen,
                     };
                     out.q_data_mean[c] = q_sum / b as f64;
+                    if c == 0 {
+                        out.q1 = q[..b].to_vec();
+                    }
                     out.penalty[c] = pen as f32;
                     out.loss += mse / b as f64 + pen;
                 }

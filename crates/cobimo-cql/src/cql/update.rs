@@ -8,7 +8,7 @@ use super::Cql;
 use super::host::PenaltyGroups;
 use super::penalty::{PenaltyInputs, cql_penalty, lagrange_loss};
 use crate::error::Result;
-use crate::learner::Metrics;
+use crate::learner::{Metrics, insert_by_origin};
 use crate::nets::{TwinCritic, host_forward, repeat_rows, scalar};
 use crate::sampler::Batch;
 
@@ -63,6 +63,9 @@ impl Cql {
             .enumerate()
         {
             metrics.insert(format!("q{}", i + 1), scalar(&q.mean_all()?)?);
+            if i == 0 {
+                insert_by_origin(&mut metrics, "q1", &q.to_vec1::<f32>()?, &batch.from_model);
+            }
             critic_loss = (critic_loss + (q - &y)?.sqr()?.mean_all()?)?;
         }
         metrics.insert("critic_loss".into(), scalar(&critic_loss)?);
@@ -233,6 +236,7 @@ impl Cql {
                 metrics.insert(format!("cql_penalty{}", i + 1), h.penalty[i] as f64);
             }
             gaps = h.gap;
+            insert_by_origin(&mut metrics, "q1", &h.q1, &batch.from_model);
             metrics.insert("critic_loss".into(), h.loss);
             let none = vec![0.0; h.grads.len()];
             self.critic_opt.apply_host_grads(h.grads, &none)?;
@@ -282,6 +286,10 @@ impl Cql {
                     pen
                 };
                 metrics.insert(format!("q{}", i + 1), scalar(&q_data.mean_all()?)?);
+                if i == 0 {
+                    let q1 = q_data.to_vec1::<f32>()?;
+                    insert_by_origin(&mut metrics, "q1", &q1, &batch.from_model);
+                }
                 metrics.insert(format!("cql_penalty{}", i + 1), scalar(&pen)?);
                 critic_loss = ((critic_loss + mse)? + &pen)?;
             }
