@@ -15,7 +15,7 @@ cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
-  maze-stream budget task-rewards budget-iql budget-why budget-iql-5; do
+  maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values; do
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   # budget-why.toml's pairs in its hypotheses' direction (H6c, H6d).
   extra=()
@@ -40,9 +40,10 @@ python3 experiments/study/curves.py "$out/methods-hopper-long" > "$out/methods-h
 python3 experiments/study/diagnostics.py "$store" "$out/sim-rewards" > "$out/sim-rewards/diagnostics.md"
 python3 experiments/study/stream_maze.py "$out/maze-stream" > "$out/maze-stream/stream.md"
 python3 experiments/study/diagnostics.py "$store" "$out/budget-why" > "$out/budget-why/diagnostics.md"
-for s in budget-why budget-iql-5; do
+for s in budget-why budget-iql-5 values; do
   python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
 done
+python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 for s in budget budget-iql; do
   python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
   python3 experiments/study/rescore.py "$bin" "$store" "$out/$s" > "$out/$s/rescore.md"
