@@ -64,7 +64,7 @@ fn run_smoke_twice_makes_nothing_the_second_time() {
             "cvae (forward)": "5e396fbbc16d7c461a03ce599cd0c7cd62e36f75cfe08feaf69398d864e281c8",
             "cvae (backward)": "822cf42e91c2eeed45e4cfcf034bd4a41b7d1b272872ac0941af7496d6be2308",
             "buffer": "2f08a9e4c298d4f5297c1d612247231fa9c27863b88072dcf284cbd37ab01f1a",
-            "policy": "0a900acb4a2667bdbed217f168a5dc1eeccf56090f83f59c90325d0ab8c3f473",
+            "policy": "993a385b7832b24e88a693a064162c86f9d0b94c2d115bd0c508bf0febcab10e",
         }),
         "the smoke run's artifact keys moved"
     );
