@@ -44,6 +44,7 @@ for s in budget-why budget-iql-5 values; do
   python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
 done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
+python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
 for s in budget budget-iql; do
   python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
   python3 experiments/study/rescore.py "$bin" "$store" "$out/$s" > "$out/$s/rescore.md"

@@ -1,0 +1,60 @@
+#!/usr/bin/env python3
+"""The buffer's actions against the data's: per seed of a sweep's COBiMO runs (the models'
+rewards), how large the actions of D and of its buffer B are, and how far the forward
+CVAE's first action from a start state lies from D's own action at that state.
+
+    python3 experiments/study/actions.py STORE RESULTS_DIR
+
+Reads RESULTS_DIR/results.parquet (each run's dataset and buffer keys) and the two tables
+from the store. Columns: mean |a| over every action component; the share of components
+with |a| > 0.9 (the maze's actions are bounded by 1); the mean over components of
+(a_B − a_D) and of (a_B − a_D)² on the buffer's forward rows at offset 0, whose state is
+the start state, D's row `origin`. Prints Markdown.
+Needs pyarrow (`cargo xtask setup` installs it).
+"""
+
+import statistics
+import sys
+from pathlib import Path
+
+import pyarrow.parquet as pq
+
+
+def table(path, columns):
+    return pq.read_table(path, columns=columns).to_pydict()
+
+
+def components(actions):
+    return [x for a in actions for x in a]
+
+
+def main():
+    if len(sys.argv) != 3:
+        sys.exit(__doc__)
+    store, out = Path(sys.argv[1]), Path(sys.argv[2])
+    runs = [
+        r for r in pq.read_table(out / "results.parquet").to_pylist()
+        if r["status"] == "ok" and r.get("axis.variant") == "cobimo"
+        and r.get("axis.rollout.rewards") in (None, "-", "model")
+    ]
+    print("| seed | mean abs(a), D | mean abs(a), B | abs(a) > 0.9, D | abs(a) > 0.9, B "
+          "| a_B − a_D at the start state | (a_B − a_D)² there |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for r in sorted(runs, key=lambda r: r["seed"]):
+        [d_file] = (store / "dataset" / r["key.dataset"]).glob("*.parquet")
+        d = table(d_file, ["actions"])["actions"]
+        b = table(store / "buffer" / r["key.buffer"] / "buffer.parquet",
+                  ["actions", "direction", "offset", "origin"])
+        a_d, a_b = components(d), components(b["actions"])
+        starts = [i for i, (w, o) in enumerate(zip(b["direction"], b["offset"]))
+                  if w == "forward" and o == 0]
+        diffs = [x - y for i in starts for x, y in zip(b["actions"][i], d[b["origin"][i]])]
+        share = lambda xs: sum(abs(x) > 0.9 for x in xs) / len(xs)
+        print(f"| {r['seed']} | {statistics.fmean(abs(x) for x in a_d):.3f} "
+              f"| {statistics.fmean(abs(x) for x in a_b):.3f} | {100 * share(a_d):.1f} % "
+              f"| {100 * share(a_b):.1f} % | {statistics.fmean(diffs):+.3f} "
+              f"| {statistics.fmean(x * x for x in diffs):.3f} |")
+
+
+if __name__ == "__main__":
+    main()
