@@ -34,12 +34,15 @@ def main():
     print(describe(f"{a} − {b}", [scores[(a, s)] - scores[(b, s)] for s in seeds]))
 
 
-def describe(name, diffs):
-    """One Markdown line: the paired differences' mean, interval, per-seed values, verdict."""
+def describe(name, diffs, digits=1):
+    """One Markdown line: the paired differences' mean, interval, per-seed values (to
+    `digits` decimals; the mean and interval to one more), verdict."""
     lo, hi = bootstrap(diffs)
+    m = digits + 1
     return (
-        f"- {name}: {statistics.fmean(diffs):+.2f} [{lo:+.2f}, {hi:+.2f}] over "
-        f"{len(diffs)} seeds (per seed: {', '.join(f'{d:+.1f}' for d in diffs)}): {verdict(lo, hi)}"
+        f"- {name}: {statistics.fmean(diffs):+.{m}f} [{lo:+.{m}f}, {hi:+.{m}f}] over "
+        f"{len(diffs)} seeds (per seed: {', '.join(f'{d:+.{digits}f}' for d in diffs)}): "
+        f"{verdict(lo, hi)}"
     )
 
 

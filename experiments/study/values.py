@@ -94,11 +94,11 @@ def main():
         diffs = paired(seeds, lambda s: figure(arm, s, "q_pi_model"), lambda s: figure(arm, s, "q_pi_data"))
         if diffs:
             print(describe(f"{name}. {arm}: q_pi_model − q_pi_data", diffs))
-    across = [("H7b", "q_pi_data"), ("H7c", "bc_data")]
-    for name, metric in across:
+    across = [("H7b", "q_pi_data", 1), ("H7c", "bc_data", 3)]
+    for name, metric, digits in across:
         diffs = paired(seeds, lambda s: figure("cobimo", s, metric), lambda s: figure("none", s, metric))
         if diffs:
-            print(describe(f"{name}. {metric}: cobimo − none", diffs))
+            print(describe(f"{name}. {metric}: cobimo − none", diffs, digits))
 
 
 def paired(seeds, a, b):
