@@ -107,6 +107,8 @@ def label_of(r, mix=True):
         label += f", {r['axis.rollout.rewards']} rewards"
     if mix and r.get("axis.learner.real_ratio") not in (None, "-"):
         label += f", real {r['axis.learner.real_ratio']}"
+    if r.get("axis.learner.td3bc.clone_rows") not in (None, "-", "all"):
+        label += f", clone {r['axis.learner.td3bc.clone_rows']}"
     return label
 
 

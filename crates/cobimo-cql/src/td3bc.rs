@@ -31,6 +31,26 @@ use crate::nets::{
 };
 use crate::sampler::Batch;
 
+/// The rows of a batch that TD3+BC's cloning term covers.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum CloneRows {
+    /// Every row (TD3+BC's own term).
+    #[default]
+    All,
+    /// Only the rows from D: the actor clones the data's actions and not a model
+    /// buffer's, while its Q term still covers every row (an ablation of the study).
+    Data,
+}
+
+impl CloneRows {
+    fn is_all(&self) -> bool {
+        *self == CloneRows::All
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct Td3BcConfig {
@@ -65,6 +85,12 @@ pub struct Td3BcConfig {
     /// 256 (TD3+BC).
     #[garde(custom(rule::at_least(1)))]
     pub batch_size: usize,
+    /// all — the rows the cloning term covers: all (TD3+BC) or data (D's rows only, none
+    /// of a model buffer's). Left out of the config's JSON at its default, so keys made
+    /// before it existed stay as they were.
+    #[serde(skip_serializing_if = "CloneRows::is_all")]
+    #[garde(skip)]
+    pub clone_rows: CloneRows,
     /// true — standardise states by the training data's mean and std (TD3+BC's
     /// `normalize`).
     #[garde(skip)]
@@ -96,6 +122,7 @@ impl Default for Td3BcConfig {
             noise_clip: 0.5,
             policy_freq: 2,
             batch_size: 256,
+            clone_rows: CloneRows::All,
             normalize_states: true,
             state_norm: None,
             max_action: None,
@@ -288,7 +315,8 @@ impl Td3Bc {
 
         self.core.steps += 1;
         if self.core.steps.is_multiple_of(cfg.policy_freq.max(1)) {
-            let (loss, lambda, grads, rows) = self.host_actor_step(s, a, b)?;
+            let cloned = self.cloned_rows(batch);
+            let (loss, lambda, grads, rows) = self.host_actor_step(s, a, b, &cloned)?;
             insert_by_origin(&mut metrics, "q_pi", &rows.q, &batch.from_model);
             insert_by_origin(&mut metrics, "bc", &rows.bc, &batch.from_model);
             let none = vec![0.0; grads.len()];
@@ -303,14 +331,16 @@ impl Td3Bc {
     }
 
     /// [`td3bc_actor_loss`] of π(s) = m·tanh(f(s)) through Q1 held constant, and the
-    /// actor's gradients: ∂/∂Q1 = −λ/B per row, ∂/∂π = ∂Q1/∂a·(−λ/B) + 2(π − a)/(B·ad),
-    /// then through the squash, m(1 − tanh²). Returns (loss, λ, gradients, the rows' Q1 and
+    /// actor's gradients: ∂/∂Q1 = −λ/B per row, ∂/∂π = ∂Q1/∂a·(−λ/B) + 2(π − a)/(n·ad)
+    /// on the n rows the cloning term covers (`cloned`; all B for TD3+BC), then through
+    /// the squash, m(1 − tanh²). Returns (loss, λ, gradients, the rows' Q1 and
     /// behaviour-cloning errors).
     fn host_actor_step(
         &mut self,
         s: &[f32],
         a: &[f32],
         b: usize,
+        cloned: &[bool],
     ) -> Result<(f64, f64, Vec<Vec<f32>>, ActorRows)> {
         let (od, ad) = (self.core.obs_dim, self.core.act_dim);
         let nets = [&self.actor.net, &self.critic.q[0]];
@@ -341,19 +371,27 @@ impl Td3Bc {
             let abs_mean = q.iter().map(|v| v.abs()).sum::<f32>() / b as f32;
             let lambda = alpha / abs_mean as f64;
             let q_mean = q.iter().sum::<f32>() / b as f32;
+            let n = cloned.iter().filter(|c| **c).count().max(1);
             let bc = pi
                 .iter()
                 .zip(a)
-                .map(|(p, x)| (p - x) * (p - x))
+                .enumerate()
+                .filter(|(k, _)| cloned[k / ad])
+                .map(|(_, (p, x))| (p - x) * (p - x))
                 .sum::<f32>()
-                / (b * ad) as f32;
+                / (n * ad) as f32;
             let loss = -lambda * q_mean as f64 + bc as f64;
             let dx = critic.input_gradient(tape_c, vec![(-lambda / b as f64) as f32; b]);
-            let k_bc = 2.0 / (b * ad) as f32;
+            let k_bc = 2.0 / (n * ad) as f32;
             let d_out: Vec<f32> = (0..b * ad)
                 .map(|k| {
                     let (i, j) = (k / ad, k % ad);
-                    let d_pi = dx[i * (od + ad) + od + j] + k_bc * (pi[k] - a[k]);
+                    let d_bc = if cloned[i] {
+                        k_bc * (pi[k] - a[k])
+                    } else {
+                        0.0
+                    };
+                    let d_pi = dx[i * (od + ad) + od + j] + d_bc;
                     d_pi * m[j] * (1.0 - tanh[k] * tanh[k])
                 })
                 .collect();
@@ -365,6 +403,14 @@ impl Td3Bc {
             (loss, lambda, member_grads(&g, &a_sizes, 0), rows)
         })
         .ok_or_else(not_host)
+    }
+
+    /// Per row of `batch`: whether the cloning term covers it ([`CloneRows`]).
+    fn cloned_rows(&self, batch: &Batch) -> Vec<bool> {
+        match self.config.clone_rows {
+            CloneRows::All => vec![true; batch.from_model.len()],
+            CloneRows::Data => batch.from_model.iter().map(|m| !m).collect(),
+        }
     }
 
     /// The update through candle's autograd (devices other than the CPU).
@@ -404,7 +450,19 @@ impl Td3Bc {
             let pi = self.actor.forward(&s)?;
             let x = Tensor::cat(&[&s, &pi], 1)?;
             let q = self.critic.q[0].forward_frozen(&x)?.squeeze(1)?;
-            let (actor_loss, lambda) = td3bc_actor_loss(&q, &pi, &batch.actions, cfg.alpha)?;
+            let (actor_loss, lambda) = match self.config.clone_rows {
+                CloneRows::All => td3bc_actor_loss(&q, &pi, &batch.actions, cfg.alpha)?,
+                CloneRows::Data => {
+                    let rows = self.cloned_rows(batch);
+                    let keep: Vec<f32> = rows.iter().map(|c| *c as u8 as f32).collect();
+                    let n = rows.iter().filter(|c| **c).count().max(1);
+                    let keep = Tensor::from_vec(keep, (rows.len(), 1), &self.core.device)?;
+                    let lambda = cfg.alpha / q.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
+                    let sq = (&pi - &batch.actions)?.sqr()?.broadcast_mul(&keep)?;
+                    let bc = (sq.sum_all()? / (n * ad) as f64)?;
+                    (((q.mean_all()? * -lambda)? + bc)?, lambda)
+                }
+            };
             let pi_rows = host_values(&pi)?;
             let bc = bc_per_row(&pi_rows, &host_values(&batch.actions)?, ad);
             insert_by_origin(

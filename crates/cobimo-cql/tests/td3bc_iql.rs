@@ -5,8 +5,8 @@ mod common;
 
 use candle_core::{Device, Tensor, Var};
 use cobimo_cql::{
-    Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler, advantage_weights,
-    expectile_loss, insert_by_origin, lagrange_loss, td3bc_actor_loss,
+    CloneRows, Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler,
+    advantage_weights, expectile_loss, insert_by_origin, lagrange_loss, td3bc_actor_loss,
 };
 use cobimo_data::Dataset;
 use common::two_state_mdp;
@@ -284,5 +284,46 @@ fn td3bc_logs_its_values_and_cloning_error_by_origin() {
             let key = format!("{name}_{part}");
             close(&key, m2[&key], mean_by(values, &b2.from_model, model));
         }
+    }
+}
+
+/// The actor's loss is −λ·mean Q1(s, π(s)) over every row plus the cloning error over the
+/// rows `clone_rows` names: all of them (TD3+BC), or D's alone.
+#[test]
+fn td3bc_clones_the_rows_it_is_told_to() {
+    let ds = mdp();
+    // The buffer's actions all at the bound, so that the two parts' cloning errors differ.
+    let mut buffer = two_state_mdp(600);
+    buffer.actions.iter_mut().for_each(|a| *a = 1.0);
+    let sampler = UnionSampler::new(&ds, Some(&buffer), None, &Device::Cpu).unwrap();
+    for clone_rows in [CloneRows::All, CloneRows::Data] {
+        let cfg = Td3BcConfig {
+            hidden: vec![16, 16],
+            state_norm: Some(sampler.state_norm()),
+            clone_rows,
+            ..Default::default()
+        };
+        let mut l = Td3Bc::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
+        let b1 = sampler.sample(256, l.rng()).unwrap();
+        l.update(&b1).unwrap();
+        let b2 = sampler.sample(256, l.rng()).unwrap();
+        let m = l.update(&b2).unwrap();
+        let n_model = b2.from_model.iter().filter(|x| **x).count() as f64;
+        let n_data = 256.0 - n_model;
+        let q_pi = (n_data * m["q_pi_data"] + n_model * m["q_pi_model"]) / 256.0;
+        let bc = match clone_rows {
+            CloneRows::All => (n_data * m["bc_data"] + n_model * m["bc_model"]) / 256.0,
+            CloneRows::Data => m["bc_data"],
+        };
+        let want = -m["lambda"] * q_pi + bc;
+        assert!(
+            (m["actor_loss"] - want).abs() < 1e-4,
+            "{clone_rows:?}: actor loss {} against {want}",
+            m["actor_loss"]
+        );
+        assert!(
+            (m["bc_data"] - m["bc_model"]).abs() > 0.05,
+            "the parts differ: {m:?}"
+        );
     }
 }

@@ -32,7 +32,8 @@ pub(super) fn text(v: &Value) -> String {
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
 /// config's; a `learner.real_ratio` axis makes its own column ("cobimo, real 0.5"), and so
-/// does a `rollout.rewards` axis other than the model's ("cobimo, simulator rewards").
+/// do a `rollout.rewards` axis other than the model's ("cobimo, simulator rewards") and
+/// TD3+BC cloning D's rows only ("cobimo, clone data").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
     if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
         return m;
@@ -53,8 +54,12 @@ fn variant_of(r: &RunResult, base_variant: &str) -> String {
         Some(source) => format!("{v}, {source} rewards"),
         None => v,
     };
-    match given("learner.real_ratio") {
+    let v = match given("learner.real_ratio") {
         Some(x) => format!("{v}, real {x}"),
+        None => v,
+    };
+    match given("learner.td3bc.clone_rows").filter(|x| x != "all") {
+        Some(x) => format!("{v}, clone {x}"),
         None => v,
     }
 }
@@ -91,6 +96,7 @@ fn row_of(r: &RunResult, base_dataset: &str) -> String {
                     | "rollout.k2"
                     | "rollout.rewards"
                     | "learner.real_ratio"
+                    | "learner.td3bc.clone_rows"
             ))
         {
             parts.push(format!("{}={}", k.trim_start_matches("learner."), text(v)));
@@ -382,7 +388,7 @@ mod tests {
     }
 
     #[test]
-    fn reward_sources_and_real_ratios_make_columns_not_rows() {
+    fn reward_sources_real_ratios_and_cloned_rows_make_columns_not_rows() {
         let env = "pointmaze-medium";
         let cases = [
             (json!({"variant": "cobimo"}), "cobimo"),
@@ -405,6 +411,14 @@ mod tests {
             (
                 json!({"variant": "bimo", "rollout.rewards": "simulator", "learner.real_ratio": 0.5}),
                 "bimo, simulator rewards, real 0.5",
+            ),
+            (
+                json!({"variant": "cobimo", "learner.td3bc.clone_rows": "data"}),
+                "cobimo, clone data",
+            ),
+            (
+                json!({"variant": "cobimo", "learner.td3bc.clone_rows": "all"}),
+                "cobimo",
             ),
         ];
         for (axes, column) in cases {
