@@ -248,8 +248,29 @@ impl Td3Bc {
 /// TD3+BC's actor loss for Q1(s, π(s)) `[B]` and π(s), a `[B, ad]`: −λ·mean Q + mean
 /// (π(s) − a)² with λ = α / mean |Q| held constant. Returns (loss, λ).
 pub fn td3bc_actor_loss(q: &Tensor, pi: &Tensor, a: &Tensor, alpha: f64) -> Result<(Tensor, f64)> {
+    actor_loss_on(q, pi, a, alpha, None)
+}
+
+/// [`td3bc_actor_loss`] with the cloning term over the rows `cloned` marks only (none:
+/// every row); the Q term and λ still cover every row.
+fn actor_loss_on(
+    q: &Tensor,
+    pi: &Tensor,
+    a: &Tensor,
+    alpha: f64,
+    cloned: Option<&[bool]>,
+) -> Result<(Tensor, f64)> {
     let lambda = alpha / q.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
-    let bc = (pi - a)?.sqr()?.mean_all()?;
+    let sq = (pi - a)?.sqr()?;
+    let bc = match cloned {
+        None => sq.mean_all()?,
+        Some(rows) => {
+            let keep: Vec<f32> = rows.iter().map(|c| *c as u8 as f32).collect();
+            let n = rows.iter().filter(|c| **c).count().max(1);
+            let keep = Tensor::from_vec(keep, (rows.len(), 1), q.device())?;
+            (sq.broadcast_mul(&keep)?.sum_all()? / (n * sq.dim(1)?) as f64)?
+        }
+    };
     Ok((((q.mean_all()? * -lambda)? + bc)?, lambda))
 }
 
@@ -450,19 +471,12 @@ impl Td3Bc {
             let pi = self.actor.forward(&s)?;
             let x = Tensor::cat(&[&s, &pi], 1)?;
             let q = self.critic.q[0].forward_frozen(&x)?.squeeze(1)?;
-            let (actor_loss, lambda) = match self.config.clone_rows {
-                CloneRows::All => td3bc_actor_loss(&q, &pi, &batch.actions, cfg.alpha)?,
-                CloneRows::Data => {
-                    let rows = self.cloned_rows(batch);
-                    let keep: Vec<f32> = rows.iter().map(|c| *c as u8 as f32).collect();
-                    let n = rows.iter().filter(|c| **c).count().max(1);
-                    let keep = Tensor::from_vec(keep, (rows.len(), 1), &self.core.device)?;
-                    let lambda = cfg.alpha / q.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
-                    let sq = (&pi - &batch.actions)?.sqr()?.broadcast_mul(&keep)?;
-                    let bc = (sq.sum_all()? / (n * ad) as f64)?;
-                    (((q.mean_all()? * -lambda)? + bc)?, lambda)
-                }
+            let cloned = match self.config.clone_rows {
+                CloneRows::All => None,
+                CloneRows::Data => Some(self.cloned_rows(batch)),
             };
+            let (actor_loss, lambda) =
+                actor_loss_on(&q, &pi, &batch.actions, cfg.alpha, cloned.as_deref())?;
             let pi_rows = host_values(&pi)?;
             let bc = bc_per_row(&pi_rows, &host_values(&batch.actions)?, ad);
             insert_by_origin(
