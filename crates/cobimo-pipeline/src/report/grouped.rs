@@ -30,38 +30,45 @@ pub(super) fn text(v: &Value) -> String {
     v.as_str().map_or(v.to_string(), String::from)
 }
 
+/// A column axis's suffix for a value, if it names one.
+type Suffix = fn(&str) -> Option<String>;
+
+/// The axes that make their own column beside the variant, and the column's suffix for a
+/// value (none for a value that is the config's own: the models' rewards, every row
+/// cloned).
+const COLUMN_AXES: [(&str, Suffix); 3] = [
+    ("rollout.rewards", |x| {
+        (x != "model").then(|| format!("{x} rewards"))
+    }),
+    ("learner.real_ratio", |x| Some(format!("real {x}"))),
+    ("learner.td3bc.clone_rows", |x| {
+        (x != "all").then(|| format!("clone {x}"))
+    }),
+];
+
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
-/// config's; a `learner.real_ratio` axis makes its own column ("cobimo, real 0.5"), and so
-/// do a `rollout.rewards` axis other than the model's ("cobimo, simulator rewards") and
-/// TD3+BC cloning D's rows only ("cobimo, clone data").
+/// config's; each of [`COLUMN_AXES`] adds to it ("cobimo, simulator rewards", "cobimo, real
+/// 0.5", "cobimo, clone data").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
     if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
         return m;
     }
-    let v = r
+    let mut v = r
         .axes
         .get("variant")
         .or_else(|| r.axes.get("rollout.variant"))
         .map(text)
         .unwrap_or_else(|| base_variant.to_string());
-    let given = |axis: &str| {
-        r.axes
-            .get(axis)
-            .map(text)
-            .filter(|x| !matches!(x.as_str(), "-" | "null" | "model"))
-    };
-    let v = match given("rollout.rewards") {
-        Some(source) => format!("{v}, {source} rewards"),
-        None => v,
-    };
-    let v = match given("learner.real_ratio") {
-        Some(x) => format!("{v}, real {x}"),
-        None => v,
-    };
-    match given("learner.td3bc.clone_rows").filter(|x| x != "all") {
-        Some(x) => format!("{v}, clone {x}"),
-        None => v,
+    for (axis, suffix) in COLUMN_AXES {
+        let given = r.axes.get(axis).map(text);
+        if let Some(s) = given
+            .filter(|x| !matches!(x.as_str(), "-" | "null"))
+            .and_then(|x| suffix(&x))
+        {
+            v = format!("{v}, {s}");
+        }
     }
+    v
 }
 
 /// The row a run belongs to: dataset, then every other axis but seed, variant, k1 and k2.
@@ -88,16 +95,9 @@ fn row_of(r: &RunResult, base_dataset: &str) -> String {
         if !(k.starts_with("data.")
             || matches!(
                 k.as_str(),
-                "seed"
-                    | "variant"
-                    | "method"
-                    | "rollout.variant"
-                    | "rollout.k1"
-                    | "rollout.k2"
-                    | "rollout.rewards"
-                    | "learner.real_ratio"
-                    | "learner.td3bc.clone_rows"
-            ))
+                "seed" | "variant" | "method" | "rollout.variant" | "rollout.k1" | "rollout.k2"
+            )
+            || COLUMN_AXES.iter().any(|(axis, _)| axis == k))
         {
             parts.push(format!("{}={}", k.trim_start_matches("learner."), text(v)));
         }
