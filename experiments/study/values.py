@@ -28,7 +28,9 @@ from paired import describe
 METRICS = ["q_pi_data", "q_pi_model", "q1_data", "q1_model", "bc_data", "bc_model"]
 HALVES = {"1k-50k": (1_000, 50_000), "51k-100k": (51_000, 100_000)}
 WINDOW = "51k-100k"
-ARMS = ["none", "cobimo", "cobimo, simulator rewards", "cobimo, clone data"]
+ARMS = [
+    "none", "cobimo", "cobimo, simulator rewards", "cobimo, clone data", "cobimo, latent clip 10.0",
+]
 
 
 def window_mean(lines, metric, lo, hi):

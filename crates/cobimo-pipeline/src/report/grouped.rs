@@ -35,8 +35,8 @@ type Suffix = fn(&str) -> Option<String>;
 
 /// The axes that make their own column beside the variant, and the column's suffix for a
 /// value (none for a value that is the config's own: the models' rewards, every row
-/// cloned).
-const COLUMN_AXES: [(&str, Suffix); 3] = [
+/// cloned, BCQ's latent clip).
+const COLUMN_AXES: [(&str, Suffix); 4] = [
     ("rollout.rewards", |x| {
         (x != "model").then(|| format!("{x} rewards"))
     }),
@@ -44,11 +44,14 @@ const COLUMN_AXES: [(&str, Suffix); 3] = [
     ("learner.td3bc.clone_rows", |x| {
         (x != "all").then(|| format!("clone {x}"))
     }),
+    ("cvae.latent_clip", |x| {
+        (x != "0.5").then(|| format!("latent clip {x}"))
+    }),
 ];
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
 /// config's; each of [`COLUMN_AXES`] adds to it ("cobimo, simulator rewards", "cobimo, real
-/// 0.5", "cobimo, clone data").
+/// 0.5", "cobimo, clone data", "cobimo, latent clip 10.0").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
     if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
         return m;
@@ -364,7 +367,8 @@ mod tests {
         assert!(format!("{err:#}").contains("no results yet"), "{err:#}");
     }
 
-    /// A run whose policy the store lacks draws its curve from its folder in the results.
+    /// A run whose policy the store lacks draws its curve from its folder in the results;
+    /// one whose policy it holds, from the store.
     #[test]
     fn a_curve_comes_from_the_store_else_from_the_runs_folder() {
         let dir = tempfile::tempdir().unwrap();
@@ -385,10 +389,22 @@ mod tests {
         .unwrap();
         let points = curve(&store, dir.path(), &r, "eval_score").unwrap();
         assert_eq!(points, vec![(10, 2.5), (30, 4.0)]);
+
+        // Once the store holds the run's policy, its metrics are read, not the folder's.
+        let spec = cobimo_store::Spec::new("policy", 1, &json!({}), 0).unwrap();
+        let policy = store
+            .put(&spec, |d| {
+                std::fs::write(d.join(METRICS_FILE), "{\"step\": 5, \"eval_score\": 9.0}\n")
+                    .map(|_| json!({}))
+            })
+            .unwrap();
+        r.keys.insert("policy".into(), policy.key().to_string());
+        let points = curve(&store, dir.path(), &r, "eval_score").unwrap();
+        assert_eq!(points, vec![(5, 9.0)]);
     }
 
     #[test]
-    fn reward_sources_real_ratios_and_cloned_rows_make_columns_not_rows() {
+    fn reward_sources_real_ratios_cloned_rows_and_latent_clips_make_columns_not_rows() {
         let env = "pointmaze-medium";
         let cases = [
             (json!({"variant": "cobimo"}), "cobimo"),
@@ -418,6 +434,14 @@ mod tests {
             ),
             (
                 json!({"variant": "cobimo", "learner.td3bc.clone_rows": "all"}),
+                "cobimo",
+            ),
+            (
+                json!({"variant": "cobimo", "cvae.latent_clip": 10.0}),
+                "cobimo, latent clip 10.0",
+            ),
+            (
+                json!({"variant": "cobimo", "cvae.latent_clip": 0.5}),
                 "cobimo",
             ),
         ];
