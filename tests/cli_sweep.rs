@@ -186,6 +186,43 @@ fn a_sweep_shares_components_records_results_and_reports() {
     assert_clean_failure(&plot("nope"), &["no run's learner logged 'nope'"]);
     assert!(!chart.exists());
 
+    // A grid of the first seed's points on the same folder (as when a results folder
+    // starts from another grid's log) counts and reports its own runs, not the others.
+    let first_seed = dir.path().join("first-seed.toml");
+    std::fs::write(
+        &first_seed,
+        std::fs::read_to_string(&sweep)
+            .unwrap()
+            .replace("seed = [0, 1]", "seed = [0]"),
+    )
+    .unwrap();
+    let on_first = |command: &str| {
+        cobimo(&[
+            "--store",
+            store.to_str().unwrap(),
+            command,
+            first_seed.to_str().unwrap(),
+            "--results",
+            out.to_str().unwrap(),
+        ])
+    };
+    let o = on_first("sweep");
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("4 of 4 runs complete"),
+        "{}",
+        stderr(&o)
+    );
+    let o = on_first("report");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let md = std::fs::read_to_string(out.join("report.md")).unwrap();
+    assert!(md.contains("4 runs complete, 0 failed"), "{md}");
+    assert!(md.contains("4 more runs in the results folder"), "{md}");
+    assert!(
+        md.contains("(1) |") && !md.contains("(2) |"),
+        "one seed per cell: {md}"
+    );
+
     // A bad axis fails before anything runs, naming the field.
     std::fs::write(
         &sweep,

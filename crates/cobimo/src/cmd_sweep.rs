@@ -195,7 +195,11 @@ impl SweepCmd {
         write_table(&dir.join("results.parquet"), &results)?;
         eprintln!(
             "{} of {} runs complete ({} failed now); results: {}",
-            results.iter().filter(|r| r.status == RunStatus::Ok).count(),
+            // A log copied from another grid may hold runs of no point of this one.
+            results
+                .iter()
+                .filter(|r| r.status == RunStatus::Ok && points.iter().any(|p| p.run_id == r.run_id))
+                .count(),
             points.len(),
             failed,
             dir.join("results.parquet").display()

@@ -12,7 +12,7 @@ use crate::charts::band_chart;
 use crate::config::load_config;
 use crate::runs::METRICS_FILE;
 use crate::stats::{self, mean_std};
-use crate::sweep::{RunResult, RunStatus, read_results, read_sweep, sweep_dir};
+use crate::sweep::{RunResult, RunStatus, load_sweep, read_results, read_sweep, sweep_dir};
 
 /// The variants in the paper's column order, with the paper's names.
 pub(super) const VARIANTS: [(&str, &str); 8] = [
@@ -116,7 +116,11 @@ pub(super) struct Grouped {
     /// The base config's k1 and k2, for runs whose axes leave them out.
     pub(super) base_k: (usize, usize),
     pub(super) dir: PathBuf,
+    /// The results of the grid's own points.
     pub(super) results: Vec<RunResult>,
+    /// How many results in the folder are of no point of the grid (a log copied from
+    /// another grid, a point since removed): kept in the folder, left out of the report.
+    pub(super) others: usize,
 }
 
 /// A sweep's base config with its fixed overrides (`[set]`) applied: what every run shares,
@@ -158,7 +162,14 @@ impl Grouped {
             "none".into()
         };
         let dir = sweep_dir(sweep_path, store_root, results);
-        let results = read_results(&dir)?;
+        let points: BTreeSet<String> = load_sweep(sweep_path)?
+            .points
+            .into_iter()
+            .map(|p| p.run_id)
+            .collect();
+        let (results, others): (Vec<RunResult>, Vec<RunResult>) = read_results(&dir)?
+            .into_iter()
+            .partition(|r| points.contains(&r.run_id));
         if results.is_empty() {
             anyhow::bail!("{}: no results yet (run the sweep first)", dir.display());
         }
@@ -168,6 +179,7 @@ impl Grouped {
             base_k: (cfg.rollout.k1, cfg.rollout.k2),
             dir,
             results,
+            others: others.len(),
         })
     }
 

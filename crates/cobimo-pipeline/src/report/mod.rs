@@ -74,6 +74,14 @@ pub fn write_report(
         ok.len(),
         failed.len()
     )?;
+    if g.others > 0 {
+        writeln!(
+            md,
+            "{} more runs in the results folder are of no point of this grid (a log \
+             copied from another grid, or a point since removed) and are left out.\n",
+            g.others
+        )?;
+    }
     for (title, pick) in [("Final score", 0), ("Best score during training", 1)] {
         writeln!(md, "## {title}\n")?;
         let mut header = String::from("| dataset / setting |");
