@@ -15,12 +15,20 @@ cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
-  maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values; do
+  maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide; do
+  # The last two grids' other ten points are values.toml's runs (their headers say so).
+  if [ "$s" = clone-data ] || [ "$s" = latent-wide ]; then
+    mkdir -p "$out/$s/runs"
+    [ -e "$out/$s/results.jsonl" ] || cp "$out/values/results.jsonl" "$out/$s/"
+    if [ -d "$out/values/runs" ]; then cp -rn "$out/values/runs/." "$out/$s/runs/"; fi
+  fi
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   # budget-why.toml's pairs in its hypotheses' direction (H6c, H6d).
   extra=()
   [ "$s" = budget-why ] && extra=(--compare 'cobimo, simulator rewards' COBiMO \
     --compare 'cobimo, real 0.9' COBiMO)
+  [ "$s" = clone-data ] && extra=(--compare 'cobimo, clone data' COBiMO)       # H8a
+  [ "$s" = latent-wide ] && extra=(--compare 'cobimo, latent clip 10.0' COBiMO)  # H9a
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s" \
     ${extra[@]+"${extra[@]}"}
 done
@@ -45,6 +53,11 @@ for s in budget-why budget-iql-5 values; do
 done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
+for s in clone-data latent-wide; do  # H8a-H8b, H9a-H9c
+  python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
+  python3 experiments/study/values.py "$out/$s" > "$out/$s/values.md"
+done
+python3 experiments/study/actions.py "$store" "$out/latent-wide" > "$out/latent-wide/actions.md"
 for s in budget budget-iql; do
   python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
   python3 experiments/study/rescore.py "$bin" "$store" "$out/$s" > "$out/$s/rescore.md"
