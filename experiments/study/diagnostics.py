@@ -101,8 +101,8 @@ def task_against_simulator(store, rows, task):
 
 def label_of(r, mix=True):
     """A run's variant with the settings that make their own report column (its buffer's
-    alone without `mix`: the learner's real fraction and cloned rows do not change the
-    buffer)."""
+    alone without `mix`: the learner's real fraction and the rows its actor covers do not
+    change the buffer)."""
     label = r.get("axis.variant") or "?"
     if r.get("axis.rollout.rewards") not in (None, "-", "model"):
         label += f", {r['axis.rollout.rewards']} rewards"
@@ -110,6 +110,8 @@ def label_of(r, mix=True):
         label += f", real {r['axis.learner.real_ratio']}"
     if mix and r.get("axis.learner.td3bc.clone_rows") not in (None, "-", "all"):
         label += f", clone {r['axis.learner.td3bc.clone_rows']}"
+    if mix and r.get("axis.learner.td3bc.actor_rows") not in (None, "-", "all"):
+        label += f", actor {r['axis.learner.td3bc.actor_rows']}"
     if r.get("axis.cvae.latent_clip") not in (None, "-", "0.5"):
         label += f", latent clip {r['axis.cvae.latent_clip']}"
     return label

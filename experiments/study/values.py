@@ -29,7 +29,8 @@ METRICS = ["q_pi_data", "q_pi_model", "q1_data", "q1_model", "bc_data", "bc_mode
 HALVES = {"1k-50k": (1_000, 50_000), "51k-100k": (51_000, 100_000)}
 WINDOW = "51k-100k"
 ARMS = [
-    "none", "cobimo", "cobimo, simulator rewards", "cobimo, clone data", "cobimo, latent clip 10.0",
+    "none", "cobimo", "cobimo, simulator rewards", "cobimo, clone data", "cobimo, actor data",
+    "cobimo, latent clip 10.0",
 ]
 
 

@@ -31,23 +31,30 @@ use crate::nets::{
 };
 use crate::sampler::Batch;
 
-/// The rows of a batch that TD3+BC's cloning term covers.
+/// The rows of a batch that a term of TD3+BC's actor loss covers.
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
 )]
 #[serde(rename_all = "kebab-case")]
-pub enum CloneRows {
-    /// Every row (TD3+BC's own term).
+pub enum BatchRows {
+    /// Every row (TD3+BC's own loss).
     #[default]
     All,
-    /// Only the rows from D: the actor clones the data's actions and not a model
-    /// buffer's, while its Q term still covers every row (an ablation of the study).
+    /// Only the rows from D, none of a model buffer's (ablations of the study).
     Data,
 }
 
-impl CloneRows {
+impl BatchRows {
     fn is_all(&self) -> bool {
-        *self == CloneRows::All
+        *self == BatchRows::All
+    }
+
+    /// Per row of `batch`: whether these rows include it.
+    fn mask(self, batch: &Batch) -> Vec<bool> {
+        match self {
+            BatchRows::All => vec![true; batch.from_model.len()],
+            BatchRows::Data => batch.from_model.iter().map(|m| !m).collect(),
+        }
     }
 }
 
@@ -88,9 +95,16 @@ pub struct Td3BcConfig {
     /// all — the rows the cloning term covers: all (TD3+BC) or data (D's rows only, none
     /// of a model buffer's). Left out of the config's JSON at its default, so keys made
     /// before it existed stay as they were.
-    #[serde(skip_serializing_if = "CloneRows::is_all")]
+    #[serde(skip_serializing_if = "BatchRows::is_all")]
     #[garde(skip)]
-    pub clone_rows: CloneRows,
+    pub clone_rows: BatchRows,
+    /// all — the rows the whole actor loss covers (its Q term, λ and cloning term): all
+    /// (TD3+BC) or data (D's rows only, so a model buffer reaches the actor only through
+    /// the critic it trains). Left out of the config's JSON at its default, so keys made
+    /// before it existed stay as they were.
+    #[serde(skip_serializing_if = "BatchRows::is_all")]
+    #[garde(skip)]
+    pub actor_rows: BatchRows,
     /// true — standardise states by the training data's mean and std (TD3+BC's
     /// `normalize`).
     #[garde(skip)]
@@ -122,7 +136,8 @@ impl Default for Td3BcConfig {
             noise_clip: 0.5,
             policy_freq: 2,
             batch_size: 256,
-            clone_rows: CloneRows::All,
+            clone_rows: BatchRows::All,
+            actor_rows: BatchRows::All,
             normalize_states: true,
             state_norm: None,
             max_action: None,
@@ -248,30 +263,37 @@ impl Td3Bc {
 /// TD3+BC's actor loss for Q1(s, π(s)) `[B]` and π(s), a `[B, ad]`: −λ·mean Q + mean
 /// (π(s) − a)² with λ = α / mean |Q| held constant. Returns (loss, λ).
 pub fn td3bc_actor_loss(q: &Tensor, pi: &Tensor, a: &Tensor, alpha: f64) -> Result<(Tensor, f64)> {
-    actor_loss_on(q, pi, a, alpha, None)
+    actor_loss_on(q, pi, a, alpha, None, None)
 }
 
-/// [`td3bc_actor_loss`] with the cloning term over the rows `cloned` marks only (none:
-/// every row); the Q term and λ still cover every row.
+/// [`td3bc_actor_loss`] with the Q term and λ over the rows `acted` marks and the
+/// cloning term over those `cloned` marks (none: every row).
 fn actor_loss_on(
     q: &Tensor,
     pi: &Tensor,
     a: &Tensor,
     alpha: f64,
+    acted: Option<&[bool]>,
     cloned: Option<&[bool]>,
 ) -> Result<(Tensor, f64)> {
-    let lambda = alpha / q.abs()?.mean_all()?.to_scalar::<f32>()? as f64;
-    let sq = (pi - a)?.sqr()?;
-    let bc = match cloned {
-        None => sq.mean_all()?,
-        Some(rows) => {
-            let keep: Vec<f32> = rows.iter().map(|c| *c as u8 as f32).collect();
-            let n = rows.iter().filter(|c| **c).count().max(1);
-            let keep = Tensor::from_vec(keep, (rows.len(), 1), q.device())?;
-            (sq.broadcast_mul(&keep)?.sum_all()? / (n * sq.dim(1)?) as f64)?
-        }
+    let lambda = alpha / mean_over(&q.abs()?, acted)?.to_scalar::<f32>()? as f64;
+    let bc = mean_over(&(pi - a)?.sqr()?, cloned)?;
+    Ok((((mean_over(q, acted)? * -lambda)? + bc)?, lambda))
+}
+
+/// The mean of `x` (`[B]` or `[B, k]`) over the rows `rows` marks (none: every row).
+fn mean_over(x: &Tensor, rows: Option<&[bool]>) -> Result<Tensor> {
+    let Some(rows) = rows else {
+        return Ok(x.mean_all()?);
     };
-    Ok((((q.mean_all()? * -lambda)? + bc)?, lambda))
+    let n = rows.iter().filter(|r| **r).count().max(1);
+    let keep: Vec<f32> = rows.iter().map(|r| *r as u8 as f32).collect();
+    let per_row = x.elem_count() / rows.len().max(1);
+    let keep = match x.rank() {
+        1 => Tensor::from_vec(keep, rows.len(), x.device())?,
+        _ => Tensor::from_vec(keep, (rows.len(), 1), x.device())?,
+    };
+    Ok((x.broadcast_mul(&keep)?.sum_all()? / (n * per_row) as f64)?)
 }
 
 /// Per row of the actor's batch: Q1(s, π(s)) and the behaviour-cloning error
@@ -336,8 +358,8 @@ impl Td3Bc {
 
         self.core.steps += 1;
         if self.core.steps.is_multiple_of(cfg.policy_freq.max(1)) {
-            let cloned = self.cloned_rows(batch);
-            let (loss, lambda, grads, rows) = self.host_actor_step(s, a, b, &cloned)?;
+            let (acted, cloned) = self.actor_masks(batch);
+            let (loss, lambda, grads, rows) = self.host_actor_step(s, a, b, &acted, &cloned)?;
             insert_by_origin(&mut metrics, "q_pi", &rows.q, &batch.from_model);
             insert_by_origin(&mut metrics, "bc", &rows.bc, &batch.from_model);
             let none = vec![0.0; grads.len()];
@@ -352,8 +374,9 @@ impl Td3Bc {
     }
 
     /// [`td3bc_actor_loss`] of π(s) = m·tanh(f(s)) through Q1 held constant, and the
-    /// actor's gradients: ∂/∂Q1 = −λ/B per row, ∂/∂π = ∂Q1/∂a·(−λ/B) + 2(π − a)/(n·ad)
-    /// on the n rows the cloning term covers (`cloned`; all B for TD3+BC), then through
+    /// actor's gradients: ∂/∂Q1 = −λ/n_q on the n_q rows the Q term covers (`acted`),
+    /// ∂/∂π = ∂Q1/∂a·∂/∂Q1 + 2(π − a)/(n·ad) on the n rows the cloning term covers
+    /// (`cloned`; all B in both for TD3+BC), then through
     /// the squash, m(1 − tanh²). Returns (loss, λ, gradients, the rows' Q1 and
     /// behaviour-cloning errors).
     fn host_actor_step(
@@ -361,6 +384,7 @@ impl Td3Bc {
         s: &[f32],
         a: &[f32],
         b: usize,
+        acted: &[bool],
         cloned: &[bool],
     ) -> Result<(f64, f64, Vec<Vec<f32>>, ActorRows)> {
         let (od, ad) = (self.core.obs_dim, self.core.act_dim);
@@ -389,9 +413,11 @@ impl Td3Bc {
                 .unzip();
             critic.forward(&cat_rows(s, od, &pi, ad), b, false, tape_c);
             let q = tape_c.output().to_vec();
-            let abs_mean = q.iter().map(|v| v.abs()).sum::<f32>() / b as f32;
+            let n_q = acted.iter().filter(|r| **r).count().max(1);
+            let q_acted = || q.iter().zip(acted).filter(|(_, r)| **r).map(|(v, _)| *v);
+            let abs_mean = q_acted().map(f32::abs).sum::<f32>() / n_q as f32;
             let lambda = alpha / abs_mean as f64;
-            let q_mean = q.iter().sum::<f32>() / b as f32;
+            let q_mean = q_acted().sum::<f32>() / n_q as f32;
             let n = cloned.iter().filter(|c| **c).count().max(1);
             let bc = pi
                 .iter()
@@ -402,7 +428,11 @@ impl Td3Bc {
                 .sum::<f32>()
                 / (n * ad) as f32;
             let loss = -lambda * q_mean as f64 + bc as f64;
-            let dx = critic.input_gradient(tape_c, vec![(-lambda / b as f64) as f32; b]);
+            let d_q = (-lambda / n_q as f64) as f32;
+            let dx = critic.input_gradient(
+                tape_c,
+                acted.iter().map(|r| if *r { d_q } else { 0.0 }).collect(),
+            );
             let k_bc = 2.0 / (n * ad) as f32;
             let d_out: Vec<f32> = (0..b * ad)
                 .map(|k| {
@@ -426,12 +456,13 @@ impl Td3Bc {
         .ok_or_else(not_host)
     }
 
-    /// Per row of `batch`: whether the cloning term covers it ([`CloneRows`]).
-    fn cloned_rows(&self, batch: &Batch) -> Vec<bool> {
-        match self.config.clone_rows {
-            CloneRows::All => vec![true; batch.from_model.len()],
-            CloneRows::Data => batch.from_model.iter().map(|m| !m).collect(),
-        }
+    /// Per row of `batch`: whether the actor loss's Q term covers it, and whether its
+    /// cloning term does (only rows the actor loss covers at all).
+    fn actor_masks(&self, batch: &Batch) -> (Vec<bool>, Vec<bool>) {
+        let acted = self.config.actor_rows.mask(batch);
+        let cloned = self.config.clone_rows.mask(batch);
+        let cloned = cloned.iter().zip(&acted).map(|(c, a)| *c && *a).collect();
+        (acted, cloned)
     }
 
     /// The update through candle's autograd (devices other than the CPU).
@@ -471,12 +502,20 @@ impl Td3Bc {
             let pi = self.actor.forward(&s)?;
             let x = Tensor::cat(&[&s, &pi], 1)?;
             let q = self.critic.q[0].forward_frozen(&x)?.squeeze(1)?;
-            let cloned = match self.config.clone_rows {
-                CloneRows::All => None,
-                CloneRows::Data => Some(self.cloned_rows(batch)),
-            };
-            let (actor_loss, lambda) =
-                actor_loss_on(&q, &pi, &batch.actions, cfg.alpha, cloned.as_deref())?;
+            // Both masks are left out where they cover every row: TD3+BC's own arithmetic.
+            let (acted, cloned) = self.actor_masks(batch);
+            let (acted, cloned) = (
+                (!cfg.actor_rows.is_all()).then_some(acted),
+                (!(cfg.actor_rows.is_all() && cfg.clone_rows.is_all())).then_some(cloned),
+            );
+            let (actor_loss, lambda) = actor_loss_on(
+                &q,
+                &pi,
+                &batch.actions,
+                cfg.alpha,
+                acted.as_deref(),
+                cloned.as_deref(),
+            )?;
             let pi_rows = host_values(&pi)?;
             let bc = bc_per_row(&pi_rows, &host_values(&batch.actions)?, ad);
             insert_by_origin(

@@ -11,7 +11,7 @@ mod common;
 
 use candle_core::Device;
 use cobimo_cql::{
-    Bcq, BcqConfig, Bear, BearConfig, CloneRows, Iql, IqlConfig, IqlPolicy, Metrics,
+    BatchRows, Bcq, BcqConfig, Bear, BearConfig, Iql, IqlConfig, IqlPolicy, Metrics,
     OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler,
 };
 use common::random_transitions;
@@ -94,14 +94,19 @@ fn state_norm() -> cobimo_nn::Normalizer {
 
 #[test]
 fn td3bc_host_passes_match_autograd() {
-    for clone_rows in [CloneRows::All, CloneRows::Data] {
-        td3bc_matches(clone_rows);
+    for (clone_rows, actor_rows) in [
+        (BatchRows::All, BatchRows::All),
+        (BatchRows::Data, BatchRows::All),
+        (BatchRows::All, BatchRows::Data),
+    ] {
+        td3bc_matches(clone_rows, actor_rows);
     }
 }
 
-fn td3bc_matches(clone_rows: CloneRows) {
+fn td3bc_matches(clone_rows: BatchRows, actor_rows: BatchRows) {
     let cfg = Td3BcConfig {
         clone_rows,
+        actor_rows,
         hidden: vec![48, 40],
         batch_size: BATCH,
         max_action: Some(MAX_ACTION.to_vec()),

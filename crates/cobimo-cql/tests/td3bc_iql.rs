@@ -5,7 +5,7 @@ mod common;
 
 use candle_core::{Device, Tensor, Var};
 use cobimo_cql::{
-    CloneRows, Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler,
+    BatchRows, Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler,
     advantage_weights, expectile_loss, insert_by_origin, lagrange_loss, td3bc_actor_loss,
 };
 use cobimo_data::Dataset;
@@ -287,8 +287,9 @@ fn td3bc_logs_its_values_and_cloning_error_by_origin() {
     }
 }
 
-/// The actor's loss is −λ·mean Q1(s, π(s)) over every row plus the cloning error over the
-/// rows `clone_rows` names: all of them (TD3+BC), or D's alone.
+/// The actor's loss is −λ·mean Q1(s, π(s)) plus the cloning error, the Q term over the rows
+/// `actor_rows` names and the cloning term over those both it and `clone_rows` name: all
+/// of them (TD3+BC), or D's alone.
 #[test]
 fn td3bc_clones_the_rows_it_is_told_to() {
     let ds = mdp();
@@ -296,34 +297,68 @@ fn td3bc_clones_the_rows_it_is_told_to() {
     let mut buffer = two_state_mdp(600);
     buffer.actions.iter_mut().for_each(|a| *a = 1.0);
     let sampler = UnionSampler::new(&ds, Some(&buffer), None, &Device::Cpu).unwrap();
-    for clone_rows in [CloneRows::All, CloneRows::Data] {
+    for (clone_rows, actor_rows) in [
+        (BatchRows::All, BatchRows::All),
+        (BatchRows::Data, BatchRows::All),
+        (BatchRows::All, BatchRows::Data),
+    ] {
         let cfg = Td3BcConfig {
             hidden: vec![16, 16],
             state_norm: Some(sampler.state_norm()),
             clone_rows,
+            actor_rows,
             ..Default::default()
         };
         let mut l = Td3Bc::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
         let b1 = sampler.sample(256, l.rng()).unwrap();
         l.update(&b1).unwrap();
         let b2 = sampler.sample(256, l.rng()).unwrap();
+        let s2 = vec1(&b2.obs);
+        let pi = l.act(&s2, true).unwrap();
         let m = l.update(&b2).unwrap();
+        // λ = α / mean |Q1(s, π(s))| over the rows the Q term covers (the stepped critic,
+        // the actor before its step).
+        let q = l.q1(&s2, &pi).unwrap();
+        let abs_mean = |data_only: bool| {
+            let rows: Vec<f64> = q
+                .iter()
+                .zip(&b2.from_model)
+                .filter(|(_, model)| !(data_only && **model))
+                .map(|(v, _)| v.abs() as f64)
+                .collect();
+            rows.iter().sum::<f64>() / rows.len() as f64
+        };
+        let data_only = actor_rows == BatchRows::Data;
+        assert!((abs_mean(true) - abs_mean(false)).abs() > 1e-3 * abs_mean(false));
+        let lambda = 2.5 / abs_mean(data_only);
+        assert!(
+            (m["lambda"] - lambda).abs() < 1e-4 * lambda,
+            "{actor_rows:?}: λ {} against {lambda}",
+            m["lambda"]
+        );
         let n_model = b2.from_model.iter().filter(|x| **x).count() as f64;
         let n_data = 256.0 - n_model;
-        let q_pi = (n_data * m["q_pi_data"] + n_model * m["q_pi_model"]) / 256.0;
-        let bc = match clone_rows {
-            CloneRows::All => (n_data * m["bc_data"] + n_model * m["bc_model"]) / 256.0,
-            CloneRows::Data => m["bc_data"],
+        let q_all = (n_data * m["q_pi_data"] + n_model * m["q_pi_model"]) / 256.0;
+        let bc_all = (n_data * m["bc_data"] + n_model * m["bc_model"]) / 256.0;
+        let (q_pi, bc) = match (clone_rows, actor_rows) {
+            (BatchRows::All, BatchRows::All) => (q_all, bc_all),
+            (BatchRows::Data, BatchRows::All) => (q_all, m["bc_data"]),
+            (_, BatchRows::Data) => (m["q_pi_data"], m["bc_data"]),
         };
         let want = -m["lambda"] * q_pi + bc;
         assert!(
             (m["actor_loss"] - want).abs() < 1e-4,
-            "{clone_rows:?}: actor loss {} against {want}",
+            "{clone_rows:?}, {actor_rows:?}: actor loss {} against {want}",
             m["actor_loss"]
         );
+        // The two parts differ enough that each formula gives its own expected loss.
         assert!(
             (m["bc_data"] - m["bc_model"]).abs() > 0.05,
             "the parts differ: {m:?}"
+        );
+        assert!(
+            (m["lambda"] * (q_all - m["q_pi_data"])).abs() > 1e-3,
+            "the parts' values differ: {m:?}"
         );
     }
 }
