@@ -15,13 +15,14 @@ cargo build --release -q -p cobimo --features mujoco
 bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
-  maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide; do
-  # The last two grids' other ten points are values.toml's runs (their headers say so).
-  if [ "$s" = clone-data ] || [ "$s" = latent-wide ]; then
-    mkdir -p "$out/$s/runs"
-    [ -e "$out/$s/results.jsonl" ] || cp "$out/values/results.jsonl" "$out/$s/"
-    if [ -d "$out/values/runs" ]; then cp -rn "$out/values/runs/." "$out/$s/runs/"; fi
-  fi
+  maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
+  actor-data; do
+  # The last three grids' other ten points are values.toml's runs (their headers say so);
+  # the scripts below read those runs' metrics from the store.
+  case "$s" in clone-data | latent-wide | actor-data)
+    mkdir -p "$out/$s"
+    [ -e "$out/$s/results.jsonl" ] || cp "$out/values/results.jsonl" "$out/$s/" ;;
+  esac
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   # budget-why.toml's pairs in its hypotheses' direction (H6c, H6d).
   extra=()
@@ -29,6 +30,7 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
     --compare 'cobimo, real 0.9' COBiMO)
   [ "$s" = clone-data ] && extra=(--compare 'cobimo, clone data' COBiMO)       # H8a
   [ "$s" = latent-wide ] && extra=(--compare 'cobimo, latent clip 10.0' COBiMO)  # H9a
+  [ "$s" = actor-data ] && extra=(--compare 'cobimo, actor data' COBiMO)       # H10a
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s" \
     ${extra[@]+"${extra[@]}"}
 done
@@ -53,9 +55,9 @@ for s in budget-why budget-iql-5 values; do
 done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
-for s in clone-data latent-wide; do  # H8a-H8b, H9a-H9c
-  python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
-  python3 experiments/study/values.py "$out/$s" > "$out/$s/values.md"
+for s in clone-data latent-wide actor-data; do  # H8a-H8b, H9a-H9c, H10a-H10b
+  python3 experiments/study/curves.py "$out/$s" "$store" > "$out/$s/curves.md"
+  python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done
 python3 experiments/study/actions.py "$store" "$out/latent-wide" > "$out/latent-wide/actions.md"
 for s in budget budget-iql; do

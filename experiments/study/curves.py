@@ -4,12 +4,12 @@ score over seeds at each evaluation step, and each seed's score in brackets; the
 sweep has D alone (variant none), each variant's paired difference from it at each step:
 the mean over the seeds both have and its 95 % percentile bootstrap interval (stream.py's).
 
-    python3 experiments/study/curves.py RESULTS_DIR
+    python3 experiments/study/curves.py RESULTS_DIR [STORE]
 
 Reads RESULTS_DIR/results.parquet (the arm and seed of each run: its variant with its
 reward source and real fraction, as diagnostics.py labels them; one task per sweep) and
-each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl (its `eval_score` lines). Prints
-Markdown.
+each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl, else its policy's in STORE (its
+`eval_score` lines). Prints Markdown.
 Needs pyarrow (`cargo xtask setup` installs it).
 """
 
@@ -21,14 +21,14 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from diagnostics import label_of
+from diagnostics import label_of, metrics_path
 from stream import bootstrap
 
 
 def main():
-    if len(sys.argv) != 2:
+    if len(sys.argv) not in (2, 3):
         sys.exit(__doc__)
-    out = Path(sys.argv[1])
+    out, store = Path(sys.argv[1]), (sys.argv[2:] or [None])[0]
     rows = pq.read_table(out / "results.parquet").to_pylist()
     scores = defaultdict(dict)  # (variant, step) -> {seed: score}
     order = []
@@ -38,7 +38,7 @@ def main():
         variant = label_of(row)
         if variant not in order:
             order.append(variant)
-        with open(out / "runs" / row["run_id"] / "metrics.jsonl") as f:
+        with open(metrics_path(out, row, store)) as f:
             for line in f:
                 m = json.loads(line)
                 if m.get("eval_score") is not None:

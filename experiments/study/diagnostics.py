@@ -99,6 +99,16 @@ def task_against_simulator(store, rows, task):
             f"{100 * mean([x[i] for x in v]):.2f} %" for i in range(3)) + " |")
 
 
+def metrics_path(out, r, store=None):
+    """A run's learner metrics: its folder in the results RESULTS_DIR/runs/<run_id>/, else
+    its policy's in STORE (as `cobimo report` reads them, for runs a sweep kept from
+    another grid's log)."""
+    path = Path(out) / "runs" / r["run_id"] / "metrics.jsonl"
+    if not path.exists() and store is not None and r.get("key.policy"):
+        path = Path(store) / "policy" / r["key.policy"] / "metrics.jsonl"
+    return path
+
+
 def label_of(r, mix=True):
     """A run's variant with the settings that make their own report column (its buffer's
     alone without `mix`: the learner's real fraction and the rows its actor covers do not

@@ -1,12 +1,13 @@
 #!/usr/bin/env python3
 """The learner's values and cloning error by the rows' origin (values.toml, H7a-H7d).
 
-    python3 experiments/study/values.py RESULTS_DIR
+    python3 experiments/study/values.py RESULTS_DIR [STORE]
 
 Reads RESULTS_DIR/results.parquet (each run's arm, as diagnostics.py labels it, and seed)
-and each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl: TD3+BC's `q_pi_data`,
-`q_pi_model` (Q1(s, pi(s)) on the batch's D rows and B rows), `q1_*` (Q1(s, a)) and
-`bc_*` (mean (pi(s) - a)^2), logged every 1000 updates on that update's batch. A run's
+and each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl, else its policy's in STORE:
+TD3+BC's `q_pi_data`, `q_pi_model` (Q1(s, pi(s)) on the batch's D rows and B rows), `q1_*`
+(Q1(s, a)) and `bc_*` (mean (pi(s) - a)^2), logged every 1000 updates on that update's
+batch. A run's
 figure for a metric is its mean over the lines of a window of steps; the hypotheses' window
 is 51k-100k. Prints Markdown: each arm's figures in both halves of the run, the metrics per
 10k block averaged over seeds, and the paired rows of H7a-H7d (stream.py's bootstrap, H1's
@@ -22,7 +23,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from diagnostics import label_of
+from diagnostics import label_of, metrics_path
 from paired import describe
 
 METRICS = ["q_pi_data", "q_pi_model", "q1_data", "q1_model", "bc_data", "bc_model"]
@@ -40,14 +41,14 @@ def window_mean(lines, metric, lo, hi):
 
 
 def main():
-    if len(sys.argv) != 2:
+    if len(sys.argv) not in (2, 3):
         sys.exit(__doc__)
-    out = Path(sys.argv[1])
+    out, store = Path(sys.argv[1]), (sys.argv[2:] or [None])[0]
     lines = {}  # (arm, seed) -> metrics lines
     for r in pq.read_table(out / "results.parquet").to_pylist():
         if r["status"] != "ok":
             continue
-        with open(out / "runs" / r["run_id"] / "metrics.jsonl") as f:
+        with open(metrics_path(out, r, store)) as f:
             lines[(label_of(r), r["seed"])] = [json.loads(l) for l in f]
     arms = [a for a in ARMS if any(k[0] == a for k in lines)]
     seeds = sorted({s for (_, s) in lines})
