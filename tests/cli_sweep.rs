@@ -26,19 +26,20 @@ fn a_sweep_shares_components_records_results_and_reports() {
         ),
     )
     .unwrap();
-    // `cobimo sweep` or `report` of this grid and its results folder, then `extra`.
-    let on_grid = |command: &str, extra: &[&str]| {
+    // `cobimo sweep` or `report` of a grid and the results folder, then `extra`.
+    let on = |grid: &Path, command: &str, extra: &[&str]| {
         let mut a = vec![
             "--store",
             store.to_str().unwrap(),
             command,
-            sweep.to_str().unwrap(),
+            grid.to_str().unwrap(),
             "--results",
             out.to_str().unwrap(),
         ];
         a.extend_from_slice(extra);
         a.into_iter().map(String::from).collect::<Vec<_>>()
     };
+    let on_grid = |command: &str, extra: &[&str]| on(&sweep, command, extra);
     let run = |a: Vec<String>| cobimo(&a.iter().map(String::as_str).collect::<Vec<_>>());
     let args = |extra: &[&str]| on_grid("sweep", extra);
     let report = |extra: &[&str]| run(on_grid("report", extra));
@@ -196,16 +197,7 @@ fn a_sweep_shares_components_records_results_and_reports() {
             .replace("seed = [0, 1]", "seed = [0]"),
     )
     .unwrap();
-    let on_first = |command: &str| {
-        cobimo(&[
-            "--store",
-            store.to_str().unwrap(),
-            command,
-            first_seed.to_str().unwrap(),
-            "--results",
-            out.to_str().unwrap(),
-        ])
-    };
+    let on_first = |command: &str| run(on(&first_seed, command, &[]));
     let o = on_first("sweep");
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
