@@ -122,6 +122,8 @@ def label_of(r, mix=True):
         label += f", clone {r['axis.learner.td3bc.clone_rows']}"
     if mix and r.get("axis.learner.td3bc.actor_rows") not in (None, "-", "all"):
         label += f", actor {r['axis.learner.td3bc.actor_rows']}"
+    if mix and r.get("axis.learner.td3bc.actor_batch") not in (None, "-", "shared"):
+        label += f", actor batch {r['axis.learner.td3bc.actor_batch']}"
     if r.get("axis.cvae.latent_clip") not in (None, "-", "0.5"):
         label += f", latent clip {r['axis.cvae.latent_clip']}"
     return label

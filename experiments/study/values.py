@@ -31,7 +31,7 @@ HALVES = {"1k-50k": (1_000, 50_000), "51k-100k": (51_000, 100_000)}
 WINDOW = "51k-100k"
 ARMS = [
     "none", "cobimo", "cobimo, simulator rewards", "cobimo, clone data", "cobimo, actor data",
-    "cobimo, latent clip 10.0",
+    "cobimo, actor batch data", "cobimo, latent clip 10.0",
 ]
 
 

@@ -182,6 +182,12 @@ pub trait OfflineLearner: Send {
     }
     /// One gradient step (of every network the algorithm trains) on `batch`.
     fn update(&mut self, batch: &Batch) -> Result<Metrics>;
+
+    /// Rows of a second batch, from D alone, that the next update's actor step trains
+    /// on ([`Batch::actor`]); none (every learner's default) trains it on the batch.
+    fn actor_batch(&self) -> Option<usize> {
+        None
+    }
     /// Actions for observation rows: the policy's mode or best candidate when
     /// `deterministic` (without touching the training generator), else a sample.
     fn act(&mut self, obs: &[f32], deterministic: bool) -> Result<Vec<f32>>;

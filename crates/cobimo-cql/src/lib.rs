@@ -71,7 +71,7 @@ pub use online::{
 };
 pub use registry::{AlgoConfig, META_FILE, WEIGHTS_FILE, build, load, save};
 pub use sampler::{Batch, UnionSampler};
-pub use td3bc::{BatchRows, Td3Bc, Td3BcConfig, td3bc_actor_loss};
+pub use td3bc::{ActorBatch, BatchRows, Td3Bc, Td3BcConfig, td3bc_actor_loss};
 pub use train::{
     EvalHook, EvalPoint, Hooks, LineHook, LoopConfig, Trained, train, train_with_rollouts,
 };

@@ -19,6 +19,9 @@ pub struct Batch {
     pub dones: Tensor,
     /// Per row: true where it came from B, false where from D.
     pub from_model: Vec<bool>,
+    /// A second batch, from D alone, for a learner whose actor trains on its own rows
+    /// ([`crate::OfflineLearner::actor_batch`]); none for every other learner.
+    pub actor: Option<Box<Batch>>,
 }
 
 impl Batch {
@@ -143,6 +146,18 @@ impl<'a> UnionSampler<'a> {
                     .collect()
             }
         };
+        self.gather(picks)
+    }
+
+    /// Draws `n` rows of D alone with replacement, whatever the mix.
+    pub fn sample_data(&self, n: usize, rng: &mut impl Rng) -> Result<Batch> {
+        let nr = self.real.len();
+        self.gather((0..n).map(|_| (false, rng.random_range(0..nr))).collect())
+    }
+
+    /// The batch of the picked rows, each (from B, its index there).
+    fn gather(&self, picks: Vec<(bool, usize)>) -> Result<Batch> {
+        let n = picks.len();
         let (od, ad) = (self.obs_dim(), self.act_dim());
         let (mut s, mut a, mut r, mut s2, mut d) = (
             Vec::with_capacity(n * od),
@@ -173,6 +188,7 @@ impl<'a> UnionSampler<'a> {
             next_obs: Tensor::from_vec(s2, (n, od), dev)?,
             dones: Tensor::from_vec(d, n, dev)?,
             from_model,
+            actor: None,
         })
     }
 }

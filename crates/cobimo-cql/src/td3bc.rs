@@ -58,6 +58,26 @@ impl BatchRows {
     }
 }
 
+/// The batch TD3+BC's actor step trains on.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ActorBatch {
+    /// The critics' batch (TD3+BC's own).
+    #[default]
+    Shared,
+    /// A batch of its own, `batch_size` rows of D alone drawn at each actor step, so the
+    /// actor sees what it sees on D alone (ablations of the study).
+    Data,
+}
+
+impl ActorBatch {
+    fn is_shared(&self) -> bool {
+        *self == ActorBatch::Shared
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
 #[serde(deny_unknown_fields, default)]
 pub struct Td3BcConfig {
@@ -105,6 +125,15 @@ pub struct Td3BcConfig {
     #[serde(skip_serializing_if = "BatchRows::is_all")]
     #[garde(skip)]
     pub actor_rows: BatchRows,
+    /// shared — the batch the actor step trains on: shared (the critics' batch, TD3+BC)
+    /// or data (`batch_size` rows of its own from D alone, drawn from the learner's
+    /// generator after the critics' batch, so a model buffer reaches the actor only
+    /// through the critic and the actor's batch is D alone's). `clone_rows` and
+    /// `actor_rows` then apply to that batch. Left out of the config's JSON at its
+    /// default, so keys made before it existed stay as they were.
+    #[serde(skip_serializing_if = "ActorBatch::is_shared")]
+    #[garde(skip)]
+    pub actor_batch: ActorBatch,
     /// true — standardise states by the training data's mean and std (TD3+BC's
     /// `normalize`).
     #[garde(skip)]
@@ -138,6 +167,7 @@ impl Default for Td3BcConfig {
             batch_size: 256,
             clone_rows: BatchRows::All,
             actor_rows: BatchRows::All,
+            actor_batch: ActorBatch::Shared,
             normalize_states: true,
             state_norm: None,
             max_action: None,
@@ -358,10 +388,23 @@ impl Td3Bc {
 
         self.core.steps += 1;
         if self.core.steps.is_multiple_of(cfg.policy_freq.max(1)) {
-            let (acted, cloned) = self.actor_masks(batch);
+            let own = match self.actor_batch_of(batch)? {
+                Some(ab) => Some((
+                    ab,
+                    host_values(&self.normalise(&ab.obs)?)?,
+                    host_values(&ab.actions)?,
+                )),
+                None => None,
+            };
+            let (ab, s, a) = match &own {
+                Some((ab, s, a)) => (*ab, s.as_slice(), a.as_slice()),
+                None => (batch, s.as_slice(), a.as_slice()),
+            };
+            let (acted, cloned) = self.actor_masks(ab);
+            let b = acted.len();
             let (loss, lambda, grads, rows) = self.host_actor_step(s, a, b, &acted, &cloned)?;
-            insert_by_origin(&mut metrics, "q_pi", &rows.q, &batch.from_model);
-            insert_by_origin(&mut metrics, "bc", &rows.bc, &batch.from_model);
+            insert_by_origin(&mut metrics, "q_pi", &rows.q, &ab.from_model);
+            insert_by_origin(&mut metrics, "bc", &rows.bc, &ab.from_model);
             let none = vec![0.0; grads.len()];
             self.actor_opt.apply_host_grads(grads, &none)?;
             self.critic.soft_update(cfg.tau)?;
@@ -456,6 +499,21 @@ impl Td3Bc {
         .ok_or_else(not_host)
     }
 
+    /// The actor step's own batch where `actor_batch` asks for one (none: it trains on
+    /// the critics' batch).
+    fn actor_batch_of<'b>(&self, batch: &'b Batch) -> Result<Option<&'b Batch>> {
+        if self.config.actor_batch.is_shared() {
+            return Ok(None);
+        }
+        match batch.actor.as_deref() {
+            Some(ab) => Ok(Some(ab)),
+            None => Err(crate::error::LearnError::Config {
+                field: "learner.td3bc.actor_batch".into(),
+                what: "is data, and the update was given no batch of D for the actor".into(),
+            }),
+        }
+    }
+
     /// Per row of `batch`: whether the actor loss's Q term covers it, and whether its
     /// cloning term does (only rows the actor loss covers at all).
     fn actor_masks(&self, batch: &Batch) -> (Vec<bool>, Vec<bool>) {
@@ -499,6 +557,10 @@ impl Td3Bc {
 
         self.core.steps += 1;
         if self.core.steps.is_multiple_of(cfg.policy_freq.max(1)) {
+            let (batch, s) = match self.actor_batch_of(batch)? {
+                Some(ab) => (ab, self.normalise(&ab.obs)?),
+                None => (batch, s),
+            };
             let pi = self.actor.forward(&s)?;
             let x = Tensor::cat(&[&s, &pi], 1)?;
             let q = self.critic.q[0].forward_frozen(&x)?.squeeze(1)?;
@@ -554,6 +616,13 @@ impl OfflineLearner for Td3Bc {
         } else {
             self.update_tensors(batch)
         }
+    }
+
+    /// `batch_size` rows of D where `actor_batch` is data and the next update steps the
+    /// actor.
+    fn actor_batch(&self) -> Option<usize> {
+        let actor_step = (self.core.steps + 1).is_multiple_of(self.config.policy_freq.max(1));
+        (!self.config.actor_batch.is_shared() && actor_step).then_some(self.config.batch_size)
     }
 
     /// π(s); TD3+BC evaluates without exploration noise, so a sample is the same action.

@@ -183,7 +183,7 @@ fn run(
     let (mut t0, mut last) = (Instant::now(), learner.steps());
     let mut bar = cobimo_nn::Progress::new(cfg.steps, learner.steps());
     while learner.steps() < cfg.steps {
-        let (batch, penalty) = match rollouts.as_deref_mut() {
+        let (mut batch, penalty) = match rollouts.as_deref_mut() {
             None => (sampler.sample(learner.batch_size(), learner.rng())?, None),
             Some(r) => {
                 let step = learner.steps();
@@ -202,6 +202,9 @@ fn run(
                 (batch, penalty)
             }
         };
+        if let Some(n) = learner.actor_batch() {
+            batch.actor = Some(Box::new(sampler.sample_data(n, learner.rng())?));
+        }
         let mut m = learner.update(&batch)?;
         if let Some(p) = penalty {
             m.insert("model_penalty".into(), p);

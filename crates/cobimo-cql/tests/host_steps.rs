@@ -11,7 +11,7 @@ mod common;
 
 use candle_core::Device;
 use cobimo_cql::{
-    BatchRows, Bcq, BcqConfig, Bear, BearConfig, Iql, IqlConfig, IqlPolicy, Metrics,
+    ActorBatch, BatchRows, Bcq, BcqConfig, Bear, BearConfig, Iql, IqlConfig, IqlPolicy, Metrics,
     OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler,
 };
 use common::random_transitions;
@@ -42,8 +42,9 @@ fn gradient_descent(l: &mut dyn OfflineLearner) {
 }
 
 /// Runs `updates` updates of both learners on batches each draws with its own generator
-/// (the same draws while the two agree), comparing every metric both report, then (where
-/// `actions`) the policies' actions.
+/// (the same draws while the two agree), with the actor's batch of D where a learner asks
+/// for one (as the training loop draws it), comparing every metric both report, then
+/// (where `actions`) the policies' actions.
 fn same_updates(
     host: &mut dyn OfflineLearner,
     auto: &mut dyn OfflineLearner,
@@ -57,8 +58,14 @@ fn same_updates(
     gradient_descent(host);
     gradient_descent(auto);
     for step in 0..updates {
-        let b1 = sampler.sample(BATCH, host.rng()).unwrap();
-        let b2 = sampler.sample(BATCH, auto.rng()).unwrap();
+        let draw = |l: &mut dyn OfflineLearner| {
+            let mut b = sampler.sample(BATCH, l.rng()).unwrap();
+            if let Some(n) = l.actor_batch() {
+                b.actor = Some(Box::new(sampler.sample_data(n, l.rng()).unwrap()));
+            }
+            b
+        };
+        let (b1, b2) = (draw(&mut *host), draw(&mut *auto));
         let (m1, m2): (Metrics, Metrics) = (host.update(&b1).unwrap(), auto.update(&b2).unwrap());
         assert_eq!(
             m1.keys().collect::<Vec<_>>(),
@@ -94,19 +101,21 @@ fn state_norm() -> cobimo_nn::Normalizer {
 
 #[test]
 fn td3bc_host_passes_match_autograd() {
-    for (clone_rows, actor_rows) in [
-        (BatchRows::All, BatchRows::All),
-        (BatchRows::Data, BatchRows::All),
-        (BatchRows::All, BatchRows::Data),
+    for (clone_rows, actor_rows, actor_batch) in [
+        (BatchRows::All, BatchRows::All, ActorBatch::Shared),
+        (BatchRows::Data, BatchRows::All, ActorBatch::Shared),
+        (BatchRows::All, BatchRows::Data, ActorBatch::Shared),
+        (BatchRows::All, BatchRows::All, ActorBatch::Data),
     ] {
-        td3bc_matches(clone_rows, actor_rows);
+        td3bc_matches(clone_rows, actor_rows, actor_batch);
     }
 }
 
-fn td3bc_matches(clone_rows: BatchRows, actor_rows: BatchRows) {
+fn td3bc_matches(clone_rows: BatchRows, actor_rows: BatchRows, actor_batch: ActorBatch) {
     let cfg = Td3BcConfig {
         clone_rows,
         actor_rows,
+        actor_batch,
         hidden: vec![48, 40],
         batch_size: BATCH,
         max_action: Some(MAX_ACTION.to_vec()),

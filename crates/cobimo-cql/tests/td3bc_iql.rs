@@ -5,8 +5,9 @@ mod common;
 
 use candle_core::{Device, Tensor, Var};
 use cobimo_cql::{
-    BatchRows, Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig, UnionSampler,
-    advantage_weights, expectile_loss, insert_by_origin, lagrange_loss, td3bc_actor_loss,
+    ActorBatch, BatchRows, Iql, IqlConfig, IqlPolicy, OfflineLearner, Td3Bc, Td3BcConfig,
+    UnionSampler, advantage_weights, expectile_loss, insert_by_origin, lagrange_loss,
+    td3bc_actor_loss,
 };
 use cobimo_data::Dataset;
 use common::two_state_mdp;
@@ -361,4 +362,74 @@ fn td3bc_clones_the_rows_it_is_told_to() {
             "the parts' values differ: {m:?}"
         );
     }
+}
+
+/// With `actor_batch = data` the actor steps on a batch of its own from D: its loss, λ,
+/// values and cloning error are those of that batch's rows, recomputed here, while the
+/// critics step on the batch of D ∪ B; the learner asks the loop for that batch only
+/// before an actor step, and an actor step without one is an error naming the field.
+#[test]
+fn td3bc_actor_trains_on_its_own_batch_of_d() {
+    let ds = mdp();
+    // The buffer's actions all at the bound, so that a buffer row in the actor's batch
+    // would show in its cloning error.
+    let mut buffer = two_state_mdp(600);
+    buffer.actions.iter_mut().for_each(|a| *a = 1.0);
+    let sampler = UnionSampler::new(&ds, Some(&buffer), None, &Device::Cpu).unwrap();
+    let cfg = Td3BcConfig {
+        hidden: vec![16, 16],
+        state_norm: Some(sampler.state_norm()),
+        actor_batch: ActorBatch::Data,
+        batch_size: 128,
+        ..Default::default()
+    };
+    let mut l = Td3Bc::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
+    assert_eq!(l.actor_batch(), None, "update 1 steps only the critics");
+    let b1 = sampler.sample(128, l.rng()).unwrap();
+    let m1 = l.update(&b1).unwrap();
+    assert!(m1.contains_key("q1_model"), "the critics train on D ∪ B");
+    assert_eq!(l.actor_batch(), Some(128), "update 2 steps the actor");
+    let b2 = sampler.sample(128, l.rng()).unwrap();
+    let err = l.update(&b2).unwrap_err().to_string();
+    assert!(err.contains("learner.td3bc.actor_batch"), "{err}");
+
+    let mut l = Td3Bc::new(1, 1, &cfg, 0, &Device::Cpu).unwrap();
+    let b1 = sampler.sample(128, l.rng()).unwrap();
+    l.update(&b1).unwrap();
+    let mut b2 = sampler.sample(128, l.rng()).unwrap();
+    let own = sampler.sample_data(128, l.rng()).unwrap();
+    assert!(
+        own.from_model.iter().all(|m| !m),
+        "the actor's batch is D's"
+    );
+    assert!(b2.from_model.iter().any(|m| *m));
+    let (s, a) = (vec1(&own.obs), vec1(&own.actions));
+    let pi = l.act(&s, true).unwrap();
+    b2.actor = Some(Box::new(own));
+    let m = l.update(&b2).unwrap();
+    let q = l.q1(&s, &pi).unwrap();
+    let mean = |x: &mut dyn Iterator<Item = f64>| {
+        let v: Vec<f64> = x.collect();
+        v.iter().sum::<f64>() / v.len() as f64
+    };
+    let lambda = 2.5 / mean(&mut q.iter().map(|v| v.abs() as f64));
+    let q_mean = mean(&mut q.iter().map(|v| *v as f64));
+    let bc = mean(&mut pi.iter().zip(&a).map(|(p, x)| ((p - x) * (p - x)) as f64));
+    for (what, got, want) in [
+        ("λ", m["lambda"], lambda),
+        ("q_pi_data", m["q_pi_data"], q_mean),
+        ("bc_data", m["bc_data"], bc),
+        ("actor_loss", m["actor_loss"], -lambda * q_mean + bc),
+    ] {
+        assert!(
+            (got - want).abs() < 1e-4 * (1.0 + want.abs()),
+            "{what}: logged {got}, recomputed {want}"
+        );
+    }
+    assert!(
+        !m.contains_key("bc_model"),
+        "no buffer row in the actor's batch"
+    );
+    assert!(m.contains_key("q1_model"), "the critics train on D ∪ B");
+    assert_eq!(l.actor_batch(), None, "update 3 steps only the critics");
 }

@@ -35,8 +35,8 @@ type Suffix = fn(&str) -> Option<String>;
 
 /// The axes that make their own column beside the variant, and the column's suffix for a
 /// value (none for a value that is the config's own: the models' rewards, every row
-/// cloned or acted on, BCQ's latent clip).
-const COLUMN_AXES: [(&str, Suffix); 5] = [
+/// cloned or acted on, the actor on the critics' batch, BCQ's latent clip).
+const COLUMN_AXES: [(&str, Suffix); 6] = [
     ("rollout.rewards", |x| {
         (x != "model").then(|| format!("{x} rewards"))
     }),
@@ -47,6 +47,9 @@ const COLUMN_AXES: [(&str, Suffix); 5] = [
     ("learner.td3bc.actor_rows", |x| {
         (x != "all").then(|| format!("actor {x}"))
     }),
+    ("learner.td3bc.actor_batch", |x| {
+        (x != "shared").then(|| format!("actor batch {x}"))
+    }),
     ("cvae.latent_clip", |x| {
         (x != "0.5").then(|| format!("latent clip {x}"))
     }),
@@ -54,7 +57,8 @@ const COLUMN_AXES: [(&str, Suffix); 5] = [
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
 /// config's; each of [`COLUMN_AXES`] adds to it ("cobimo, simulator rewards", "cobimo, real
-/// 0.5", "cobimo, clone data", "cobimo, actor data", "cobimo, latent clip 10.0").
+/// 0.5", "cobimo, clone data", "cobimo, actor data", "cobimo, actor batch data",
+/// "cobimo, latent clip 10.0").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
     if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
         return m;
@@ -454,6 +458,14 @@ mod tests {
             (
                 json!({"variant": "cobimo", "learner.td3bc.actor_rows": "data"}),
                 "cobimo, actor data",
+            ),
+            (
+                json!({"variant": "cobimo", "learner.td3bc.actor_batch": "data"}),
+                "cobimo, actor batch data",
+            ),
+            (
+                json!({"variant": "cobimo", "learner.td3bc.actor_batch": "shared"}),
+                "cobimo",
             ),
             (
                 json!({"variant": "cobimo", "cvae.latent_clip": 10.0}),
