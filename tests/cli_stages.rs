@@ -456,7 +456,9 @@ fn a_learner_seed_varies_the_learner_alone() {
 /// `rollout.rewards = "simulator"` remakes the buffer alone, with the model rollouts'
 /// states and actions unchanged and every reward the point maze's own (0 or 1, where the
 /// models predict values between); `"task"` pays each row the goal test on its own next
-/// state; a task without a simulator is refused before any training.
+/// state; `rollout.successors = "simulator"` gives each row the simulator's step from its
+/// state and action, and is refused without the simulator's rewards; a task without a
+/// simulator is refused before any training.
 #[test]
 fn simulator_rewards_relabel_the_same_rollouts() {
     let dir = tempfile::tempdir().unwrap();
@@ -539,6 +541,66 @@ fn simulator_rewards_relabel_the_same_rollouts() {
             "row {i}"
         );
     }
+
+    let args = |successors: &str, rewards: &str| {
+        let (a, b) = (
+            format!("rollout.successors={successors}"),
+            format!("rollout.rewards={rewards}"),
+        );
+        ["--set".to_string(), a, "--set".into(), b]
+    };
+    let refused = in_store(
+        s,
+        &[
+            &["run", &config][..],
+            &args("simulator", "model").each_ref().map(String::as_str)[..],
+        ]
+        .concat(),
+    );
+    assert!(!refused.status.success());
+    let err = stderr(&refused);
+    assert!(
+        err.contains("rollout.successors = \"simulator\" needs rollout.rewards = \"simulator\"")
+            && !err.contains("buffer: made"),
+        "{err}"
+    );
+    let (succ, err) = run(&args("simulator", "simulator")
+        .each_ref()
+        .map(String::as_str));
+    assert!(
+        err.contains("buffer: made") && err.contains("the simulator's successors on 600 rows"),
+        "{err}"
+    );
+    let resim = &succ["metrics"]["simulator_successors"];
+    assert_eq!(
+        (resim["relabelled"].as_u64(), resim["kept"].as_u64()),
+        (Some(600), Some(0))
+    );
+    let n = buffer(&succ);
+    assert_eq!(n.observations, m.observations);
+    assert_eq!(n.actions, m.actions);
+    assert_eq!(n.rewards, r.rewards, "the same steps pay the same rewards");
+    assert_ne!(n.next_observations, m.next_observations);
+    let mut sim_env = cobimo_env::make("pointmaze-umaze").unwrap();
+    sim_env.reset(Some(0));
+    let od = n.obs_dim();
+    let mut msd = 0.0;
+    for i in 0..n.len() {
+        let state = sim_env.state_of_observation(n.observation(i)).unwrap();
+        sim_env.set_state(&state).unwrap();
+        let step = sim_env.step(n.action(i)).unwrap();
+        assert_eq!(step.observation, n.next_observation(i), "row {i}");
+        msd += (0..od)
+            .map(|j| (m.next_observation(i)[j] as f64 - step.observation[j] as f64).powi(2))
+            .sum::<f64>()
+            / od as f64;
+    }
+    let got = resim["successor_msd"].as_f64().unwrap();
+    assert!(
+        (got - msd / n.len() as f64).abs() < 1e-9 * (1.0 + got),
+        "{got}"
+    );
+    assert!(got > 0.0, "the models' next states are not the simulator's");
 
     // A dataset file of an unknown task: refused before its components are trained.
     let data = dir.path().join("elsewhere.parquet");

@@ -32,6 +32,7 @@ WINDOW = "51k-100k"
 ARMS = [
     "none", "cobimo", "cobimo, simulator rewards", "cobimo, clone data", "cobimo, actor data",
     "cobimo, actor batch data", "cobimo, latent clip 10.0",
+    "cobimo, simulator rewards, simulator successors",
 ]
 
 

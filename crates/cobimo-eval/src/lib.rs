@@ -7,7 +7,8 @@
 //! (D4RL's table, or the native environments' measured ones).
 //!
 //! [`fidelity`] replays model rollouts in the simulator (the rollout-error measurement);
-//! [`relabel`] gives a model buffer the true task's rewards (a study control).
+//! [`relabel`] gives a model buffer the true task's rewards, or the simulator's whole
+//! transitions (study controls).
 //!
 //! ```
 //! let mut policy = |obs: &[f32]| -> Result<Vec<f32>, cobimo_env::EnvError> { Ok(vec![0.0; 2]) };
@@ -19,7 +20,7 @@ pub mod fidelity;
 pub mod relabel;
 
 pub use fidelity::{Fidelity, FidelityError, replay};
-pub use relabel::{Relabelled, simulator_rewards, task_rewards};
+pub use relabel::{Relabelled, Resimulated, simulator_rewards, simulator_successors, task_rewards};
 
 use cobimo_data::RefScores;
 use cobimo_env::{EnvError, make, reference_scores};

@@ -4,7 +4,9 @@
 //! function applied to the row's own (s, a, s′), so the reward belongs to the next state
 //! the critic bootstraps from. A buffer relabelled either way has the model's states and
 //! actions with the true MDP's rewards, which separates what a model's reward errors cost a
-//! learner from what its states cost.
+//! learner from what its states cost. [`simulator_successors`] goes one step further: each
+//! row's next state, reward and termination from the simulator's step, so the buffer's
+//! transitions are true ones from the model's states and the CVAEs' actions.
 
 use cobimo_data::Dataset;
 use cobimo_env::{Env, EnvError};
@@ -39,6 +41,72 @@ pub fn simulator_rewards(env: &mut dyn Env, buffer: &Dataset) -> Result<Relabell
         env.set_state(&state)?;
         Ok(Some(env.step(buffer.action(i))?.reward))
     })
+}
+
+/// What [`simulator_successors`] changed in a buffer.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Resimulated {
+    /// Rows given the simulator's transition.
+    pub relabelled: usize,
+    /// Rows kept as the model made them (an observation the simulator cannot take).
+    pub kept: usize,
+    /// The buffer's and the simulator's mean reward over the relabelled rows.
+    pub mean_reward_before: f64,
+    pub mean_reward_after: f64,
+    /// Over the relabelled rows, the mean of mean_j (s′_j − s̃′_j)² between the model's
+    /// next state s′ and the simulator's s̃′: the models' one-step error on the buffer's
+    /// own states and actions.
+    pub successor_msd: f64,
+    /// Relabelled rows whose terminal flag the simulator's step changed.
+    pub terminals_changed: usize,
+}
+
+/// Gives every row of `buffer` the simulator's transition from its state and action: its
+/// observation set as the simulator's state and its action stepped once, the step's next
+/// observation, reward and termination replacing the model's. The rows keep the model's
+/// states and the CVAEs' actions; rows whose observation the simulator cannot take as a
+/// state keep the model's transition.
+pub fn simulator_successors(
+    env: &mut dyn Env,
+    buffer: &mut Dataset,
+) -> Result<Resimulated, EnvError> {
+    env.reset(Some(0));
+    let od = buffer.meta.obs_dim;
+    let mut out = Resimulated {
+        relabelled: 0,
+        kept: 0,
+        mean_reward_before: 0.0,
+        mean_reward_after: 0.0,
+        successor_msd: 0.0,
+        terminals_changed: 0,
+    };
+    for i in 0..buffer.len() {
+        let Some(state) = env.state_of_observation(buffer.observation(i)) else {
+            out.kept += 1;
+            continue;
+        };
+        env.set_state(&state)?;
+        let step = env.step(buffer.action(i))?;
+        let next = &mut buffer.next_observations[i * od..(i + 1) * od];
+        out.successor_msd += next
+            .iter()
+            .zip(&step.observation)
+            .map(|(m, t)| (*m as f64 - *t as f64).powi(2))
+            .sum::<f64>()
+            / od as f64;
+        next.copy_from_slice(&step.observation);
+        out.mean_reward_before += buffer.rewards[i] as f64;
+        out.mean_reward_after += step.reward as f64;
+        buffer.rewards[i] = step.reward;
+        out.terminals_changed += (buffer.terminals[i] != step.terminated) as usize;
+        buffer.terminals[i] = step.terminated;
+        out.relabelled += 1;
+    }
+    let n = out.relabelled.max(1) as f64;
+    out.mean_reward_before /= n;
+    out.mean_reward_after /= n;
+    out.successor_msd /= n;
+    Ok(out)
 }
 
 /// The task's reward ([`Env::reward_of_transition`]) of every row's own (s, a, s′), in row
@@ -218,5 +286,55 @@ mod tests {
             simulator_rewards(env.as_mut(), &buffer).unwrap().rewards,
             vec![0.0, 1.0]
         );
+    }
+
+    #[test]
+    fn each_row_gets_the_simulators_step_from_its_state_and_action() {
+        let mut buffer = Dataset::empty(cobimo_data::DatasetMeta::new("line", 1, 1, "test"));
+        // (obs, action, model's reward, model's next obs, terminal): the third row's
+        // state the simulator cannot take.
+        for (obs, act, r, next, done) in [
+            (1.0, 0.5, 0.0, 5.0, true),
+            (2.0, -1.0, 4.0, 3.0, false),
+            (-3.0, 1.0, 7.0, -1.0, true),
+        ] {
+            buffer.push(&[obs], &[act], r, &[next], done, false);
+        }
+        let mut env = Line {
+            space: BoxSpace::new(vec![-10.0], vec![10.0]),
+            state: 0.0,
+        };
+        let out = simulator_successors(&mut env, &mut buffer).unwrap();
+        assert_eq!(buffer.next_observations, vec![2.0, 3.0, -1.0]);
+        assert_eq!(buffer.rewards, vec![1.5, 1.0, 7.0]);
+        assert_eq!(buffer.terminals, vec![false, false, true]);
+        assert_eq!(buffer.observations, vec![1.0, 2.0, -3.0]);
+        assert_eq!((out.relabelled, out.kept, out.terminals_changed), (2, 1, 1));
+        assert_eq!((out.mean_reward_before, out.mean_reward_after), (2.0, 1.25));
+        assert_eq!(out.successor_msd, (3.0f64 * 3.0 + 0.0) / 2.0);
+    }
+
+    #[test]
+    fn real_transitions_are_their_own_simulated_successors() {
+        // A dataset collected in the point maze is its simulator's transitions, so the
+        // simulator's step from each row gives back the row, to the rounding of a state
+        // set from its f32 observation.
+        let cfg = cobimo_env::CollectConfig {
+            env: "pointmaze-umaze".into(),
+            policy: cobimo_env::PolicyKind::Controller,
+            noise: 0.5,
+            steps: 3000,
+        };
+        let data = cobimo_env::collect(&cfg, 3).unwrap();
+        let mut env = cobimo_env::make("pointmaze-umaze").unwrap();
+        let mut copy = data.clone();
+        let out = simulator_successors(env.as_mut(), &mut copy).unwrap();
+        assert_eq!((out.kept, out.terminals_changed), (0, 0));
+        assert!(out.successor_msd < 1e-10, "{out:?}");
+        for (a, b) in copy.next_observations.iter().zip(&data.next_observations) {
+            assert!((a - b).abs() < 1e-4, "{a} against {b}");
+        }
+        assert_eq!(copy.rewards, data.rewards);
+        assert_eq!(copy.observations, data.observations);
     }
 }

@@ -7,7 +7,7 @@ use cobimo_cvae::{Cvae, CvaeConfig};
 use cobimo_data::Direction;
 use cobimo_env::{NeverTerminal, Termination};
 use cobimo_models::{Ensemble, EnsembleConfig};
-use cobimo_rollout::{Components, RewardSource, RolloutConfig};
+use cobimo_rollout::{Components, RewardSource, RolloutConfig, SuccessorSource};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -188,10 +188,17 @@ pub fn buffer_from(
             let started = std::time::Instant::now();
             let (mut buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
             let secs = started.elapsed().as_secs_f64();
-            let relabelled = match truth.as_mut() {
-                Some(env) => Some(relabel(rollout.rewards, env.as_mut(), &mut buffer)?),
-                None => None,
-            };
+            let (mut relabelled, mut resimulated) = (None, None);
+            if let Some(env) = truth.as_mut() {
+                match rollout.successors {
+                    SuccessorSource::Model => {
+                        relabelled = Some(relabel(rollout.rewards, env.as_mut(), &mut buffer)?)
+                    }
+                    SuccessorSource::Simulator => {
+                        resimulated = Some(resimulate(env.as_mut(), &mut buffer)?)
+                    }
+                }
+            }
             cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
             tracing::info!(
                 "buffer: {} transitions from {} start states, {:.0} model transitions/s",
@@ -215,6 +222,9 @@ pub fn buffer_from(
                 manifest[format!("{}_rewards", rollout.rewards.name())] =
                     serde_json::to_value(r)?;
             }
+            if let Some(r) = resimulated {
+                manifest["simulator_successors"] = serde_json::to_value(r)?;
+            }
             Ok(manifest)
         })
         .context("making the model buffer")?;
@@ -230,6 +240,11 @@ pub(crate) fn reward_simulator(
     env: &str,
 ) -> anyhow::Result<Option<Box<dyn cobimo_env::Env>>> {
     let source = rollout.rewards.name();
+    anyhow::ensure!(
+        rollout.successors.is_model() || rollout.rewards == RewardSource::Simulator,
+        "rollout.successors = \"simulator\" needs rollout.rewards = \"simulator\" (a true \
+         next state paid the \"{source}\" reward would pay another transition)"
+    );
     if rollout.rewards.is_model() {
         return Ok(None);
     }
@@ -246,6 +261,26 @@ pub(crate) fn reward_simulator(
         );
     }
     Ok(Some(sim))
+}
+
+/// Replaces every row's next state, reward and termination by the simulator's step and
+/// logs how far the next states moved.
+fn resimulate(
+    env: &mut dyn cobimo_env::Env,
+    buffer: &mut cobimo_data::Dataset,
+) -> anyhow::Result<cobimo_eval::Resimulated> {
+    let r = cobimo_eval::simulator_successors(env, buffer)
+        .context("giving the buffer the simulator's successors")?;
+    tracing::info!(
+        "buffer: the simulator's successors on {} rows ({} kept the model's): mean squared next-state error {:.5}, mean reward {:.4} against the model's {:.4}, {} terminal flags changed",
+        r.relabelled,
+        r.kept,
+        r.successor_msd,
+        r.mean_reward_after,
+        r.mean_reward_before,
+        r.terminals_changed
+    );
+    Ok(r)
 }
 
 /// Replaces the buffer's rewards by the true ones `source` names and logs how far they

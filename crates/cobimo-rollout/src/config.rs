@@ -81,6 +81,28 @@ pub enum RewardSource {
     Task,
 }
 
+/// Where a buffer's next states come from.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum SuccessorSource {
+    /// The models' predictions, as the paper's rollouts make them.
+    #[default]
+    Model,
+    /// The simulator's step from each row's state and action: its next state, reward and
+    /// termination replace the row's, so the buffer holds true transitions from the
+    /// models' states and the CVAEs' actions. A study control, like the simulator's
+    /// rewards; it needs `rewards = "simulator"`.
+    Simulator,
+}
+
+impl SuccessorSource {
+    pub fn is_model(&self) -> bool {
+        *self == SuccessorSource::Model
+    }
+}
+
 impl RewardSource {
     pub fn is_model(&self) -> bool {
         *self == RewardSource::Model
@@ -153,6 +175,15 @@ pub struct RolloutConfig {
     #[serde(skip_serializing_if = "RewardSource::is_model")]
     #[schemars(extend("default" = "model"))]
     pub rewards: RewardSource,
+    /// model — the buffer's next states: `model` (the models' predictions, the paper's)
+    /// or `simulator` (the simulator's step from each row's state and action, its next
+    /// state, reward and termination replacing the row's; needs `rewards = "simulator"`;
+    /// rows whose observation the simulator cannot take as a state keep the model's).
+    /// Left out of the buffer's key when `model`, so buffers keep their keys.
+    #[garde(skip)]
+    #[serde(skip_serializing_if = "SuccessorSource::is_model")]
+    #[schemars(extend("default" = "model"))]
+    pub successors: SuccessorSource,
 }
 
 impl Default for RolloutConfig {
@@ -167,6 +198,7 @@ impl Default for RolloutConfig {
             batch_starts: 10_000,
             range_margin: 0.1,
             rewards: RewardSource::Model,
+            successors: SuccessorSource::Model,
         }
     }
 }

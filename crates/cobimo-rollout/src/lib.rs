@@ -4,8 +4,9 @@
 //! 3.2, A.1, A.2; Algorithms 1 and 4), and the model buffer they fill.
 //!
 //! - [`RolloutConfig`] / [`Variant`]: k1, k2, C, N and the ablation (`cobimo`, `bimo`,
-//!   `forward-only`, `backward-only`) as one field; [`RewardSource`]: the models' rewards
-//!   or, as a study control, the simulator's.
+//!   `forward-only`, `backward-only`) as one field; [`RewardSource`] and
+//!   [`SuccessorSource`]: the models' rewards and next states or, as study controls, the
+//!   simulator's.
 //! - [`rollout`](mod@rollout): start states from D; C candidates per direction advance as one batch per
 //!   step; each is scored by its reconstruction error under the other direction's model;
 //!   the best per direction are joined at s0. Forward candidates stop at terminal states;
@@ -29,7 +30,9 @@ pub mod policy_rollout;
 pub mod rollout;
 pub mod stats;
 
-pub use config::{RewardSource, RolloutConfig, Variant, buffer_bytes, check_buffer_fits};
+pub use config::{
+    RewardSource, RolloutConfig, SuccessorSource, Variant, buffer_bytes, check_buffer_fits,
+};
 pub use error::{Result, RolloutError};
 pub use penalty::{PenalisedModel, bellman_spread, elite_next_states, mopo_uncertainty};
 pub use policy_rollout::{ActFn, policy_rollouts};

@@ -36,9 +36,12 @@ type Suffix = fn(&str) -> Option<String>;
 /// The axes that make their own column beside the variant, and the column's suffix for a
 /// value (none for a value that is the config's own: the models' rewards, every row
 /// cloned or acted on, the actor on the critics' batch, BCQ's latent clip).
-const COLUMN_AXES: [(&str, Suffix); 6] = [
+const COLUMN_AXES: [(&str, Suffix); 7] = [
     ("rollout.rewards", |x| {
         (x != "model").then(|| format!("{x} rewards"))
+    }),
+    ("rollout.successors", |x| {
+        (x != "model").then(|| format!("{x} successors"))
     }),
     ("learner.real_ratio", |x| Some(format!("real {x}"))),
     ("learner.td3bc.clone_rows", |x| {
@@ -56,7 +59,8 @@ const COLUMN_AXES: [(&str, Suffix); 6] = [
 ];
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
-/// config's; each of [`COLUMN_AXES`] adds to it ("cobimo, simulator rewards", "cobimo, real
+/// config's; each of [`COLUMN_AXES`] adds to it ("cobimo, simulator rewards", "cobimo,
+/// simulator rewards, simulator successors", "cobimo, real
 /// 0.5", "cobimo, clone data", "cobimo, actor data", "cobimo, actor batch data",
 /// "cobimo, latent clip 10.0").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
@@ -458,6 +462,14 @@ mod tests {
             (
                 json!({"variant": "cobimo", "learner.td3bc.actor_rows": "data"}),
                 "cobimo, actor data",
+            ),
+            (
+                json!({"variant": "cobimo", "rollout.rewards": "simulator", "rollout.successors": "simulator"}),
+                "cobimo, simulator rewards, simulator successors",
+            ),
+            (
+                json!({"variant": "cobimo", "rollout.successors": "model"}),
+                "cobimo",
             ),
             (
                 json!({"variant": "cobimo", "learner.td3bc.actor_batch": "data"}),
