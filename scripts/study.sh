@@ -16,12 +16,16 @@ bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
-  actor-data; do
-  # The last three grids' other ten points are values.toml's runs (their headers say so);
-  # the scripts below read those runs' metrics from the store.
-  case "$s" in clone-data | latent-wide | actor-data)
+  actor-data actor-batch sim-successors; do
+  # The last five grids' other points are values.toml's runs (actor-batch's also
+  # actor-data's; their headers say so); the scripts below read those runs' metrics from
+  # the store.
+  case "$s" in clone-data | latent-wide | actor-data | sim-successors)
     mkdir -p "$out/$s"
     [ -e "$out/$s/results.jsonl" ] || cp "$out/values/results.jsonl" "$out/$s/" ;;
+  actor-batch)
+    mkdir -p "$out/$s"
+    [ -e "$out/$s/results.jsonl" ] || cp "$out/actor-data/results.jsonl" "$out/$s/" ;;
   esac
   "$bin" --store "$store" sweep "experiments/study/$s.toml" --jobs 2 --results "$out/$s" || true
   # budget-why.toml's pairs in its hypotheses' direction (H6c, H6d).
@@ -31,6 +35,10 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
   [ "$s" = clone-data ] && extra=(--compare 'cobimo, clone data' COBiMO)       # H8a
   [ "$s" = latent-wide ] && extra=(--compare 'cobimo, latent clip 10.0' COBiMO)  # H9a
   [ "$s" = actor-data ] && extra=(--compare 'cobimo, actor data' COBiMO)       # H10a
+  [ "$s" = actor-batch ] && extra=(--compare 'cobimo, actor batch data' COBiMO \
+    --compare 'cobimo, actor batch data' 'cobimo, actor data')                   # H11a, H11c
+  [ "$s" = sim-successors ] && extra=(--compare \
+    'cobimo, simulator rewards, simulator successors' 'cobimo, simulator rewards') # H12b
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s" \
     ${extra[@]+"${extra[@]}"}
 done
@@ -55,7 +63,7 @@ for s in budget-why budget-iql-5 values; do
 done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
-for s in clone-data latent-wide actor-data; do  # H8a-H8b, H9a-H9c, H10a-H10b
+for s in clone-data latent-wide actor-data actor-batch sim-successors; do  # H8-H12
   python3 experiments/study/curves.py "$out/$s" "$store" > "$out/$s/curves.md"
   python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done

@@ -9,11 +9,10 @@ the mean over the seeds both have and its 95 % percentile bootstrap interval (st
 Reads RESULTS_DIR/results.parquet (the arm and seed of each run: its variant with its
 reward source and real fraction, as diagnostics.py labels them; one task per sweep) and
 each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl, else its policy's in STORE (its
-`eval_score` lines). Prints Markdown.
+`eval_score` lines; a run in neither is left out and named on stderr). Prints Markdown.
 Needs pyarrow (`cargo xtask setup` installs it).
 """
 
-import json
 import statistics
 import sys
 from collections import defaultdict
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from diagnostics import label_of, metrics_path
+from diagnostics import label_of, read_metrics
 from stream import bootstrap
 
 
@@ -35,14 +34,14 @@ def main():
     for row in sorted(rows, key=lambda r: r["seed"]):
         if row["status"] != "ok":
             continue
-        variant = label_of(row)
+        variant, lines = label_of(row), read_metrics(out, row, store)
+        if lines is None:
+            continue
         if variant not in order:
             order.append(variant)
-        with open(metrics_path(out, row, store)) as f:
-            for line in f:
-                m = json.loads(line)
-                if m.get("eval_score") is not None:
-                    scores[(variant, m["step"])][row["seed"]] = m["eval_score"]
+        for m in lines:
+            if m.get("eval_score") is not None:
+                scores[(variant, m["step"])][row["seed"]] = m["eval_score"]
     steps = sorted({s for (_, s) in scores})
     print("| variant | " + " | ".join(f"step {s}" for s in steps) + " |")
     print("| --- |" + " --- |" * len(steps))

@@ -109,6 +109,19 @@ def metrics_path(out, r, store=None):
     return path
 
 
+def read_metrics(out, r, store=None):
+    """A run's learner metrics lines (metrics_path's), or None where neither its results
+    folder nor STORE holds them (a run kept from another grid's log whose policy is in
+    another store); each such run is named on stderr."""
+    path = metrics_path(out, r, store)
+    if not path.exists():
+        print(f"left out: run {r['run_id']} ({label_of(r)}, seed {r['seed']}): no metrics "
+              f"at {path}", file=sys.stderr)
+        return None
+    with open(path) as f:
+        return [json.loads(line) for line in f]
+
+
 def label_of(r, mix=True):
     """A run's variant with the settings that make their own report column (its buffer's
     alone without `mix`: the learner's real fraction and the rows its actor covers do not

@@ -4,7 +4,8 @@
     python3 experiments/study/values.py RESULTS_DIR [STORE]
 
 Reads RESULTS_DIR/results.parquet (each run's arm, as diagnostics.py labels it, and seed)
-and each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl, else its policy's in STORE:
+and each run's RESULTS_DIR/runs/<run_id>/metrics.jsonl, else its policy's in STORE (a run
+in neither is left out and named on stderr):
 TD3+BC's `q_pi_data`, `q_pi_model` (Q1(s, pi(s)) on the batch's D rows and B rows), `q1_*`
 (Q1(s, a)) and `bc_*` (mean (pi(s) - a)^2), logged every 1000 updates on that update's
 batch. A run's
@@ -15,7 +16,6 @@ rule).
 Needs pyarrow (`cargo xtask setup` installs it).
 """
 
-import json
 import statistics
 import sys
 from collections import defaultdict
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from diagnostics import label_of, metrics_path
+from diagnostics import label_of, read_metrics
 from paired import describe
 
 METRICS = ["q_pi_data", "q_pi_model", "q1_data", "q1_model", "bc_data", "bc_model"]
@@ -49,8 +49,9 @@ def main():
     for r in pq.read_table(out / "results.parquet").to_pylist():
         if r["status"] != "ok":
             continue
-        with open(metrics_path(out, r, store)) as f:
-            lines[(label_of(r), r["seed"])] = [json.loads(l) for l in f]
+        run = read_metrics(out, r, store)
+        if run is not None:
+            lines[(label_of(r), r["seed"])] = run
     arms = [a for a in ARMS if any(k[0] == a for k in lines)]
     seeds = sorted({s for (_, s) in lines})
 
