@@ -112,6 +112,7 @@ impl LoadedComponents {
     pub fn borrow(&self) -> Components<'_> {
         Components {
             forward_model: &self.forward_model,
+            forward_steps: None,
             backward_model: &self.backward_model,
             forward_policy: &self.forward_policy,
             backward_policy: &self.backward_policy,
@@ -180,11 +181,13 @@ pub fn buffer_from(
     cobimo_rollout::check_buffer_fits(rollout, rows, meta.obs_dim, meta.act_dim)
         .map_err(anyhow::Error::msg)?;
     let mut truth = reward_simulator(rollout, &meta.env)?;
+    let simulator = forward_simulator(rollout, &meta.env)?;
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
             let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
             let loaded = parts.load(&ds, &dev)?;
-            let comps = loaded.borrow();
+            let mut comps = loaded.borrow();
+            comps.forward_steps = simulator.as_ref().map(|s| s as &dyn cobimo_rollout::Dynamics);
             let started = std::time::Instant::now();
             let (mut buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
             let secs = started.elapsed().as_secs_f64();
@@ -245,6 +248,11 @@ pub(crate) fn reward_simulator(
         "rollout.successors = \"simulator\" needs rollout.rewards = \"simulator\" (a true \
          next state paid the \"{source}\" reward would pay another transition)"
     );
+    anyhow::ensure!(
+        rollout.forward_dynamics.is_model() || rollout.rewards == RewardSource::Simulator,
+        "rollout.forward_dynamics = \"simulator\" needs rollout.rewards = \"simulator\" (the \
+         backward half would keep the models' rewards)"
+    );
     if rollout.rewards.is_model() {
         return Ok(None);
     }
@@ -261,6 +269,28 @@ pub(crate) fn reward_simulator(
         );
     }
     Ok(Some(sim))
+}
+
+/// The simulator that steps the forward candidates (`rollout.forward_dynamics =
+/// "simulator"`), refused before any rollout where the task's observations do not
+/// determine its state; none for the forward model.
+pub(crate) fn forward_simulator(
+    rollout: &RolloutConfig,
+    env: &str,
+) -> anyhow::Result<Option<cobimo_rollout::SimulatorSteps>> {
+    if rollout.forward_dynamics.is_model() {
+        return Ok(None);
+    }
+    let mut sim = cobimo_env::make(env).with_context(|| {
+        format!("rollout.forward_dynamics = \"simulator\" needs the dataset's environment '{env}'")
+    })?;
+    let obs = sim.reset(Some(0));
+    anyhow::ensure!(
+        sim.state_of_observation(&obs).is_some(),
+        "rollout.forward_dynamics = \"simulator\": '{env}' has observations that do not \
+         determine its state"
+    );
+    Ok(Some(cobimo_rollout::SimulatorSteps::new(sim)))
 }
 
 /// Replaces every row's next state, reward and termination by the simulator's step and

@@ -318,7 +318,7 @@ fn resolved_method(cfg: &RunConfig) -> anyhow::Result<Option<Resolved>> {
 }
 
 /// What can be known wrong once the dataset is there, before hours of training: a buffer
-/// this machine cannot hold, simulator rewards asked of a task without a simulator, an
+/// this machine cannot hold, simulator rewards or steps asked of a task without a simulator, an
 /// evaluation environment of other dimensions than the data.
 fn preflight(cfg: &RunConfig, dataset: &Artifact) -> anyhow::Result<()> {
     let (meta, rows) = cobimo_data::read_parquet_meta(&dataset.path(DATASET_FILE))?;
@@ -326,6 +326,7 @@ fn preflight(cfg: &RunConfig, dataset: &Artifact) -> anyhow::Result<()> {
         cobimo_rollout::check_buffer_fits(&cfg.rollout, rows, meta.obs_dim, meta.act_dim)
             .map_err(anyhow::Error::msg)?;
         crate::buffer::reward_simulator(&cfg.rollout, &meta.env)?;
+        crate::buffer::forward_simulator(&cfg.rollout, &meta.env)?;
     }
     check_env_dims(&meta.env, meta.obs_dim, meta.act_dim)
 }

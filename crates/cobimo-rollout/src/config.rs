@@ -97,6 +97,29 @@ pub enum SuccessorSource {
     Simulator,
 }
 
+/// What steps the forward candidates.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ForwardDynamics {
+    /// The forward ensemble, as the paper's rollouts do.
+    #[default]
+    Model,
+    /// The simulator, from the state each observation stands for: the forward half of the
+    /// buffer is then whole true rollouts from D's states with the forward CVAE's actions,
+    /// each next state the next row's state. The backward half, and the forward model's
+    /// scoring of backward candidates, stay the models'. A study control; it needs
+    /// `rewards = "simulator"`, so that both halves carry true rewards.
+    Simulator,
+}
+
+impl ForwardDynamics {
+    pub fn is_model(&self) -> bool {
+        *self == ForwardDynamics::Model
+    }
+}
+
 impl SuccessorSource {
     pub fn is_model(&self) -> bool {
         *self == SuccessorSource::Model
@@ -184,6 +207,15 @@ pub struct RolloutConfig {
     #[serde(skip_serializing_if = "SuccessorSource::is_model")]
     #[schemars(extend("default" = "model"))]
     pub successors: SuccessorSource,
+    /// model — what steps the forward candidates: `model` (the forward ensemble, the
+    /// paper's) or `simulator` (the dataset's environment from the state each observation
+    /// stands for; needs `rewards = "simulator"` and a task whose observations determine
+    /// its state; the `member` column holds −1 on those rows). Left out of the buffer's key
+    /// when `model`, so buffers keep their keys.
+    #[garde(skip)]
+    #[serde(skip_serializing_if = "ForwardDynamics::is_model")]
+    #[schemars(extend("default" = "model"))]
+    pub forward_dynamics: ForwardDynamics,
 }
 
 impl Default for RolloutConfig {
@@ -199,6 +231,7 @@ impl Default for RolloutConfig {
             range_margin: 0.1,
             rewards: RewardSource::Model,
             successors: SuccessorSource::Model,
+            forward_dynamics: ForwardDynamics::Model,
         }
     }
 }

@@ -15,6 +15,9 @@ pub enum RolloutError {
     /// Policy-rollout settings that cannot run (no starts, no steps, no data).
     #[error("{0}")]
     Settings(String),
+    /// The simulator standing in for the forward model could not take a step.
+    #[error("rollout.forward_dynamics = \"simulator\": {0}")]
+    Simulator(String),
     #[error("invalid config: {0}")]
     Invalid(#[from] cobimo_check::Invalid),
     /// Every candidate of batch after batch of rollouts was rejected (non-finite, out of

@@ -41,7 +41,13 @@ impl Policy for cobimo_cvae::Cvae {
 
 /// The four learned components and the environment's termination rule.
 pub struct Components<'a> {
+    /// Steps the forward candidates (unless `forward_steps` does) and scores the backward
+    /// ones.
     pub forward_model: &'a dyn Dynamics,
+    /// What steps the forward candidates instead of `forward_model`, where something does
+    /// (a study control: [`SimulatorSteps`](crate::SimulatorSteps)); the forward model
+    /// still scores the backward candidates.
+    pub forward_steps: Option<&'a dyn Dynamics>,
     pub backward_model: &'a dyn Dynamics,
     pub forward_policy: &'a dyn Policy,
     pub backward_policy: &'a dyn Policy,
@@ -316,7 +322,7 @@ pub fn rollout(
             }
             let (model, policy, other) = if forward {
                 (
-                    comps.forward_model,
+                    comps.forward_steps.unwrap_or(comps.forward_model),
                     comps.forward_policy,
                     comps.backward_model,
                 )

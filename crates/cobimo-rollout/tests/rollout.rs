@@ -101,6 +101,7 @@ fn run(
 ) -> (Dataset, cobimo_rollout::RolloutStats) {
     let comps = Components {
         forward_model: fm,
+        forward_steps: None,
         backward_model: bm,
         forward_policy: &Fixed(true),
         backward_policy: &Fixed(false),
@@ -395,6 +396,7 @@ fn invalid_backward_states_are_never_written() {
     // nothing, which is an error that says how the candidates ended.
     let comps = Components {
         forward_model: &Shift(1.0),
+        forward_steps: None,
         backward_model: &Shift(f32::NAN),
         forward_policy: &Fixed(true),
         backward_policy: &Fixed(false),
@@ -467,6 +469,7 @@ fn same_seed_same_buffer_bytes() {
                 forward: true,
                 noise: 0.5,
             },
+            forward_steps: None,
             backward_model: &Linear {
                 forward: false,
                 noise: 0.0,

@@ -329,6 +329,7 @@ impl BenchOptions {
             let bp = Cvae::train(&ds, Direction::Backward, &cfg, 4, dev)?;
             let comps = cobimo_rollout::Components {
                 forward_model: &fm,
+                forward_steps: None,
                 backward_model: &bm,
                 forward_policy: &fp,
                 backward_policy: &bp,
