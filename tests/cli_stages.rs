@@ -457,8 +457,9 @@ fn a_learner_seed_varies_the_learner_alone() {
 /// states and actions unchanged and every reward the point maze's own (0 or 1, where the
 /// models predict values between); `"task"` pays each row the goal test on its own next
 /// state; `rollout.successors = "simulator"` gives each row the simulator's step from its
-/// state and action, and is refused without the simulator's rewards; a task without a
-/// simulator is refused before any training.
+/// state and action, and is refused without the simulator's rewards, as is
+/// `rollout.forward_dynamics = "simulator"`, which steps the forward candidates in the
+/// simulator; a task without a simulator is refused before any training.
 #[test]
 fn simulator_rewards_relabel_the_same_rollouts() {
     let dir = tempfile::tempdir().unwrap();
@@ -601,6 +602,60 @@ fn simulator_rewards_relabel_the_same_rollouts() {
         "{got}"
     );
     assert!(got > 0.0, "the models' next states are not the simulator's");
+
+    // The simulator stepping the forward candidates: refused without its rewards; with
+    // them, each forward row is the simulator's step and the next forward row starts where
+    // it ended, while the backward rows stay the models'.
+    let refused = in_store(
+        s,
+        &[
+            "run",
+            &config,
+            "--set",
+            "rollout.forward_dynamics=simulator",
+        ],
+    );
+    assert!(!refused.status.success());
+    let err = stderr(&refused);
+    assert!(
+        err.contains(
+            "rollout.forward_dynamics = \"simulator\" needs rollout.rewards = \"simulator\""
+        ) && !err.contains("buffer: made"),
+        "{err}"
+    );
+    let (fwd, err) = run(&[
+        "--set",
+        "rollout.forward_dynamics=simulator",
+        "--set",
+        "rollout.rewards=simulator",
+    ]);
+    assert!(err.contains("buffer: made"), "{err}");
+    let f = buffer(&fwd);
+    let column = |name: &str| match &f.extra[name] {
+        cobimo_data::Column::I64(v) => v.clone(),
+        other => panic!("{name}: {other:?}"),
+    };
+    let (offset, member, trajectory) = (column("offset"), column("member"), column("trajectory"));
+    let forward_rows = offset.iter().filter(|&&o| o >= 0).count();
+    assert!(forward_rows > 0 && forward_rows < f.len(), "{forward_rows}");
+    for i in 0..f.len() {
+        if offset[i] < 0 {
+            assert!(
+                member[i] >= 0,
+                "row {i}: a backward row is an ensemble member's"
+            );
+            continue;
+        }
+        let state = sim_env.state_of_observation(f.observation(i)).unwrap();
+        sim_env.set_state(&state).unwrap();
+        let step = sim_env.step(f.action(i)).unwrap();
+        assert_eq!(step.observation, f.next_observation(i), "row {i}");
+        assert_eq!(step.reward, f.rewards[i], "row {i}");
+        assert_eq!(member[i], -1, "row {i}");
+        if i + 1 < f.len() && trajectory[i + 1] == trajectory[i] {
+            assert_eq!(f.next_observation(i), f.observation(i + 1), "row {i}");
+        }
+    }
 
     // A dataset file of an unknown task: refused before its components are trained.
     let data = dir.path().join("elsewhere.parquet");

@@ -131,6 +131,8 @@ def label_of(r, mix=True):
         label += f", {r['axis.rollout.rewards']} rewards"
     if r.get("axis.rollout.successors") not in (None, "-", "model"):
         label += f", {r['axis.rollout.successors']} successors"
+    if r.get("axis.rollout.forward_dynamics") not in (None, "-", "model"):
+        label += f", {r['axis.rollout.forward_dynamics']} forward dynamics"
     if mix and r.get("axis.learner.real_ratio") not in (None, "-"):
         label += f", real {r['axis.learner.real_ratio']}"
     if mix and r.get("axis.learner.td3bc.clone_rows") not in (None, "-", "all"):

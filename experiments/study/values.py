@@ -33,6 +33,7 @@ ARMS = [
     "none", "cobimo", "cobimo, simulator rewards", "cobimo, clone data", "cobimo, actor data",
     "cobimo, actor batch data", "cobimo, latent clip 10.0",
     "cobimo, simulator rewards, simulator successors",
+    "cobimo, simulator rewards, simulator forward dynamics",
 ]
 
 

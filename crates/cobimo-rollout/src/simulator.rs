@@ -48,10 +48,11 @@ impl Dynamics for SimulatorSteps {
                     "its observations do not determine its state (observation {s:?})"
                 ))
             })?;
-            let simulate = |env: &mut Box<dyn Env>| -> std::result::Result<_, cobimo_env::EnvError> {
-                env.set_state(&state)?;
-                env.step(a)
-            };
+            let simulate =
+                |env: &mut Box<dyn Env>| -> std::result::Result<_, cobimo_env::EnvError> {
+                    env.set_state(&state)?;
+                    env.step(a)
+                };
             let step = simulate(&mut env).map_err(|e| RolloutError::Simulator(e.to_string()))?;
             out.states.extend_from_slice(&step.observation);
             out.rewards.push(step.reward);

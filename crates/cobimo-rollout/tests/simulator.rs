@@ -90,7 +90,10 @@ fn the_forward_half_is_the_simulators_rollouts_and_the_backward_half_the_models(
     };
     let (buf, stats) = rollout(&ds, &comps, &cfg, 11).unwrap();
     assert_eq!(buf.len(), 140);
-    assert_eq!(stats.forward.transitions, 80, "20 trajectories of 4 forward steps");
+    assert_eq!(
+        stats.forward.transitions, 80,
+        "20 trajectories of 4 forward steps"
+    );
     let (off, member, traj) = (
         i64s(&buf, "offset"),
         i64s(&buf, "member"),

@@ -36,12 +36,15 @@ type Suffix = fn(&str) -> Option<String>;
 /// The axes that make their own column beside the variant, and the column's suffix for a
 /// value (none for a value that is the config's own: the models' rewards, every row
 /// cloned or acted on, the actor on the critics' batch, BCQ's latent clip).
-const COLUMN_AXES: [(&str, Suffix); 7] = [
+const COLUMN_AXES: [(&str, Suffix); 8] = [
     ("rollout.rewards", |x| {
         (x != "model").then(|| format!("{x} rewards"))
     }),
     ("rollout.successors", |x| {
         (x != "model").then(|| format!("{x} successors"))
+    }),
+    ("rollout.forward_dynamics", |x| {
+        (x != "model").then(|| format!("{x} forward dynamics"))
     }),
     ("learner.real_ratio", |x| Some(format!("real {x}"))),
     ("learner.td3bc.clone_rows", |x| {
@@ -60,7 +63,8 @@ const COLUMN_AXES: [(&str, Suffix); 7] = [
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
 /// config's; each of [`COLUMN_AXES`] adds to it ("cobimo, simulator rewards", "cobimo,
-/// simulator rewards, simulator successors", "cobimo, real
+/// simulator rewards, simulator successors", "cobimo, simulator rewards, simulator forward
+/// dynamics", "cobimo, real
 /// 0.5", "cobimo, clone data", "cobimo, actor data", "cobimo, actor batch data",
 /// "cobimo, latent clip 10.0").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
@@ -469,6 +473,14 @@ mod tests {
             ),
             (
                 json!({"variant": "cobimo", "rollout.successors": "model"}),
+                "cobimo",
+            ),
+            (
+                json!({"variant": "cobimo", "rollout.rewards": "simulator", "rollout.forward_dynamics": "simulator"}),
+                "cobimo, simulator rewards, simulator forward dynamics",
+            ),
+            (
+                json!({"variant": "cobimo", "rollout.forward_dynamics": "model"}),
                 "cobimo",
             ),
             (
