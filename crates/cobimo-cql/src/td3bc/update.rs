@@ -1,294 +1,17 @@
-//! TD3+BC (Fujimoto & Gu 2021): TD3's twin critics, target policy smoothing and delayed
-//! deterministic actor, with the actor's loss −λ·Q1(s, π(s)) + mean (π(s) − a)², where
-//! λ = α / mean |Q1(s, π(s))| (held constant in the gradient). Defaults are the authors'
-//! code (`TD3_BC.py` and `main.py`): α = 2.5, policy noise 0.2·m clipped at 0.5·m, actor
-//! and targets every 2 updates, τ = 0.005, γ = 0.99, 256-256 ReLU networks, lr 3e-4,
-//! batch 256, states standardised with the training data's mean and std + 1e-3.
-//!
-//! On the CPU an update runs as host passes (the crate's host module): the targets without
-//! gradients, both critics as one training pass, and the actor's loss through the frozen
-//! critic differentiated by hand; elsewhere through candle's autograd.
+//! One TD3+BC update: as host passes on the CPU (the critics' pass, then the actor's loss
+//! through the frozen critic differentiated by hand), elsewhere through candle's autograd.
 
-use candle_core::{Device, Tensor};
-use cobimo_check::{Validate, rule};
-use cobimo_nn::host_mlp::{Tape, on_pool, with_host_slices};
-use cobimo_nn::{Activation, Adam, Mlp, Normalizer};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use candle_core::Tensor;
+use cobimo_nn::host_mlp::with_host_slices;
 
+use super::{Tapes, Td3Bc};
 use crate::error::Result;
 use crate::host::{
-    HostBatch, cat_rows, critic_step, host_path, host_values, member_grads, not_host, outputs,
-    target_min,
+    HostBatch, cat_rows, critic_step, host_values, member_grads, not_host, outputs, target_min,
 };
-use crate::learner::{
-    Algo, LearnerCore, LearnerState, Metrics, OfflineLearner, core_field, insert_by_origin,
-    resolve_max_action, rows_of,
-};
-use crate::nets::{
-    TwinCritic, host_net, mlp_params, mlp_sizes, resolve_state_norm, scalar, sizes, standardise,
-};
+use crate::learner::{Metrics, insert_by_origin};
+use crate::nets::{TwinCritic, host_net, mlp_params, mlp_sizes, scalar};
 use crate::sampler::Batch;
-
-/// The rows of a batch that a term of TD3+BC's actor loss covers.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
-)]
-#[serde(rename_all = "kebab-case")]
-pub enum BatchRows {
-    /// Every row (TD3+BC's own loss).
-    #[default]
-    All,
-    /// Only the rows from D, none of a model buffer's (ablations of the study).
-    Data,
-}
-
-impl BatchRows {
-    fn is_all(&self) -> bool {
-        *self == BatchRows::All
-    }
-
-    /// Per row of `batch`: whether these rows include it.
-    fn mask(self, batch: &Batch) -> Vec<bool> {
-        match self {
-            BatchRows::All => vec![true; batch.from_model.len()],
-            BatchRows::Data => batch.from_model.iter().map(|m| !m).collect(),
-        }
-    }
-}
-
-/// The batch TD3+BC's actor step trains on.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, schemars::JsonSchema,
-)]
-#[serde(rename_all = "kebab-case")]
-pub enum ActorBatch {
-    /// The critics' batch (TD3+BC's own).
-    #[default]
-    Shared,
-    /// A batch of its own, `batch_size` rows of D alone drawn at each actor step, so the
-    /// actor sees what it sees on D alone (ablations of the study).
-    Data,
-}
-
-impl ActorBatch {
-    fn is_shared(&self) -> bool {
-        *self == ActorBatch::Shared
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, schemars::JsonSchema, Validate)]
-#[serde(deny_unknown_fields, default)]
-pub struct Td3BcConfig {
-    /// [256, 256] — actor and critic hidden layers (TD3+BC).
-    #[garde(custom(rule::not_empty), inner(custom(rule::at_least(1))))]
-    pub hidden: Vec<usize>,
-    /// 3e-4 — the actor's learning rate (TD3+BC).
-    #[garde(custom(rule::positive))]
-    pub actor_lr: f64,
-    /// 3e-4 — the critics' learning rate (TD3+BC).
-    #[garde(custom(rule::positive))]
-    pub critic_lr: f64,
-    /// 2.5 — the weight α of the Q term against behaviour cloning (TD3+BC).
-    #[garde(custom(rule::non_negative))]
-    pub alpha: f64,
-    /// 0.99 (TD3+BC).
-    #[garde(custom(rule::fraction))]
-    pub gamma: f64,
-    /// 0.005 — Polyak rate of every target network (TD3+BC).
-    #[garde(custom(rule::fraction))]
-    pub tau: f64,
-    /// 0.2 — σ of the target policy's smoothing noise, as a fraction of the action bound
-    /// (TD3+BC).
-    #[garde(custom(rule::non_negative))]
-    pub policy_noise: f64,
-    /// 0.5 — the smoothing noise is clipped to ±this fraction of the action bound (TD3+BC).
-    #[garde(custom(rule::non_negative))]
-    pub noise_clip: f64,
-    /// 2 — the actor and the targets are updated every this many critic updates (TD3+BC).
-    #[garde(custom(rule::at_least(1)))]
-    pub policy_freq: u64,
-    /// 256 (TD3+BC).
-    #[garde(custom(rule::at_least(1)))]
-    pub batch_size: usize,
-    /// all — the rows the cloning term covers: all (TD3+BC) or data (D's rows only, none
-    /// of a model buffer's). Left out of the config's JSON at its default, so keys made
-    /// before it existed stay as they were.
-    #[serde(skip_serializing_if = "BatchRows::is_all")]
-    #[garde(skip)]
-    pub clone_rows: BatchRows,
-    /// all — the rows the whole actor loss covers (its Q term, λ and cloning term): all
-    /// (TD3+BC) or data (D's rows only, so a model buffer reaches the actor only through
-    /// the critic it trains). Left out of the config's JSON at its default, so keys made
-    /// before it existed stay as they were.
-    #[serde(skip_serializing_if = "BatchRows::is_all")]
-    #[garde(skip)]
-    pub actor_rows: BatchRows,
-    /// shared — the batch the actor step trains on: shared (the critics' batch, TD3+BC)
-    /// or data (`batch_size` rows of its own from D alone, drawn from the learner's
-    /// generator after the critics' batch, so a model buffer reaches the actor only
-    /// through the critic and the actor's batch is D alone's). `clone_rows` and
-    /// `actor_rows` then apply to that batch. Left out of the config's JSON at its
-    /// default, so keys made before it existed stay as they were.
-    #[serde(skip_serializing_if = "ActorBatch::is_shared")]
-    #[garde(skip)]
-    pub actor_batch: ActorBatch,
-    /// true — standardise states by the training data's mean and std (TD3+BC's
-    /// `normalize`).
-    #[garde(skip)]
-    pub normalize_states: bool,
-    /// The standardisation itself; `cobimo learn` fills it in from D ∪ B (std + 1e-3,
-    /// as TD3+BC) when `normalize_states` is on and none is given.
-    #[garde(skip)]
-    pub state_norm: Option<Normalizer>,
-    /// Action bounds m (actions in [−m, m]); none means 1 per dimension.
-    #[garde(inner(inner(custom(rule::positive))))]
-    pub max_action: Option<Vec<f32>>,
-    /// Tests only: update through candle's autograd on the CPU too, to check the host
-    /// passes against it. Never serialised, so never in a key.
-    #[serde(skip)]
-    #[garde(skip)]
-    pub autograd: bool,
-}
-
-impl Default for Td3BcConfig {
-    fn default() -> Self {
-        Td3BcConfig {
-            hidden: vec![256, 256],
-            actor_lr: 3e-4,
-            critic_lr: 3e-4,
-            alpha: 2.5,
-            gamma: 0.99,
-            tau: 0.005,
-            policy_noise: 0.2,
-            noise_clip: 0.5,
-            policy_freq: 2,
-            batch_size: 256,
-            clone_rows: BatchRows::All,
-            actor_rows: BatchRows::All,
-            actor_batch: ActorBatch::Shared,
-            normalize_states: true,
-            state_norm: None,
-            max_action: None,
-            autograd: false,
-        }
-    }
-}
-
-/// The deterministic actor π(s) = m·tanh(f(s)) (TD3's).
-#[derive(Debug, Clone)]
-pub(crate) struct TanhActor {
-    pub net: Mlp,
-    pub max_action: Tensor,
-}
-
-impl TanhActor {
-    pub fn new(
-        rng: &mut ChaCha8Rng,
-        obs_dim: usize,
-        act_dim: usize,
-        hidden: &[usize],
-        max_action: &[f32],
-        device: &Device,
-    ) -> Result<Self> {
-        Ok(TanhActor {
-            net: Mlp::new(
-                rng,
-                &sizes(obs_dim, hidden, act_dim),
-                Activation::Relu,
-                device,
-            )?,
-            max_action: Tensor::from_slice(max_action, act_dim, device)?,
-        })
-    }
-
-    pub fn forward(&self, s: &Tensor) -> Result<Tensor> {
-        Ok(self
-            .net
-            .forward(s)?
-            .tanh()?
-            .broadcast_mul(&self.max_action)?)
-    }
-}
-
-pub struct Td3Bc {
-    pub config: Td3BcConfig,
-    core: LearnerCore,
-    max_action: Vec<f32>,
-    norm: Option<Normalizer>,
-    actor: TanhActor,
-    actor_target: Mlp,
-    critic: TwinCritic,
-    actor_opt: Adam,
-    critic_opt: Adam,
-    /// The host passes' buffers, kept between updates.
-    tapes: Tapes,
-}
-
-#[derive(Default)]
-struct Tapes {
-    target: Tape,
-    critic: Tape,
-    actor: Tape,
-}
-
-impl Td3Bc {
-    pub fn new(
-        obs_dim: usize,
-        act_dim: usize,
-        config: &Td3BcConfig,
-        seed: u64,
-        device: &Device,
-    ) -> Result<Td3Bc> {
-        let max_action = resolve_max_action(&config.max_action, act_dim)?;
-        let norm = resolve_state_norm(config.normalize_states, &config.state_norm, obs_dim)?;
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        // The authors' order: actor, its target copy, then the critics and theirs.
-        let actor = TanhActor::new(
-            &mut rng,
-            obs_dim,
-            act_dim,
-            &config.hidden,
-            &max_action,
-            device,
-        )?;
-        let actor_target = actor.net.deep_copy()?;
-        let critic = TwinCritic::new(&mut rng, obs_dim, act_dim, &config.hidden, device)?;
-        Ok(Td3Bc {
-            actor_opt: Adam::new(actor.net.vars(), config.actor_lr)?,
-            critic_opt: Adam::new(critic.vars(), config.critic_lr)?,
-            config: config.clone(),
-            core: LearnerCore::new(
-                Algo::Td3Bc,
-                obs_dim,
-                act_dim,
-                config.batch_size,
-                rng,
-                device,
-            ),
-            max_action,
-            norm,
-            actor,
-            actor_target,
-            critic,
-            tapes: Tapes::default(),
-        })
-    }
-
-    fn normalise(&self, s: &Tensor) -> Result<Tensor> {
-        standardise(&self.norm, s)
-    }
-
-    /// Q1(s, a) of the current critic for raw (unstandardised) states, one value per
-    /// row (tests).
-    pub fn q1(&self, obs: &[f32], actions: &[f32]) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.core.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
-        let a = Tensor::from_slice(actions, (rows, self.core.act_dim), &self.core.device)?;
-        Ok(TwinCritic::value(&self.critic.q[0], &self.normalise(&s)?, &a)?.to_vec1()?)
-    }
-}
 
 /// TD3+BC's actor loss for Q1(s, π(s)) `[B]` and π(s), a `[B, ad]`: −λ·mean Q + mean
 /// (π(s) − a)² with λ = α / mean |Q| held constant. Returns (loss, λ).
@@ -344,7 +67,7 @@ fn bc_per_row(pi: &[f32], a: &[f32], ad: usize) -> Vec<f32> {
 impl Td3Bc {
     /// The update of [`OfflineLearner::update`] on host buffers: the same arithmetic as the
     /// tensor path, in the same order, drawing the same noise.
-    fn update_host(&mut self, batch: &Batch) -> Result<Metrics> {
+    pub(super) fn update_host(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = self.config.clone();
         let (b, od, ad) = (batch.rewards.dims1()?, self.core.obs_dim, self.core.act_dim);
         let hb = HostBatch::new(
@@ -524,7 +247,7 @@ impl Td3Bc {
     }
 
     /// The update through candle's autograd (devices other than the CPU).
-    fn update_tensors(&mut self, batch: &Batch) -> Result<Metrics> {
+    pub(super) fn update_tensors(&mut self, batch: &Batch) -> Result<Metrics> {
         let cfg = &self.config;
         let b = batch.rewards.dims1()?;
         let ad = self.core.act_dim;
@@ -595,65 +318,5 @@ impl Td3Bc {
         }
         metrics.insert("model_fraction".into(), batch.model_fraction());
         Ok(metrics)
-    }
-}
-
-impl OfflineLearner for Td3Bc {
-    core_field!();
-
-    fn config_value(&self) -> serde_json::Value {
-        let mut c = self.config.clone();
-        c.max_action = Some(self.max_action.clone());
-        c.state_norm = self.norm.clone();
-        serde_json::to_value(c).expect("serialisable")
-    }
-
-    /// TD3+BC's `train` step: the critics every update; the actor and all targets every
-    /// `policy_freq`-th (the authors count updates from 1).
-    fn update(&mut self, batch: &Batch) -> Result<Metrics> {
-        if host_path(&self.core.device) && !self.config.autograd {
-            on_pool(|| self.update_host(batch))
-        } else {
-            self.update_tensors(batch)
-        }
-    }
-
-    /// `batch_size` rows of D where `actor_batch` is data and the next update steps the
-    /// actor.
-    fn actor_batch(&self) -> Option<usize> {
-        let actor_step = (self.core.steps + 1).is_multiple_of(self.config.policy_freq.max(1));
-        (!self.config.actor_batch.is_shared() && actor_step).then_some(self.config.batch_size)
-    }
-
-    /// π(s); TD3+BC evaluates without exploration noise, so a sample is the same action.
-    fn act(&mut self, obs: &[f32], _deterministic: bool) -> Result<Vec<f32>> {
-        let rows = rows_of(obs, self.core.obs_dim)?;
-        let s = Tensor::from_slice(obs, (rows, self.core.obs_dim), &self.core.device)?;
-        let a = self.actor.forward(&self.normalise(&s)?)?;
-        Ok(a.flatten_all()?.to_vec1()?)
-    }
-
-    fn acting_graph(&self) -> Result<Option<crate::acting::ActingGraph>> {
-        Ok(Some(crate::acting::ActingGraph::from_mlp(
-            &self.actor.net,
-            self.core.act_dim,
-            self.norm.clone(),
-            &self.max_action,
-        )?))
-    }
-
-    fn state(&mut self) -> LearnerState<'_> {
-        let mut params = self.actor.net.named_vars("actor");
-        params.extend(self.actor_target.named_vars("actor_target"));
-        params.extend(self.critic.named_vars());
-        LearnerState {
-            params,
-            optimisers: vec![
-                ("actor", &mut self.actor_opt),
-                ("critic", &mut self.critic_opt),
-            ],
-            rng: &mut self.core.rng,
-            steps: &mut self.core.steps,
-        }
     }
 }
