@@ -227,17 +227,22 @@ mod tests {
         assert_eq!(out.mean_abs_change, (1.5 + 3.0) / 2.0);
     }
 
-    #[test]
-    fn real_transitions_keep_their_rewards() {
-        // A dataset collected in the point maze is its own simulator's transitions, so the
-        // simulator gives back every reward it recorded (the goal's 1s among them).
+    /// 3000 rows of the U-maze under D4RL's controller with its action noise.
+    fn umaze_data() -> Dataset {
         let cfg = cobimo_env::CollectConfig {
             env: "pointmaze-umaze".into(),
             policy: cobimo_env::PolicyKind::Controller,
             noise: 0.5,
             steps: 3000,
         };
-        let data = cobimo_env::collect(&cfg, 3).unwrap();
+        cobimo_env::collect(&cfg, 3).unwrap()
+    }
+
+    #[test]
+    fn real_transitions_keep_their_rewards() {
+        // A dataset collected in the point maze is its own simulator's transitions, so the
+        // simulator gives back every reward it recorded (the goal's 1s among them).
+        let data = umaze_data();
         assert!(data.rewards.contains(&1.0));
         let mut env = cobimo_env::make("pointmaze-umaze").unwrap();
         let out = simulator_rewards(env.as_mut(), &data).unwrap();
@@ -319,13 +324,7 @@ mod tests {
         // A dataset collected in the point maze is its simulator's transitions, so the
         // simulator's step from each row gives back the row, to the rounding of a state
         // set from its f32 observation.
-        let cfg = cobimo_env::CollectConfig {
-            env: "pointmaze-umaze".into(),
-            policy: cobimo_env::PolicyKind::Controller,
-            noise: 0.5,
-            steps: 3000,
-        };
-        let data = cobimo_env::collect(&cfg, 3).unwrap();
+        let data = umaze_data();
         let mut env = cobimo_env::make("pointmaze-umaze").unwrap();
         let mut copy = data.clone();
         let out = simulator_successors(env.as_mut(), &mut copy).unwrap();
