@@ -101,9 +101,14 @@ def task_against_simulator(store, rows, task):
 
 def metrics_path(out, r, store=None):
     """A run's learner metrics: its folder in the results RESULTS_DIR/runs/<run_id>/, else
-    its policy's in STORE (as `cobimo report` reads them, for runs a sweep kept from
-    another grid's log)."""
+    the same run's folder in another results folder beside it (a run id names its whole
+    config, so a grid that kept another grid's runs finds their committed metrics there),
+    else its policy's in STORE (as `cobimo report` reads them)."""
     path = Path(out) / "runs" / r["run_id"] / "metrics.jsonl"
+    if not path.exists():
+        elsewhere = sorted(Path(out).parent.glob(f"*/runs/{r['run_id']}/metrics.jsonl"))
+        if elsewhere:
+            return elsewhere[0]
     if not path.exists() and store is not None and r.get("key.policy"):
         path = Path(store) / "policy" / r["key.policy"] / "metrics.jsonl"
     return path
