@@ -215,6 +215,75 @@ fn a_sweep_shares_components_records_results_and_reports() {
         "one seed per cell: {md}"
     );
 
+    // A grid that names that folder in `reuse` runs none of the points it shares: a dry
+    // run counts them and writes nothing; the sweep records them in its own folder.
+    let reusing = dir.path().join("reusing.toml");
+    std::fs::write(
+        &reusing,
+        format!(
+            "reuse = [{:?}]\n{}",
+            out,
+            std::fs::read_to_string(&first_seed).unwrap()
+        ),
+    )
+    .unwrap();
+    let out2 = dir.path().join("reusing");
+    let sweep_into = |grid: &Path, results: &Path, extra: &[&str]| {
+        let mut a = vec![
+            "--store",
+            store.to_str().unwrap(),
+            "sweep",
+            grid.to_str().unwrap(),
+            "--results",
+            results.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        cobimo(&a)
+    };
+    let o = sweep_into(&reusing, &out2, &["--dry-run"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let err = stderr(&o);
+    assert!(
+        err.contains("4 runs of this grid kept from its reuse folders")
+            && err.contains("4 already complete, 0 to run"),
+        "{err}"
+    );
+    assert!(!out2.join("results.jsonl").exists());
+    let o = sweep_into(&reusing, &out2, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ids = |d: &Path| -> std::collections::BTreeSet<String> {
+        std::fs::read_to_string(d.join("results.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str::<Value>(l).unwrap()["run_id"].to_string())
+            .collect()
+    };
+    let (mine, theirs) = (ids(&out2), ids(&out));
+    assert_eq!(mine.len(), 4);
+    assert!(mine.is_subset(&theirs), "{mine:?} of {theirs:?}");
+    let o = sweep_into(&reusing, &out2, &[]);
+    assert!(
+        !stderr(&o).contains("kept from its reuse folders")
+            && stderr(&o).contains("4 already complete, 0 to run"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(ids(&out2), mine, "recorded once");
+    // A reuse folder without results fails before anything runs, naming the field.
+    let nowhere = dir.path().join("nowhere.toml");
+    std::fs::write(
+        &nowhere,
+        format!(
+            "reuse = [\"no-such-results\"]\n{}",
+            std::fs::read_to_string(&first_seed).unwrap()
+        ),
+    )
+    .unwrap();
+    assert_clean_failure(
+        &sweep_into(&nowhere, &out2, &[]),
+        &["reuse", "no-such-results"],
+    );
+
     // A bad axis fails before anything runs, naming the field.
     std::fs::write(
         &sweep,

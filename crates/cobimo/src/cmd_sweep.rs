@@ -7,8 +7,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use cobimo_pipeline::sweep::{
-    RunPoint, RunResult, RunStatus, label, load_sweep, local, pending, read_results, slurm,
-    sweep_dir, write_table,
+    RunPoint, RunResult, RunStatus, adopt, label, load_sweep, local, pending, read_results,
+    reusable, slurm, sweep_dir, write_table,
 };
 use serde_json::json;
 
@@ -115,7 +115,23 @@ impl SweepCmd {
             }
             return Ok(ExitCode::SUCCESS);
         }
-        let (done, todo) = pending(points, &dir, self.jobs)?;
+        // Runs of this grid finished in a `reuse` folder are recorded here first (a dry run
+        // only counts them).
+        let kept = reusable(points, &dir, &sweep.reuse)?;
+        if !kept.is_empty() {
+            eprintln!(
+                "sweep: {} runs of this grid kept from its reuse folders",
+                kept.len()
+            );
+        }
+        if !self.dry_run {
+            adopt(&dir, &kept)?;
+        }
+        let (mut done, mut todo) = pending(points, &dir, self.jobs)?;
+        for r in &kept {
+            todo.retain(|p| p.run_id != r.run_id);
+            done.insert(r.run_id.clone());
+        }
         let how = match self.backend {
             Backend::Local => format!("{} at a time", self.jobs.max(1)),
             Backend::Slurm => "as a Slurm job array".to_string(),

@@ -15,6 +15,7 @@
 //! seed = [0, 1, 2]
 //! variant = ["cobimo", "bimo", "forward-only", "backward-only", "none"]
 //! "rollout.k1" = [1, 5]
+//! # reuse = ["../other-grid-results"]  # results folders whose shared points are done
 //! ```
 //!
 //! `seed` sets the run seed; `variant` sets `rollout.variant`, or with `none` trains the
@@ -52,6 +53,11 @@ pub struct SweepFile {
     /// comparisons need not be one full cross product.
     #[serde(default)]
     pub also: Vec<BTreeMap<String, Vec<toml::Value>>>,
+    /// Results folders of other grids (relative to the sweep file) whose finished runs of
+    /// this grid's points count as done here: before anything runs they are recorded in
+    /// this grid's folder, so grids that share points run them once.
+    #[serde(default)]
+    pub reuse: Vec<PathBuf>,
 }
 
 /// One point of the grid.
@@ -89,6 +95,8 @@ pub struct Sweep {
     pub file: SweepFile,
     /// The base run config, resolved against the sweep file's folder.
     pub base: PathBuf,
+    /// The `reuse` folders, resolved against the sweep file's folder.
+    pub reuse: Vec<PathBuf>,
     pub points: Vec<RunPoint>,
 }
 
@@ -97,13 +105,68 @@ pub struct Sweep {
 pub fn load_sweep(path: &Path) -> anyhow::Result<Sweep> {
     let (file, base) = read_sweep(path)?;
     let points = expand(&file, &base)?;
+    let folder = path.parent().unwrap_or(Path::new("."));
+    let reuse: Vec<PathBuf> = file.reuse.iter().map(|d| folder.join(d)).collect();
+    for d in &reuse {
+        if !d.join("results.jsonl").is_file() && !d.join("results.d").is_dir() {
+            bail!(
+                "{}: reuse: '{}' holds no results (no results.jsonl or results.d/)",
+                path.display(),
+                d.display()
+            );
+        }
+    }
     for p in &points {
         let args = run_args(&file, p);
         let (sets, seed) = split_args(&args);
         load_config(&base, &sets, seed)
             .with_context(|| format!("run {} ({})", p.run_id, label(&p.axes)))?;
     }
-    Ok(Sweep { file, base, points })
+    Ok(Sweep {
+        file,
+        base,
+        reuse,
+        points,
+    })
+}
+
+/// The finished runs of `points` that a `reuse` folder holds and `dir` lacks, in the
+/// order they were found; [`adopt`] records them.
+pub fn reusable(
+    points: &[RunPoint],
+    dir: &Path,
+    reuse: &[PathBuf],
+) -> anyhow::Result<Vec<RunResult>> {
+    let ids: BTreeSet<&str> = points.iter().map(|p| p.run_id.as_str()).collect();
+    let mut have: BTreeSet<String> = read_results(dir)?
+        .into_iter()
+        .filter(|r| r.status == RunStatus::Ok)
+        .map(|r| r.run_id)
+        .collect();
+    let mut found = Vec::new();
+    for other in reuse.iter().filter(|d| !same_folder(d, dir)) {
+        for r in read_results(other).with_context(|| format!("reuse: {}", other.display()))? {
+            if r.status == RunStatus::Ok
+                && ids.contains(r.run_id.as_str())
+                && have.insert(r.run_id.clone())
+            {
+                found.push(r);
+            }
+        }
+    }
+    Ok(found)
+}
+
+/// Records `runs` (from [`reusable`]) in `dir`, as if they had run there.
+pub fn adopt(dir: &Path, runs: &[RunResult]) -> anyhow::Result<()> {
+    runs.iter().try_for_each(|r| results::record(dir, r))
+}
+
+fn same_folder(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => false,
+    }
 }
 
 /// The runs of `points` recorded as done in `dir`, and the rest in the order to run them
