@@ -16,11 +16,11 @@ bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
-  actor-data actor-batch sim-successors; do
-  # The last five grids' other points are values.toml's runs (actor-batch's also
+  actor-data actor-batch sim-successors forward-sim; do
+  # The last six grids' other points are values.toml's runs (actor-batch's also
   # actor-data's; their headers say so); the scripts below read those runs' metrics from
   # the store.
-  case "$s" in clone-data | latent-wide | actor-data | sim-successors)
+  case "$s" in clone-data | latent-wide | actor-data | sim-successors | forward-sim)
     mkdir -p "$out/$s"
     [ -e "$out/$s/results.jsonl" ] || cp "$out/values/results.jsonl" "$out/$s/" ;;
   actor-batch)
@@ -39,6 +39,9 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
     --compare 'cobimo, actor batch data' 'cobimo, actor data')                   # H11a, H11c
   [ "$s" = sim-successors ] && extra=(--compare \
     'cobimo, simulator rewards, simulator successors' 'cobimo, simulator rewards') # H12b
+  [ "$s" = forward-sim ] && extra=(--compare \
+    'cobimo, simulator rewards, simulator forward dynamics' 'cobimo, simulator rewards' \
+    --compare 'cobimo, simulator rewards, simulator forward dynamics' none)     # H13b, H13a
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s" \
     ${extra[@]+"${extra[@]}"}
 done
@@ -63,7 +66,7 @@ for s in budget-why budget-iql-5 values; do
 done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
-for s in clone-data latent-wide actor-data actor-batch sim-successors; do  # H8-H12
+for s in clone-data latent-wide actor-data actor-batch sim-successors forward-sim; do  # H8-H13
   python3 experiments/study/curves.py "$out/$s" "$store" > "$out/$s/curves.md"
   python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done
