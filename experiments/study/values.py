@@ -34,6 +34,7 @@ ARMS = [
     "cobimo, actor batch data", "cobimo, latent clip 10.0",
     "cobimo, simulator rewards, simulator successors",
     "cobimo, simulator rewards, simulator forward dynamics",
+    "forward-only, simulator rewards", "forward-only, simulator rewards, simulator forward dynamics",
 ]
 
 
