@@ -82,6 +82,15 @@ pub trait Env: Send {
         let _ = obs;
         None
     }
+    /// One step with `action` from the state `obs` stands for ([`Env::state_of_observation`]
+    /// set as the simulator's state); None where the observation does not determine it.
+    fn step_from_observation(&mut self, obs: &[f32], action: &[f32]) -> Result<Option<Step>> {
+        let Some(state) = self.state_of_observation(obs) else {
+            return Ok(None);
+        };
+        self.set_state(&state)?;
+        self.step(action).map(Some)
+    }
     fn termination(&self) -> Box<dyn Termination>;
     /// The task's reward for the transition (s, a, s′) as a function of observations, where
     /// they determine it (a point maze pays the goal test on s′; the pendulum its cost at s

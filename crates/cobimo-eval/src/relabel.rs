@@ -35,11 +35,9 @@ pub struct Relabelled {
 pub fn simulator_rewards(env: &mut dyn Env, buffer: &Dataset) -> Result<Relabelled, EnvError> {
     env.reset(Some(0));
     relabel(buffer, |i| {
-        let Some(state) = env.state_of_observation(buffer.observation(i)) else {
-            return Ok(None);
-        };
-        env.set_state(&state)?;
-        Ok(Some(env.step(buffer.action(i))?.reward))
+        Ok(env
+            .step_from_observation(buffer.observation(i), buffer.action(i))?
+            .map(|step| step.reward))
     })
 }
 
@@ -81,12 +79,10 @@ pub fn simulator_successors(
         terminals_changed: 0,
     };
     for i in 0..buffer.len() {
-        let Some(state) = env.state_of_observation(buffer.observation(i)) else {
+        let Some(step) = env.step_from_observation(buffer.observation(i), buffer.action(i))? else {
             out.kept += 1;
             continue;
         };
-        env.set_state(&state)?;
-        let step = env.step(buffer.action(i))?;
         let next = &mut buffer.next_observations[i * od..(i + 1) * od];
         out.successor_msd += next
             .iter()

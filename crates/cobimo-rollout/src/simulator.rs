@@ -43,17 +43,14 @@ impl Dynamics for SimulatorSteps {
             members: vec![SIMULATOR_MEMBER; rows],
         };
         for (s, a) in states.chunks_exact(od).zip(actions.chunks_exact(ad)) {
-            let state = env.state_of_observation(s).ok_or_else(|| {
-                RolloutError::Simulator(format!(
-                    "its observations do not determine its state (observation {s:?})"
-                ))
-            })?;
-            let simulate =
-                |env: &mut Box<dyn Env>| -> std::result::Result<_, cobimo_env::EnvError> {
-                    env.set_state(&state)?;
-                    env.step(a)
-                };
-            let step = simulate(&mut env).map_err(|e| RolloutError::Simulator(e.to_string()))?;
+            let step = env
+                .step_from_observation(s, a)
+                .map_err(|e| RolloutError::Simulator(e.to_string()))?
+                .ok_or_else(|| {
+                    RolloutError::Simulator(format!(
+                        "its observations do not determine its state (observation {s:?})"
+                    ))
+                })?;
             out.states.extend_from_slice(&step.observation);
             out.rewards.push(step.reward);
         }
