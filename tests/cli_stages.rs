@@ -459,7 +459,9 @@ fn a_learner_seed_varies_the_learner_alone() {
 /// state; `rollout.successors = "simulator"` gives each row the simulator's step from its
 /// state and action, and is refused without the simulator's rewards, as is
 /// `rollout.forward_dynamics = "simulator"`, which steps the forward candidates in the
-/// simulator; a task without a simulator is refused before any training.
+/// simulator; `rollout.source = "data"` fills the buffer with the dataset's own rows and
+/// refuses the fields that would replace them; a task without a simulator is refused
+/// before any training.
 #[test]
 fn simulator_rewards_relabel_the_same_rollouts() {
     let dir = tempfile::tempdir().unwrap();
@@ -655,6 +657,48 @@ fn simulator_rewards_relabel_the_same_rollouts() {
         if i + 1 < f.len() && trajectory[i + 1] == trajectory[i] {
             assert_eq!(f.next_observation(i), f.observation(i + 1), "row {i}");
         }
+    }
+
+    // D's own rows as the buffer: each row is the dataset's row at its origin + offset,
+    // with D's reward; the fields that would replace D's rows are refused.
+    let refused = in_store(
+        s,
+        &[
+            "run",
+            &config,
+            "--set",
+            "rollout.source=data",
+            "--set",
+            "rollout.rewards=simulator",
+        ],
+    );
+    assert_clean_failure(&refused, &["rollout.source", "leave rewards"]);
+    let (own, err) = run(&["--set", "rollout.source=data"]);
+    assert!(err.contains("buffer: made"), "{err}");
+    let lines = std::fs::read_to_string(dir.path().join("stages.jsonl")).unwrap();
+    let data_key = lines
+        .lines()
+        .map(|l| serde_json::from_str::<Value>(l).unwrap())
+        .find(|l| l["stage"] == "dataset")
+        .unwrap()["key"]
+        .as_str()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let d = st.get(&data_key).unwrap().unwrap();
+    let d = cobimo_data::read_parquet(&d.path("data.parquet")).unwrap();
+    let o = buffer(&own);
+    assert_eq!(o.len(), m.len(), "the buffer is as large as the rollouts'");
+    let (offset, origin) = match (&o.extra["offset"], &o.extra["origin"]) {
+        (cobimo_data::Column::I64(a), cobimo_data::Column::I64(b)) => (a.clone(), b.clone()),
+        other => panic!("{other:?}"),
+    };
+    for i in 0..o.len() {
+        let row = (origin[i] + offset[i]) as usize;
+        assert_eq!(o.observation(i), d.observation(row), "row {i}");
+        assert_eq!(o.action(i), d.action(row), "row {i}");
+        assert_eq!(o.next_observation(i), d.next_observation(row), "row {i}");
+        assert_eq!(o.rewards[i], d.rewards[row], "row {i}");
     }
 
     // A dataset file of an unknown task: refused before its components are trained.

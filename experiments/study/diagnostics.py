@@ -132,6 +132,8 @@ def label_of(r, mix=True):
     alone without `mix`: the learner's real fraction and the rows its actor covers do not
     change the buffer)."""
     label = r.get("axis.variant") or "?"
+    if r.get("axis.rollout.source") not in (None, "-", "rollouts"):
+        label += f", {r['axis.rollout.source']} rows"
     if r.get("axis.rollout.rewards") not in (None, "-", "model"):
         label += f", {r['axis.rollout.rewards']} rewards"
     if r.get("axis.rollout.successors") not in (None, "-", "model"):

@@ -194,6 +194,17 @@ impl Dataset {
         &self.next_observations[row * d..(row + 1) * d]
     }
 
+    /// Whether row `row`'s trajectory runs on into the next row: it is not the last row,
+    /// not terminal, not a timeout, the `episode` column (where present) does not change,
+    /// and its next observation is the next row's observation.
+    pub fn continues(&self, row: usize) -> bool {
+        row + 1 < self.len()
+            && !self.terminals[row]
+            && !self.timeouts[row]
+            && self.episode.as_ref().is_none_or(|e| e[row] == e[row + 1])
+            && self.next_observation(row) == self.observation(row + 1)
+    }
+
     /// Checks that every column has `len()` rows of the right width, that dimensions are
     /// positive and that every float is finite. Errors name the field and the first bad row.
     pub fn validate(&self) -> Result<()> {

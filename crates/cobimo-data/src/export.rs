@@ -40,12 +40,7 @@ pub fn episode_ranges(ds: &Dataset) -> Vec<std::ops::Range<usize>> {
     let mut ranges = Vec::new();
     let mut start = 0;
     for i in 0..n {
-        let last = i + 1 == n
-            || ds.terminals[i]
-            || ds.timeouts[i]
-            || ds.episode.as_ref().is_some_and(|e| e[i] != e[i + 1])
-            || ds.next_observation(i) != ds.observation(i + 1);
-        if last {
+        if !ds.continues(i) {
             ranges.push(start..i + 1);
             start = i + 1;
         }

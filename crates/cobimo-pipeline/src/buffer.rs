@@ -7,7 +7,7 @@ use cobimo_cvae::{Cvae, CvaeConfig};
 use cobimo_data::Direction;
 use cobimo_env::{NeverTerminal, Termination};
 use cobimo_models::{Ensemble, EnsembleConfig};
-use cobimo_rollout::{Components, RewardSource, RolloutConfig, SuccessorSource};
+use cobimo_rollout::{BufferSource, Components, RewardSource, RolloutConfig, SuccessorSource};
 use cobimo_store::{Artifact, Spec, Store, derive_seed};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
@@ -189,7 +189,10 @@ pub fn buffer_from(
             let mut comps = loaded.borrow();
             comps.forward_steps = simulator.as_ref().map(|s| s as &dyn cobimo_rollout::Dynamics);
             let started = std::time::Instant::now();
-            let (mut buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
+            let (mut buffer, stats) = match rollout.source {
+                BufferSource::Rollouts => cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?,
+                BufferSource::Data => cobimo_rollout::data_rows(&ds, rollout, rseed)?,
+            };
             let secs = started.elapsed().as_secs_f64();
             let (mut relabelled, mut resimulated) = (None, None);
             if let Some(env) = truth.as_mut() {

@@ -254,6 +254,8 @@ pub fn measure_fidelity(
                 candidates: cands,
                 size: Some(opts.starts * (k1 + k2)),
                 batch_starts: opts.starts,
+                // Fidelity measures the components' rollouts, whatever fills the buffer.
+                source: cobimo_rollout::BufferSource::Rollouts,
                 ..cfg.rollout.clone()
             };
             // A kind the models cannot extend from these starts has no trajectory to

@@ -114,6 +114,59 @@ pub enum ForwardDynamics {
     Simulator,
 }
 
+/// What fills the buffer.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize, schemars::JsonSchema,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum BufferSource {
+    /// The components' rollouts (Algorithm 4), as the paper makes the buffer.
+    #[default]
+    Rollouts,
+    /// D's own rows: from each start state, drawn as the rollouts draw them, the k2 rows
+    /// before it and the k1 rows from it along D's own trajectory (as far as the variant
+    /// uses each direction and the trajectory runs). What forward rollouts in the
+    /// simulator would make with D's logged actions in place of the CVAEs': a study
+    /// control for what the CVAEs' actions cost, with true dynamics, rewards and
+    /// terminations, and for what more rows of D's own kind do to the learner.
+    Data,
+}
+
+impl BufferSource {
+    pub fn is_rollouts(&self) -> bool {
+        *self == BufferSource::Rollouts
+    }
+}
+
+/// D's own rows keep their own rewards and next states: the fields that would replace
+/// them stay at their defaults with `source = "data"`.
+fn data_keeps_its_own(
+    cfg: &RolloutConfig,
+) -> impl FnOnce(&BufferSource, &()) -> garde::Result + '_ {
+    move |source, _| {
+        if source.is_rollouts() {
+            return Ok(());
+        }
+        let replaced: Vec<&str> = [
+            ("rewards", cfg.rewards.is_model()),
+            ("successors", cfg.successors.is_model()),
+            ("forward_dynamics", cfg.forward_dynamics.is_model()),
+        ]
+        .into_iter()
+        .filter(|(_, default)| !default)
+        .map(|(name, _)| name)
+        .collect();
+        if replaced.is_empty() {
+            Ok(())
+        } else {
+            Err(garde::Error::new(format!(
+                "source = \"data\" keeps D's own rewards and next states; leave {} at \"model\"",
+                replaced.join(", ")
+            )))
+        }
+    }
+}
+
 impl ForwardDynamics {
     pub fn is_model(&self) -> bool {
         *self == ForwardDynamics::Model
@@ -216,6 +269,16 @@ pub struct RolloutConfig {
     #[serde(skip_serializing_if = "ForwardDynamics::is_model")]
     #[schemars(extend("default" = "model"))]
     pub forward_dynamics: ForwardDynamics,
+    /// rollouts — what fills the buffer: `rollouts` (the components' rollouts, the
+    /// paper's) or `data` (D's own rows around each start state: k2 before it and k1 from
+    /// it along D's trajectory, as far as the variant uses each direction; a study
+    /// control; `rewards`, `successors` and `forward_dynamics` stay at `model`; the
+    /// components are still trained and named in the buffer's key). Left out of the
+    /// buffer's key when `rollouts`, so buffers keep their keys.
+    #[garde(custom(data_keeps_its_own(self)))]
+    #[serde(skip_serializing_if = "BufferSource::is_rollouts")]
+    #[schemars(extend("default" = "rollouts"))]
+    pub source: BufferSource,
 }
 
 impl Default for RolloutConfig {
@@ -232,6 +295,7 @@ impl Default for RolloutConfig {
             rewards: RewardSource::Model,
             successors: SuccessorSource::Model,
             forward_dynamics: ForwardDynamics::Model,
+            source: BufferSource::Rollouts,
         }
     }
 }

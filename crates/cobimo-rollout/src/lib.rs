@@ -7,7 +7,8 @@
 //!   `forward-only`, `backward-only`) as one field; [`RewardSource`] and
 //!   [`SuccessorSource`]: the models' rewards and next states or, as study controls, the
 //!   simulator's; [`ForwardDynamics`]: the forward ensemble or, as a study control, the
-//!   simulator ([`SimulatorSteps`]) stepping the forward candidates.
+//!   simulator ([`SimulatorSteps`]) stepping the forward candidates; [`BufferSource`]:
+//!   the rollouts or, as a study control, D's own rows around each start ([`replay`]).
 //! - [`rollout`](mod@rollout): start states from D; C candidates per direction advance as one batch per
 //!   step; each is scored by its reconstruction error under the other direction's model;
 //!   the best per direction are joined at s0. Forward candidates stop at terminal states;
@@ -28,17 +29,19 @@ pub mod config;
 pub mod error;
 pub mod penalty;
 pub mod policy_rollout;
+pub mod replay;
 pub mod rollout;
 pub mod simulator;
 pub mod stats;
 
 pub use config::{
-    ForwardDynamics, RewardSource, RolloutConfig, SuccessorSource, Variant, buffer_bytes,
-    check_buffer_fits,
+    BufferSource, ForwardDynamics, RewardSource, RolloutConfig, SuccessorSource, Variant,
+    buffer_bytes, check_buffer_fits,
 };
 pub use error::{Result, RolloutError};
 pub use penalty::{PenalisedModel, bellman_spread, elite_next_states, mopo_uncertainty};
 pub use policy_rollout::{ActFn, policy_rollouts};
+pub use replay::data_rows;
 pub use rollout::{Components, Dynamics, MAX_EMPTY_BATCHES, Policy, rollout, select};
 pub use simulator::{SIMULATOR_MEMBER, SimulatorSteps};
 pub use stats::{DirectionStats, Endings, RolloutStats};

@@ -36,7 +36,10 @@ type Suffix = fn(&str) -> Option<String>;
 /// The axes that make their own column beside the variant, and the column's suffix for a
 /// value (none for a value that is the config's own: the models' rewards, every row
 /// cloned or acted on, the actor on the critics' batch, BCQ's latent clip).
-const COLUMN_AXES: [(&str, Suffix); 8] = [
+const COLUMN_AXES: [(&str, Suffix); 9] = [
+    ("rollout.source", |x| {
+        (x != "rollouts").then(|| format!("{x} rows"))
+    }),
     ("rollout.rewards", |x| {
         (x != "model").then(|| format!("{x} rewards"))
     }),
@@ -62,11 +65,10 @@ const COLUMN_AXES: [(&str, Suffix); 8] = [
 ];
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
-/// config's; each of [`COLUMN_AXES`] adds to it ("cobimo, simulator rewards", "cobimo,
-/// simulator rewards, simulator successors", "cobimo, simulator rewards, simulator forward
-/// dynamics", "cobimo, real
-/// 0.5", "cobimo, clone data", "cobimo, actor data", "cobimo, actor batch data",
-/// "cobimo, latent clip 10.0").
+/// config's; each of [`COLUMN_AXES`] adds to it ("forward-only, data rows", "cobimo,
+/// simulator rewards", "cobimo, simulator rewards, simulator successors", "cobimo,
+/// simulator rewards, simulator forward dynamics", "cobimo, real 0.5", "cobimo, clone
+/// data", "cobimo, actor data", "cobimo, actor batch data", "cobimo, latent clip 10.0").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
     if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
         return m;
@@ -497,6 +499,14 @@ mod tests {
             ),
             (
                 json!({"variant": "cobimo", "cvae.latent_clip": 0.5}),
+                "cobimo",
+            ),
+            (
+                json!({"variant": "forward-only", "rollout.source": "data"}),
+                "forward-only, data rows",
+            ),
+            (
+                json!({"variant": "cobimo", "rollout.source": "rollouts"}),
                 "cobimo",
             ),
         ];
