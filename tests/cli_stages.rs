@@ -673,8 +673,11 @@ fn simulator_rewards_relabel_the_same_rollouts() {
         ],
     );
     assert_clean_failure(&refused, &["rollout.source", "leave rewards"]);
-    let (own, err) = run(&["--set", "rollout.source=data"]);
+    let (own, err) = run(&["--set", "rollout.source=data", "--set", "seed=5"]);
     assert!(err.contains("buffer: made"), "{err}");
+    for stage in ["dynamics", "cvae"] {
+        assert!(!err.contains(&format!("{stage}: ")), "no {stage} is needed: {err}");
+    }
     let lines = std::fs::read_to_string(dir.path().join("stages.jsonl")).unwrap();
     let data_key = lines
         .lines()

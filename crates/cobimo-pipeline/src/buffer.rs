@@ -142,7 +142,8 @@ pub fn buffer_spec(
     Ok(spec)
 }
 
-/// Trains or fetches the four components of `dataset` and makes (or fetches) the buffer.
+/// Trains or fetches the four components of `dataset` and makes (or fetches) the buffer;
+/// a buffer of D's own rows (`rollout.source = "data"`) needs no component.
 pub fn make_buffer(
     store: &Store,
     dataset: &Artifact,
@@ -150,11 +151,73 @@ pub fn make_buffer(
     seed: u64,
     device: &str,
 ) -> anyhow::Result<Artifact> {
+    if job.rollout.source == BufferSource::Data {
+        return data_buffer(store, dataset, &job.rollout, seed);
+    }
     let parts = component_artifacts(store, dataset, job, seed, device)?;
     buffer_from(store, dataset, &parts, &job.rollout, seed, device)
 }
 
-/// The buffer of `dataset` from its four components, made or fetched.
+/// The spec of a buffer of D's own rows: the rollout config, its derived seed and the
+/// dataset, no component.
+pub fn data_buffer_spec(
+    rollout: &RolloutConfig,
+    seed: u64,
+    dataset: cobimo_store::Key,
+) -> anyhow::Result<Spec> {
+    Ok(Spec::new(
+        ArtifactKind::Buffer.as_str(),
+        BUFFER_SCHEMA,
+        &json!({ "rollout": rollout }),
+        derive_seed(seed, seed_label::ROLLOUT),
+    )?
+    .input(dataset))
+}
+
+/// The buffer of D's own rows around its start states (`rollout.source = "data"`, a
+/// study control), made or fetched.
+pub fn data_buffer(
+    store: &Store,
+    dataset: &Artifact,
+    rollout: &RolloutConfig,
+    seed: u64,
+) -> anyhow::Result<Artifact> {
+    let spec = data_buffer_spec(rollout, seed, dataset.key())?;
+    let rseed = spec.seed;
+    let (artifact, outcome) = store
+        .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
+            let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
+            let (buffer, stats) = cobimo_rollout::data_rows(&ds, rollout, rseed)?;
+            cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
+            tracing::info!(
+                "buffer: {} of D's own rows around {} start states",
+                buffer.len(),
+                stats.starts
+            );
+            log_directions(&stats);
+            Ok(json!({ "stats": stats, "rows": buffer.len() }))
+        })
+        .context("making the buffer of D's own rows")?;
+    log_outcome("buffer", &artifact, outcome);
+    Ok(artifact)
+}
+
+/// Each direction's transitions and how its candidates ended.
+fn log_directions(stats: &cobimo_rollout::RolloutStats) {
+    for (dir, st) in [("forward", &stats.forward), ("backward", &stats.backward)] {
+        let e = &st.ended;
+        tracing::info!(
+            "buffer, {dir}: {} transitions; candidates ended by {} non-finite, {} out-of-range and {} terminal states, {} at terminal transitions",
+            st.transitions,
+            e.non_finite,
+            e.out_of_range,
+            e.terminal_state,
+            e.terminal
+        );
+    }
+}
+
+/// The buffer of `dataset` from its four components' rollouts, made or fetched.
 pub fn buffer_from(
     store: &Store,
     dataset: &Artifact,
@@ -189,10 +252,7 @@ pub fn buffer_from(
             let mut comps = loaded.borrow();
             comps.forward_steps = simulator.as_ref().map(|s| s as &dyn cobimo_rollout::Dynamics);
             let started = std::time::Instant::now();
-            let (mut buffer, stats) = match rollout.source {
-                BufferSource::Rollouts => cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?,
-                BufferSource::Data => cobimo_rollout::data_rows(&ds, rollout, rseed)?,
-            };
+            let (mut buffer, stats) = cobimo_rollout::rollout(&ds, &comps, rollout, rseed)?;
             let secs = started.elapsed().as_secs_f64();
             let (mut relabelled, mut resimulated) = (None, None);
             if let Some(env) = truth.as_mut() {
@@ -212,17 +272,7 @@ pub fn buffer_from(
                 stats.starts,
                 stats.model_queries as f64 / secs
             );
-            for (dir, st) in [("forward", &stats.forward), ("backward", &stats.backward)] {
-                let e = &st.ended;
-                tracing::info!(
-                    "buffer, {dir}: {} transitions; candidates ended by {} non-finite, {} out-of-range and {} terminal states, {} at terminal transitions",
-                    st.transitions,
-                    e.non_finite,
-                    e.out_of_range,
-                    e.terminal_state,
-                    e.terminal
-                );
-            }
+            log_directions(&stats);
             let mut manifest = json!({ "stats": stats, "rows": buffer.len(), "model_transitions_per_s": stats.model_queries as f64 / secs });
             if let Some(r) = relabelled {
                 manifest[format!("{}_rewards", rollout.rewards.name())] =

@@ -17,12 +17,13 @@ use crate::artifacts::{
     ArtifactKind, COLLECT_SCHEMA, DATASET_FILE, dataset_artifact, dataset_artifact_from,
     dataset_spec, log_outcome, seed_label,
 };
-use crate::buffer::{ComponentArtifacts, buffer_from, buffer_spec};
+use crate::buffer::{ComponentArtifacts, buffer_from, buffer_spec, data_buffer, data_buffer_spec};
 use crate::components::{cvae_spec, dynamics_spec, train_cvae, train_dynamics};
 use crate::config::RunConfig;
 use crate::model_based::{Method, Resolved};
 use crate::policy::{ModelData, check_env_dims, learn, model_based_spec, policy_spec};
 use crate::recipe::{DatasetKind, behaviour_spec, make_behaviour, make_recipe, recipe_spec};
+use cobimo_rollout::BufferSource;
 
 fn collect_spec(cfg: &RunConfig) -> anyhow::Result<Spec> {
     let recipe = cfg.data.collect.as_ref().expect("checked in load_config");
@@ -101,6 +102,8 @@ pub fn stage_list(cfg: &RunConfig) -> Vec<Stage> {
     list.push(Stage::Dataset);
     if cfg.method.is_model_based() {
         list.push(Stage::Dynamics(Direction::Forward));
+    } else if cfg.use_buffer && cfg.rollout.source == BufferSource::Data {
+        list.push(Stage::Buffer);
     } else if cfg.use_buffer {
         for d in [Direction::Forward, Direction::Backward] {
             list.push(Stage::Dynamics(d));
@@ -171,6 +174,9 @@ fn stage_spec(
             .transpose()?,
         Stage::Cvae(d) => data
             .map(|k| cvae_spec(k, d, &cfg.cvae, cfg.seed))
+            .transpose()?,
+        Stage::Buffer if cfg.rollout.source == BufferSource::Data => data
+            .map(|d| data_buffer_spec(&cfg.rollout, cfg.seed, d))
             .transpose()?,
         Stage::Buffer => match (data, COMPONENTS.map(|c| keys.get(&c).copied())) {
             (Some(d), [Some(a), Some(b), Some(c), Some(e)]) => {
@@ -249,6 +255,9 @@ fn make_stage(
             device,
         )?,
         Stage::Cvae(d) => train_cvae(store, upstream(Stage::Dataset), d, &cfg.cvae, seed, device)?,
+        Stage::Buffer if cfg.rollout.source == BufferSource::Data => {
+            data_buffer(store, upstream(Stage::Dataset), &cfg.rollout, seed)?
+        }
         Stage::Buffer => {
             let [a, b, c, e] = COMPONENTS.map(|s| upstream(s).clone());
             let parts = ComponentArtifacts {

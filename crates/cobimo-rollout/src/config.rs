@@ -272,9 +272,9 @@ pub struct RolloutConfig {
     /// rollouts — what fills the buffer: `rollouts` (the components' rollouts, the
     /// paper's) or `data` (D's own rows around each start state: k2 before it and k1 from
     /// it along D's trajectory, as far as the variant uses each direction; a study
-    /// control; `rewards`, `successors` and `forward_dynamics` stay at `model`; the
-    /// components are still trained and named in the buffer's key). Left out of the
-    /// buffer's key when `rollouts`, so buffers keep their keys.
+    /// control; `rewards`, `successors` and `forward_dynamics` stay at `model`; no
+    /// component is trained, and the buffer's key names the dataset alone). Left out of
+    /// the buffer's key when `rollouts`, so buffers keep their keys.
     #[garde(custom(data_keeps_its_own(self)))]
     #[serde(skip_serializing_if = "BufferSource::is_rollouts")]
     #[schemars(extend("default" = "rollouts"))]
