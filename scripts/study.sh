@@ -16,10 +16,10 @@ bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
-  actor-data actor-batch sim-successors forward-sim; do
-  # The last six grids' other points are values.toml's runs (actor-batch's also
-  # actor-data's; their headers say so); the scripts below read those runs' metrics from
-  # the store.
+  actor-data actor-batch sim-successors forward-sim forward-only-sim; do
+  # Six grids' other points are values.toml's runs (actor-batch's also actor-data's;
+  # their headers say so), copied in here; forward-only-sim.toml keeps them through its
+  # `reuse`. The scripts below read those runs' metrics from the store.
   case "$s" in clone-data | latent-wide | actor-data | sim-successors | forward-sim)
     mkdir -p "$out/$s"
     [ -e "$out/$s/results.jsonl" ] || cp "$out/values/results.jsonl" "$out/$s/" ;;
@@ -42,6 +42,11 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
   [ "$s" = forward-sim ] && extra=(--compare \
     'cobimo, simulator rewards, simulator forward dynamics' 'cobimo, simulator rewards' \
     --compare 'cobimo, simulator rewards, simulator forward dynamics' none)     # H13b, H13a
+  [ "$s" = forward-only-sim ] && extra=(--compare \
+    'forward-only, simulator rewards, simulator forward dynamics' none \
+    --compare 'forward-only, simulator rewards, simulator forward dynamics' \
+    'forward-only, simulator rewards' \
+    --compare 'forward-only, simulator rewards' 'cobimo, simulator rewards')   # H14a-H14c
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s" \
     ${extra[@]+"${extra[@]}"}
 done
@@ -66,7 +71,8 @@ for s in budget-why budget-iql-5 values; do
 done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
-for s in clone-data latent-wide actor-data actor-batch sim-successors forward-sim; do  # H8-H13
+for s in clone-data latent-wide actor-data actor-batch sim-successors forward-sim \
+  forward-only-sim; do  # H8-H14
   python3 experiments/study/curves.py "$out/$s" "$store" > "$out/$s/curves.md"
   python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done

@@ -98,21 +98,21 @@ def main():
         ("H7a", "cobimo"),
         ("H7d", "cobimo, simulator rewards"),
     ]
-    lines = []
+    found = []
     for name, arm in within:
         diffs = paired(seeds, lambda s: figure(arm, s, "q_pi_model"), lambda s: figure(arm, s, "q_pi_data"))
         if diffs:
-            lines.append(describe(f"{name}. {arm}: q_pi_model − q_pi_data", diffs))
+            found.append(describe(f"{name}. {arm}: q_pi_model − q_pi_data", diffs))
     across = [("H7b", "q_pi_data", 1), ("H7c", "bc_data", 3)]
     for name, metric, digits in across:
         diffs = paired(seeds, lambda s: figure("cobimo", s, metric), lambda s: figure("none", s, metric))
         if diffs:
-            lines.append(describe(f"{name}. {metric}: cobimo − none", diffs, digits))
+            found.append(describe(f"{name}. {metric}: cobimo − none", diffs, digits))
     # The heading only over differences there are: a grid whose kept runs have no metrics
     # here has none.
-    if lines:
+    if found:
         print(f"\nPaired differences over seeds, each run's mean at steps {WINDOW}\n")
-        print("\n".join(lines))
+        print("\n".join(found))
 
 def paired(seeds, a, b):
     """a(s) − b(s) over the seeds where both exist."""
