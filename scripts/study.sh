@@ -16,7 +16,7 @@ bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
-  actor-data actor-batch sim-successors forward-sim forward-only-sim; do
+  actor-data actor-batch sim-successors forward-sim forward-only-sim data-rows; do
   # Six grids' other points are values.toml's runs (actor-batch's also actor-data's;
   # their headers say so), copied in here; forward-only-sim.toml keeps them through its
   # `reuse`. The scripts below read those runs' metrics from the store.
@@ -47,6 +47,9 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
     --compare 'forward-only, simulator rewards, simulator forward dynamics' \
     'forward-only, simulator rewards' \
     --compare 'forward-only, simulator rewards' 'cobimo, simulator rewards')   # H14a-H14c
+  [ "$s" = data-rows ] && extra=(--compare 'forward-only, data rows' none \
+    --compare 'forward-only, simulator rewards, simulator forward dynamics' \
+    'forward-only, data rows')                                                 # H15a, H15b
   "$bin" --store "$store" report "experiments/study/$s.toml" --results "$out/$s" \
     ${extra[@]+"${extra[@]}"}
 done
@@ -72,7 +75,7 @@ done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
 for s in clone-data latent-wide actor-data actor-batch sim-successors forward-sim \
-  forward-only-sim; do  # H8-H14
+  forward-only-sim data-rows; do  # H8-H15
   python3 experiments/study/curves.py "$out/$s" "$store" > "$out/$s/curves.md"
   python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done
