@@ -676,7 +676,10 @@ fn simulator_rewards_relabel_the_same_rollouts() {
     let (own, err) = run(&["--set", "rollout.source=data", "--set", "seed=5"]);
     assert!(err.contains("buffer: made"), "{err}");
     for stage in ["dynamics", "cvae"] {
-        assert!(!err.contains(&format!("{stage}: ")), "no {stage} is needed: {err}");
+        assert!(
+            !err.contains(&format!("{stage}: ")),
+            "no {stage} is needed: {err}"
+        );
     }
     let lines = std::fs::read_to_string(dir.path().join("stages.jsonl")).unwrap();
     let data_key = lines
