@@ -129,13 +129,7 @@ pub fn buffer_spec(
     dataset: cobimo_store::Key,
     components: [cobimo_store::Key; 4],
 ) -> anyhow::Result<Spec> {
-    let mut spec = Spec::new(
-        ArtifactKind::Buffer.as_str(),
-        BUFFER_SCHEMA,
-        &json!({ "rollout": rollout }),
-        derive_seed(seed, seed_label::ROLLOUT),
-    )?
-    .input(dataset);
+    let mut spec = data_buffer_spec(rollout, seed, dataset)?;
     for k in components {
         spec = spec.input(k);
     }
