@@ -2,33 +2,28 @@
 """The learner's stream at 100k updates on the medium maze (streams-100k.toml): H16a-H16c
 as fixed in the sweep file, and the same differences, described, on each run's late mean.
 
-    python3 experiments/study/streams_100k.py RESULTS [STORE]
+    python3 experiments/study/streams_100k.py RESULTS
 
 Per run seed, arm (D alone; D's own rows, forward-only) and learner stream (the run
 seed's own; learner seed 1000): the final score, and the mean of the run's evaluations at
-60k-100k (its metrics.jsonl as diagnostics.py finds it; for a run kept without them, the
-per-seed scores in the curves.md of the results folder it came from, printed to 0.1; a
-run with any of the five missing has none). Each difference's mean over the run seeds both sides
+60k-100k (late.py's, from the results folders beside RESULTS; a run with any of the five
+missing has none). Each difference's mean over the run seeds both sides
 have, its 95 % percentile bootstrap interval (stream.py's) and, for final scores, H1's
 verdict. Prints Markdown. Needs pyarrow (`cargo xtask setup` installs it).
 """
 
-import json
 import statistics
 import sys
 from pathlib import Path
 
 import pyarrow.parquet as pq
 
-from diagnostics import label_of, metrics_path
+from late import curves_by_run, late_mean
 from stream import bootstrap
 from stream_h1 import verdict
 
 ARMS = ["D alone", "D's own rows"]
 STREAMS = ["own", 1000]
-LATE_STEPS = range(60_000, 100_001, 10_000)
-
-
 def arm_of(r):
     if r.get("axis.variant") == "none":
         return ARMS[0]
@@ -42,56 +37,17 @@ def stream_of(r):
     return "own" if s in (None, "-") else int(s)
 
 
-def late_mean(lines):
-    at = {m["step"]: m["eval_score"] for m in lines if m.get("eval_score") is not None}
-    xs = [at.get(s) for s in LATE_STEPS]
-    return statistics.fmean(xs) if None not in xs else None
-
-
-def late_from_curves(out, r):
-    """The late mean of a kept run from the curves.md beside the results folder that holds
-    it: curves.py's row of its label, each cell's per-seed scores in the order of that
-    folder's seeds of the label."""
-    for folder in sorted(Path(out).parent.iterdir()):
-        curves, parquet = folder / "curves.md", folder / "results.parquet"
-        if folder == Path(out) or not (curves.exists() and parquet.exists()):
-            continue
-        rows = [x for x in pq.read_table(parquet).to_pylist() if x["status"] == "ok"]
-        if r["run_id"] not in {x["run_id"] for x in rows}:
-            continue
-        label = label_of(r)
-        seeds = sorted(x["seed"] for x in rows if label_of(x) == label)
-        lines = curves.read_text().splitlines()
-        head = [c.strip() for c in lines[0].strip("|").split("|")]
-        for line in lines:
-            cells = [c.strip() for c in line.strip("|").split("|")]
-            if cells[0] != label:
-                continue
-            at = {}
-            for name, cell in zip(head[1:], cells[1:]):
-                per_seed = cell.partition("(")[2].rstrip(")").split(", ")
-                if len(per_seed) == len(seeds) and "–" not in per_seed:
-                    at[int(name.split()[1])] = float(per_seed[seeds.index(r["seed"])])
-            xs = [at.get(s) for s in LATE_STEPS]
-            return statistics.fmean(xs) if None not in xs else None
-    return None
-
-
-def read(out, store):
+def read(out):
     """{"final": {(run seed, arm, stream): score}, "late": {...: late mean}}."""
+    curves = curves_by_run(Path(out).parent)
     values = {"final": {}, "late": {}}
-    for r in pq.read_table(out / "results.parquet").to_pylist():
+    for r in pq.read_table(Path(out) / "results.parquet").to_pylist():
         arm = arm_of(r)
         if arm is None or r["status"] != "ok" or r["score"] is None:
             continue
         cell = (r["seed"], arm, stream_of(r))
         values["final"][cell] = r["score"]
-        path = metrics_path(out, r, store)
-        if path.exists():
-            with open(path) as f:
-                late = late_mean([json.loads(line) for line in f])
-        else:
-            late = late_from_curves(out, r)
+        late = late_mean(curves.get(r["run_id"]))
         if late is not None:
             values["late"][cell] = late
     return values
@@ -130,10 +86,9 @@ def compare(values, a, b, with_verdict):
 
 
 def main():
-    if len(sys.argv) not in (2, 3):
+    if len(sys.argv) != 2:
         sys.exit(__doc__)
-    out, store = Path(sys.argv[1]), (sys.argv[2:] or [None])[0]
-    values = read(out, store)
+    values = read(sys.argv[1])
     print("Final score per run seed (mean of the evaluations at 60k-100k in brackets)\n")
     cols = [(a, s) for a in ARMS for s in STREAMS]
     print("| run seed | " + " | ".join(f"{a}, {'own stream' if s == 'own' else f'learner seed {s}'}"
