@@ -460,7 +460,8 @@ fn a_learner_seed_varies_the_learner_alone() {
 /// state and action, and is refused without the simulator's rewards, as is
 /// `rollout.forward_dynamics = "simulator"`, which steps the forward candidates in the
 /// simulator; `rollout.source = "data"` fills the buffer with the dataset's own rows and
-/// refuses the fields that would replace them; a task without a simulator is refused
+/// refuses the fields that would replace them, and `"behaviour"` with the behaviour
+/// policy's forward rollouts in the simulator; a task without a simulator is refused
 /// before any training.
 #[test]
 fn simulator_rewards_relabel_the_same_rollouts() {
@@ -707,11 +708,68 @@ fn simulator_rewards_relabel_the_same_rollouts() {
         assert_eq!(o.rewards[i], d.rewards[row], "row {i}");
     }
 
+    // The behaviour policy's forward rollouts as the buffer: refused for a bidirectional
+    // variant; no component; each trajectory starts at its origin's state of D and every
+    // row is the simulator's step.
+    let refused = in_store(s, &["run", &config, "--set", "rollout.source=behaviour"]);
+    assert_clean_failure(&refused, &["rollout.source", "forward-only"]);
+    let behaviour = [
+        "--set",
+        "rollout.source=behaviour",
+        "--set",
+        "rollout.variant=forward-only",
+        "--set",
+        "seed=5",
+    ];
+    let (own, err) = run(&behaviour);
+    assert!(err.contains("buffer: made"), "{err}");
+    assert!(
+        !err.contains("dynamics: ") && !err.contains("cvae: "),
+        "{err}"
+    );
+    let b = buffer(&own);
+    assert_eq!(b.len(), m.len(), "the buffer is as large as the rollouts'");
+    let (offset, origin) = match (&b.extra["offset"], &b.extra["origin"]) {
+        (cobimo_data::Column::I64(a), cobimo_data::Column::I64(b)) => (a.clone(), b.clone()),
+        other => panic!("{other:?}"),
+    };
+    let mut env = cobimo_env::make(&d.meta.env).unwrap();
+    for i in 0..b.len() {
+        let step = env
+            .step_from_observation(b.observation(i), b.action(i))
+            .unwrap()
+            .unwrap();
+        assert_eq!(step.observation, b.next_observation(i), "row {i}");
+        assert_eq!(step.reward, b.rewards[i], "row {i}");
+        if offset[i] == 0 {
+            assert_eq!(
+                b.observation(i),
+                d.observation(origin[i] as usize),
+                "row {i}"
+            );
+        }
+    }
+
     // A dataset file of an unknown task: refused before its components are trained.
     let data = dir.path().join("elsewhere.parquet");
     let data_str = data.to_str().unwrap();
     assert!(collect_umaze(800, data_str).status.success());
     let mut ds = cobimo_data::read_parquet(&data).unwrap();
+    // A file that no collection of cobimo's made has no behaviour policy to replay.
+    let mut imported = ds.clone();
+    imported.meta.source = "import:elsewhere".into();
+    let imported_path = dir.path().join("imported.parquet");
+    cobimo_data::write_parquet(&imported, &imported_path).unwrap();
+    let o = in_store(
+        s,
+        &[
+            &["run", &config, "--set", "data.collect=null", "--set"][..],
+            &[format!("data.path={:?}", imported_path.to_str().unwrap()).as_str()],
+            &behaviour[..4],
+        ]
+        .concat(),
+    );
+    assert_clean_failure(&o, &["rollout.source", "not collected by cobimo"]);
     ds.meta.env = "a-robot-we-lack".into();
     cobimo_data::write_parquet(&ds, &data).unwrap();
     let o = in_store(

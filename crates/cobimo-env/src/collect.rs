@@ -57,6 +57,7 @@ pub struct CollectConfig {
 }
 
 /// The per-step decision of a behaviour policy in one environment.
+#[derive(Clone)]
 enum Actor {
     Random,
     Pendulum,
@@ -123,6 +124,111 @@ impl Actor {
 /// Collects `cfg.steps` transitions with the behaviour policy, deterministically from
 /// `seed`. Columns: the transition, `episode`, `step`, and the simulator `state` (f32) of s.
 pub fn collect(cfg: &CollectConfig, seed: u64) -> Result<Dataset> {
+    Ok(collect_logged(cfg, seed, false)?.0)
+}
+
+/// The behaviour policy of a collection as it stood before each of its rows
+/// ([`replay_behaviour`]), so that a study can act with it again from D's states.
+pub struct BehaviourLog {
+    actors: Vec<Actor>,
+    noise: Option<Normal<f32>>,
+}
+
+/// The behaviour policy as it stood at one row of its collection (a maze controller's
+/// goal, plan and waypoint included).
+#[derive(Clone)]
+pub struct BehaviourAt(Actor);
+
+impl BehaviourLog {
+    /// Rows logged: the collection's.
+    pub fn len(&self) -> usize {
+        self.actors.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actors.is_empty()
+    }
+
+    /// The policy as it stood before acting at `row`.
+    pub fn at(&self, row: usize) -> BehaviourAt {
+        BehaviourAt(self.actors[row].clone())
+    }
+
+    /// The policy's action at `obs` with the collection's noise (then clipped to the
+    /// action box), drawn from `rng` in the collection's order: the policy's own draws
+    /// (a random action, a maze's next goal), then the noise.
+    pub fn act(
+        &self,
+        at: &mut BehaviourAt,
+        env: &dyn Env,
+        obs: &[f32],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<f32> {
+        let mut a = at.0.act(env, obs, rng);
+        add_noise(&mut a, self.noise.as_ref(), env, rng);
+        a
+    }
+}
+
+/// Replays [`collect`] with the same recipe and seed: its dataset (the same rows) and the
+/// behaviour policy as it stood before each row.
+pub fn replay_behaviour(cfg: &CollectConfig, seed: u64) -> Result<(Dataset, BehaviourLog)> {
+    let (ds, actors) = collect_logged(cfg, seed, true)?;
+    let log = BehaviourLog {
+        actors,
+        noise: noise_of(cfg.noise),
+    };
+    Ok((ds, log))
+}
+
+/// The behaviour policy of a dataset [`collect`] made, as it stood before each row: the
+/// recipe and seed read back from the dataset's `source` (with its environment), the
+/// collection replayed, and its rows checked against the dataset's.
+pub fn behaviour_of(ds: &Dataset) -> Result<BehaviourLog> {
+    let (cfg, seed) = recipe_of(&ds.meta.env, &ds.meta.source).ok_or_else(|| {
+        EnvError::BadConfig(format!(
+            "the dataset was not collected by `collect` (its source is '{}'), so there is no \
+             behaviour policy to replay",
+            ds.meta.source
+        ))
+    })?;
+    let (replayed, log) = replay_behaviour(&cfg, seed)?;
+    let same = replayed.len() == ds.len()
+        && replayed.observations == ds.observations
+        && replayed.actions == ds.actions
+        && replayed.next_observations == ds.next_observations
+        && replayed.rewards == ds.rewards;
+    if !same {
+        return Err(EnvError::BadConfig(format!(
+            "the dataset's rows are not those its source '{}' collects, so its behaviour \
+             policy cannot be replayed",
+            ds.meta.source
+        )));
+    }
+    Ok(log)
+}
+
+/// The recipe and seed in a collected dataset's `source` (`collect:policy=…,noise=…,
+/// steps=…,seed=…`, as [`collect`] writes it), or none for any other source.
+pub fn recipe_of(env: &str, source: &str) -> Option<(CollectConfig, u64)> {
+    let fields = source.strip_prefix("collect:")?;
+    let get = |name: &str| {
+        fields
+            .split(',')
+            .find_map(|f| f.strip_prefix(name)?.strip_prefix('='))
+            .map(str::to_string)
+    };
+    let cfg = CollectConfig {
+        env: env.to_string(),
+        policy: get("policy")?.parse().ok()?,
+        noise: get("noise")?.parse().ok()?,
+        steps: get("steps")?.parse().ok()?,
+    };
+    Some((cfg, get("seed")?.parse().ok()?))
+}
+
+/// [`collect`], keeping the actor before each row where `log` is set.
+fn collect_logged(cfg: &CollectConfig, seed: u64, log: bool) -> Result<(Dataset, Vec<Actor>)> {
     cobimo_check::check(cfg, &cobimo_check::Origin::flags(&[]))
         .map_err(|e| EnvError::BadConfig(e.to_string()))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -134,10 +240,32 @@ pub fn collect(cfg: &CollectConfig, seed: u64) -> Result<Dataset> {
         cfg.noise,
         cfg.steps
     );
-    let mut act = |env: &dyn Env, obs: &[f32], rng: &mut ChaCha8Rng| Ok(actor.act(env, obs, rng));
-    run_collection(
+    let mut actors = Vec::with_capacity(if log { cfg.steps } else { 0 });
+    let mut act = |env: &dyn Env, obs: &[f32], rng: &mut ChaCha8Rng| {
+        if log {
+            actors.push(actor.clone());
+        }
+        Ok(actor.act(env, obs, rng))
+    };
+    let ds = run_collection(
         &cfg.env, &source, cfg.noise, cfg.steps, rng, resets, &mut act,
-    )
+    )?;
+    Ok((ds, actors))
+}
+
+/// The collection's action noise: none at 0.
+fn noise_of(std: f32) -> Option<Normal<f32>> {
+    (std > 0.0).then(|| Normal::new(0.0, std).expect("positive std"))
+}
+
+/// Adds the collection's Gaussian noise to an action and clips it to the action box.
+fn add_noise(a: &mut [f32], noise: Option<&Normal<f32>>, env: &dyn Env, rng: &mut ChaCha8Rng) {
+    if let Some(n) = noise {
+        for v in a.iter_mut() {
+            *v += n.sample(rng);
+        }
+        env.action_space().clip(a);
+    }
 }
 
 /// A behaviour policy the caller supplies (a trained learner's, say): observation → action.
@@ -187,7 +315,7 @@ fn run_collection(
     act: &mut ActFn<'_>,
 ) -> Result<Dataset> {
     let mut env = make(env_id)?;
-    let noise = (noise > 0.0).then(|| Normal::new(0.0, noise).expect("positive std"));
+    let noise = noise_of(noise);
     let (od, ad) = (env.observation_space().dim(), env.action_space().dim());
     let mut meta = DatasetMeta::new(env_id, od, ad, source);
     if let Some(r) = reference_scores(env_id) {
@@ -206,12 +334,7 @@ fn run_collection(
     let horizon = env.max_episode_steps() as i64;
     while ds.len() < steps {
         let mut a = act(env.as_ref(), &obs, &mut rng)?;
-        if let Some(n) = &noise {
-            for v in a.iter_mut() {
-                *v += n.sample(&mut rng);
-            }
-            env.action_space().clip(&mut a);
-        }
+        add_noise(&mut a, noise.as_ref(), env.as_ref(), &mut rng);
         let state: Vec<f32> = env.state().iter().map(|&v| v as f32).collect();
         let out = env.step(&a)?;
         let timeout = !out.terminated && (out.truncated || t + 1 >= horizon);

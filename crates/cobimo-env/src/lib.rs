@@ -13,7 +13,8 @@
 //!   `mujoco` feature the simulator, `MujocoEnv` (MuJoCo 3.17 through mujoco-rs); and
 //!   D4RL's own MuJoCo maze, `Maze2d` (`maze2d-umaze | -medium | -large`, `-dense`).
 //! - [`WaypointController`]: D4RL's maze controller (Q-iteration waypoints + PD).
-//! - [`collect`](mod@collect): D4RL-style datasets from a behaviour policy; [`scores`]: the native
+//! - [`collect`](mod@collect): D4RL-style datasets from a behaviour policy, and
+//!   [`replay_behaviour`]: that policy as it stood at each row; [`scores`]: the native
 //!   tasks' reference returns; [`synthetic_dataset`]: seeded data of any dimensions from a
 //!   smooth random system (benchmarks, paper-scale timing runs).
 //!
@@ -42,7 +43,10 @@ pub mod registry;
 pub mod scores;
 pub mod synthetic;
 
-pub use collect::{BehaviourFn, CollectConfig, PolicyKind, collect, collect_with};
+pub use collect::{
+    BehaviourAt, BehaviourFn, BehaviourLog, CollectConfig, PolicyKind, behaviour_of, collect,
+    collect_with, recipe_of, replay_behaviour,
+};
 pub use controller::WaypointController;
 pub use env::{BoxSpace, Env, NeverTerminal, Step, Termination};
 pub use error::{EnvError, Result};

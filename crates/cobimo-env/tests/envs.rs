@@ -5,7 +5,8 @@ use cobimo_env::controller::{greedy_path, q_iteration};
 use cobimo_env::pendulum::{angle_normalize, dynamics};
 use cobimo_env::pointmaze::{DAMPING, DT, GEAR, MASS, MAX_SPEED, RADIUS};
 use cobimo_env::{
-    CollectConfig, Env, EnvError, PolicyKind, WaypointController, collect, make, make_pointmaze,
+    CollectConfig, Env, EnvError, PolicyKind, WaypointController, behaviour_of, collect, make,
+    make_pointmaze, recipe_of, replay_behaviour,
 };
 use rand::{Rng, SeedableRng};
 
@@ -250,6 +251,80 @@ fn same_seed_same_dataset_bytes() {
     let a = collect_bytes(&cfg, 7);
     assert_eq!(a, collect_bytes(&cfg, 7));
     assert_ne!(a, collect_bytes(&cfg, 8));
+}
+
+#[test]
+fn the_replayed_behaviour_acts_at_each_row_as_the_collection_did() {
+    let maze = |noise| CollectConfig {
+        env: "pointmaze-umaze".into(),
+        policy: PolicyKind::Controller,
+        noise,
+        steps: 1_500,
+    };
+    let env = make("pointmaze-umaze").unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    // Noiseless: the policy as it stood at each row (its goal, plan and waypoint) gives
+    // D's action there, through every goal the controller reached and every waypoint.
+    let (ds, log) = replay_behaviour(&maze(0.0), 3).unwrap();
+    let collected = collect(&maze(0.0), 3).unwrap();
+    assert_eq!(
+        (ds.observations.clone(), ds.actions.clone()),
+        (collected.observations, collected.actions)
+    );
+    assert_eq!(log.len(), ds.len());
+    for row in 0..ds.len() {
+        let mut at = log.at(row);
+        let a = log.act(&mut at, env.as_ref(), ds.observation(row), &mut rng);
+        assert_eq!(a, ds.action(row), "row {row}");
+    }
+    // With the collection's noise the actions are the noisy policy's: inside the box,
+    // rarely D's own (only where both coordinates clip to the same corner), the same for
+    // the same generator.
+    let (ds, log) = replay_behaviour(&maze(0.5), 3).unwrap();
+    let act = |row: usize, seed: u64| {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        log.act(
+            &mut log.at(row),
+            env.as_ref(),
+            ds.observation(row),
+            &mut rng,
+        )
+    };
+    let same = (0..ds.len()).filter(|&r| act(r, 1) == ds.action(r)).count();
+    assert!(same < ds.len() / 10, "{same} rows kept D's noisy action");
+    assert!((0..ds.len()).all(|r| act(r, 1).iter().all(|v| (-1.0..=1.0).contains(v))));
+    assert_eq!(act(700, 2), act(700, 2));
+    assert_ne!(act(700, 2), act(700, 4));
+}
+
+#[test]
+fn a_collected_dataset_names_the_behaviour_that_replays_it() {
+    let cfg = CollectConfig {
+        env: "pointmaze-umaze".into(),
+        policy: PolicyKind::Controller,
+        noise: 0.3,
+        steps: 400,
+    };
+    let mut ds = collect(&cfg, 9).unwrap();
+    assert_eq!(
+        recipe_of(&ds.meta.env, &ds.meta.source),
+        Some((cfg.clone(), 9))
+    );
+    assert_eq!(behaviour_of(&ds).unwrap().len(), 400);
+    // Rows that are not the recipe's, and a source that is no recipe, are refused.
+    ds.actions[10] += 0.01;
+    let err = behaviour_of(&ds).err().unwrap().to_string();
+    assert!(err.contains("not those its source"), "{err}");
+    ds.meta.source = "import:d4rl".into();
+    let err = behaviour_of(&ds).err().unwrap().to_string();
+    assert!(err.contains("not collected by `collect`"), "{err}");
+    assert_eq!(
+        recipe_of(
+            "pointmaze-umaze",
+            "collect:policy=sac,noise=0,steps=5,seed=1"
+        ),
+        None
+    );
 }
 
 #[test]

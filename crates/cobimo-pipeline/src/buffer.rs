@@ -137,7 +137,7 @@ pub fn buffer_spec(
 }
 
 /// Trains or fetches the four components of `dataset` and makes (or fetches) the buffer;
-/// a buffer of D's own rows (`rollout.source = "data"`) needs no component.
+/// the study controls' buffers (`rollout.source` `data` or `behaviour`) need no component.
 pub fn make_buffer(
     store: &Store,
     dataset: &Artifact,
@@ -145,15 +145,15 @@ pub fn make_buffer(
     seed: u64,
     device: &str,
 ) -> anyhow::Result<Artifact> {
-    if job.rollout.source == BufferSource::Data {
+    if !job.rollout.source.is_rollouts() {
         return data_buffer(store, dataset, &job.rollout, seed);
     }
     let parts = component_artifacts(store, dataset, job, seed, device)?;
     buffer_from(store, dataset, &parts, &job.rollout, seed, device)
 }
 
-/// The spec of a buffer of D's own rows: the rollout config, its derived seed and the
-/// dataset, no component.
+/// The spec of a study control's buffer (D's own rows, the behaviour policy's rollouts):
+/// the rollout config, its derived seed and the dataset, no component.
 pub fn data_buffer_spec(
     rollout: &RolloutConfig,
     seed: u64,
@@ -168,8 +168,9 @@ pub fn data_buffer_spec(
     .input(dataset))
 }
 
-/// The buffer of D's own rows around its start states (`rollout.source = "data"`, a
-/// study control), made or fetched.
+/// A study control's buffer, made or fetched: D's own rows around its start states
+/// (`rollout.source = "data"`) or the behaviour policy's forward rollouts in the
+/// simulator from them (`"behaviour"`, its collection replayed from the dataset's source).
 pub fn data_buffer(
     store: &Store,
     dataset: &Artifact,
@@ -178,22 +179,53 @@ pub fn data_buffer(
 ) -> anyhow::Result<Artifact> {
     let spec = data_buffer_spec(rollout, seed, dataset.key())?;
     let rseed = spec.seed;
+    let whose = match rollout.source {
+        BufferSource::Behaviour => "the behaviour policy's rollouts",
+        _ => "D's own rows",
+    };
     let (artifact, outcome) = store
         .get_or_make(&spec, |dir| -> anyhow::Result<serde_json::Value> {
             let ds = cobimo_data::read_parquet(&dataset.path(DATASET_FILE))?;
-            let (buffer, stats) = cobimo_rollout::data_rows(&ds, rollout, rseed)?;
+            let (buffer, stats) = match rollout.source {
+                BufferSource::Behaviour => {
+                    let log =
+                        cobimo_env::behaviour_of(&ds).context("rollout.source = \"behaviour\"")?;
+                    let mut env = behaviour_simulator(&ds.meta.env)?;
+                    cobimo_rollout::behaviour_rows(&ds, &log, env.as_mut(), rollout, rseed)?
+                }
+                _ => cobimo_rollout::data_rows(&ds, rollout, rseed)?,
+            };
             cobimo_data::write_parquet(&buffer, &dir.join(BUFFER_FILE))?;
             tracing::info!(
-                "buffer: {} of D's own rows around {} start states",
+                "buffer: {} rows of {whose} around {} start states",
                 buffer.len(),
                 stats.starts
             );
             log_directions(&stats);
             Ok(json!({ "stats": stats, "rows": buffer.len() }))
         })
-        .context("making the buffer of D's own rows")?;
+        .with_context(|| format!("making the buffer of {whose}"))?;
     log_outcome("buffer", &artifact, outcome);
     Ok(artifact)
+}
+
+/// The dataset's environment for the behaviour policy's rollouts, refused where its
+/// observations do not determine its state.
+pub(crate) fn behaviour_simulator(env: &str) -> anyhow::Result<Box<dyn cobimo_env::Env>> {
+    stateful_simulator(env, "rollout.source = \"behaviour\"")
+}
+
+/// The dataset's environment for a setting (`what`) that steps it from observations,
+/// refused where its observations do not determine its state.
+fn stateful_simulator(env: &str, what: &str) -> anyhow::Result<Box<dyn cobimo_env::Env>> {
+    let mut sim = cobimo_env::make(env)
+        .with_context(|| format!("{what} needs the dataset's environment '{env}'"))?;
+    let obs = sim.reset(Some(0));
+    anyhow::ensure!(
+        sim.state_of_observation(&obs).is_some(),
+        "{what}: '{env}' has observations that do not determine its state"
+    );
+    Ok(sim)
 }
 
 /// Each direction's transitions and how its candidates ended.
@@ -328,15 +360,7 @@ pub(crate) fn forward_simulator(
     if rollout.forward_dynamics.is_model() {
         return Ok(None);
     }
-    let mut sim = cobimo_env::make(env).with_context(|| {
-        format!("rollout.forward_dynamics = \"simulator\" needs the dataset's environment '{env}'")
-    })?;
-    let obs = sim.reset(Some(0));
-    anyhow::ensure!(
-        sim.state_of_observation(&obs).is_some(),
-        "rollout.forward_dynamics = \"simulator\": '{env}' has observations that do not \
-         determine its state"
-    );
+    let sim = stateful_simulator(env, "rollout.forward_dynamics = \"simulator\"")?;
     Ok(Some(cobimo_rollout::SimulatorSteps::new(sim)))
 }
 

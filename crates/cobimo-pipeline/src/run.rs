@@ -102,7 +102,7 @@ pub fn stage_list(cfg: &RunConfig) -> Vec<Stage> {
     list.push(Stage::Dataset);
     if cfg.method.is_model_based() {
         list.push(Stage::Dynamics(Direction::Forward));
-    } else if cfg.use_buffer && cfg.rollout.source == BufferSource::Data {
+    } else if cfg.use_buffer && !cfg.rollout.source.is_rollouts() {
         list.push(Stage::Buffer);
     } else if cfg.use_buffer {
         for d in [Direction::Forward, Direction::Backward] {
@@ -175,7 +175,7 @@ fn stage_spec(
         Stage::Cvae(d) => data
             .map(|k| cvae_spec(k, d, &cfg.cvae, cfg.seed))
             .transpose()?,
-        Stage::Buffer if cfg.rollout.source == BufferSource::Data => data
+        Stage::Buffer if !cfg.rollout.source.is_rollouts() => data
             .map(|d| data_buffer_spec(&cfg.rollout, cfg.seed, d))
             .transpose()?,
         Stage::Buffer => match (data, COMPONENTS.map(|c| keys.get(&c).copied())) {
@@ -255,7 +255,7 @@ fn make_stage(
             device,
         )?,
         Stage::Cvae(d) => train_cvae(store, upstream(Stage::Dataset), d, &cfg.cvae, seed, device)?,
-        Stage::Buffer if cfg.rollout.source == BufferSource::Data => {
+        Stage::Buffer if !cfg.rollout.source.is_rollouts() => {
             data_buffer(store, upstream(Stage::Dataset), &cfg.rollout, seed)?
         }
         Stage::Buffer => {
@@ -336,6 +336,15 @@ fn preflight(cfg: &RunConfig, dataset: &Artifact) -> anyhow::Result<()> {
             .map_err(anyhow::Error::msg)?;
         crate::buffer::reward_simulator(&cfg.rollout, &meta.env)?;
         crate::buffer::forward_simulator(&cfg.rollout, &meta.env)?;
+        if cfg.rollout.source == BufferSource::Behaviour {
+            crate::buffer::behaviour_simulator(&meta.env)?;
+            anyhow::ensure!(
+                cobimo_env::recipe_of(&meta.env, &meta.source).is_some(),
+                "rollout.source = \"behaviour\" replays the policy that collected D, and this \
+                 dataset was not collected by cobimo (its source is '{}'): use [data.collect]",
+                meta.source
+            );
+        }
     }
     check_env_dims(&meta.env, meta.obs_dim, meta.act_dim)
 }

@@ -130,22 +130,46 @@ pub enum BufferSource {
     /// control for what the CVAEs' actions cost, with true dynamics, rewards and
     /// terminations, and for what more rows of D's own kind do to the learner.
     Data,
+    /// The behaviour policy's own forward rollouts: from each start state, k1 steps of the
+    /// dataset's environment with the policy that collected D as it stood at that row, its
+    /// noise drawn afresh. Forward-only; needs data collected by `[data.collect]` (the
+    /// collection is replayed from its seed) in a task whose observations determine its
+    /// state. A study control for what the forward CVAE's actions cost against actions
+    /// of D's kind, both on states D does not hold.
+    Behaviour,
 }
 
 impl BufferSource {
     pub fn is_rollouts(&self) -> bool {
         *self == BufferSource::Rollouts
     }
+
+    /// The name configs spell.
+    pub fn name(&self) -> &'static str {
+        match self {
+            BufferSource::Rollouts => "rollouts",
+            BufferSource::Data => "data",
+            BufferSource::Behaviour => "behaviour",
+        }
+    }
 }
 
-/// D's own rows keep their own rewards and next states: the fields that would replace
-/// them stay at their defaults with `source = "data"`.
+/// D's own rows and the behaviour policy's steps keep their own rewards and next states:
+/// the fields that would replace them stay at their defaults with `source` other than
+/// `rollouts`; the behaviour policy's rollouts are forward-only.
 fn data_keeps_its_own(
     cfg: &RolloutConfig,
 ) -> impl FnOnce(&BufferSource, &()) -> garde::Result + '_ {
     move |source, _| {
         if source.is_rollouts() {
             return Ok(());
+        }
+        if *source == BufferSource::Behaviour && cfg.variant != Variant::ForwardOnly {
+            return Err(garde::Error::new(format!(
+                "source = \"behaviour\" rolls the behaviour policy forward only; set \
+                 variant = \"forward-only\" (got \"{}\")",
+                cfg.variant.as_str()
+            )));
         }
         let replaced: Vec<&str> = [
             ("rewards", cfg.rewards.is_model()),
@@ -160,7 +184,8 @@ fn data_keeps_its_own(
             Ok(())
         } else {
             Err(garde::Error::new(format!(
-                "source = \"data\" keeps D's own rewards and next states; leave {} at \"model\"",
+                "source = \"{}\" keeps its own rewards and next states; leave {} at \"model\"",
+                source.name(),
                 replaced.join(", ")
             )))
         }
@@ -270,11 +295,14 @@ pub struct RolloutConfig {
     #[schemars(extend("default" = "model"))]
     pub forward_dynamics: ForwardDynamics,
     /// rollouts — what fills the buffer: `rollouts` (the components' rollouts, the
-    /// paper's) or `data` (D's own rows around each start state: k2 before it and k1 from
-    /// it along D's trajectory, as far as the variant uses each direction; a study
-    /// control; `rewards`, `successors` and `forward_dynamics` stay at `model`; no
-    /// component is trained, and the buffer's key names the dataset alone). Left out of
-    /// the buffer's key when `rollouts`, so buffers keep their keys.
+    /// paper's), `data` (D's own rows around each start state: k2 before it and k1 from
+    /// it along D's trajectory, as far as the variant uses each direction) or `behaviour`
+    /// (k1 steps of the dataset's environment from each start state with the policy that
+    /// collected D as it stood at that row, its noise drawn afresh; forward-only; needs
+    /// `[data.collect]`). `data` and `behaviour` are study controls: `rewards`,
+    /// `successors` and `forward_dynamics` stay at `model`, no component is trained, and
+    /// the buffer's key names the dataset alone. Left out of the buffer's key when
+    /// `rollouts`, so buffers keep their keys.
     #[garde(custom(data_keeps_its_own(self)))]
     #[serde(skip_serializing_if = "BufferSource::is_rollouts")]
     #[schemars(extend("default" = "rollouts"))]

@@ -8,7 +8,8 @@
 //!   [`SuccessorSource`]: the models' rewards and next states or, as study controls, the
 //!   simulator's; [`ForwardDynamics`]: the forward ensemble or, as a study control, the
 //!   simulator ([`SimulatorSteps`]) stepping the forward candidates; [`BufferSource`]:
-//!   the rollouts or, as a study control, D's own rows around each start ([`replay`]).
+//!   the rollouts or, as study controls, D's own rows around each start ([`replay`]) or
+//!   the behaviour policy's own forward rollouts in the simulator ([`behaviour`]).
 //! - [`rollout`](mod@rollout): start states from D; C candidates per direction advance as one batch per
 //!   step; each is scored by its reconstruction error under the other direction's model;
 //!   the best per direction are joined at s0. Forward candidates stop at terminal states;
@@ -25,6 +26,7 @@
 //! `direction`, `offset` (−k2 … k1−1 relative to s0), `origin` (row of s0 in D),
 //! `candidate`, `recon_error`, `member` and `trajectory`.
 
+pub mod behaviour;
 pub mod config;
 pub mod error;
 pub mod penalty;
@@ -34,6 +36,7 @@ pub mod rollout;
 pub mod simulator;
 pub mod stats;
 
+pub use behaviour::behaviour_rows;
 pub use config::{
     BufferSource, ForwardDynamics, RewardSource, RolloutConfig, SuccessorSource, Variant,
     buffer_bytes, check_buffer_fits,

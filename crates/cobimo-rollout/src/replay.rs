@@ -19,11 +19,11 @@ pub const MAX_EMPTY_STARTS: usize = 10_000;
 
 /// One buffer row: the row of D it copies, its offset from the start state, the start's
 /// row and the trajectory's index.
-struct Picked {
-    row: usize,
-    offset: i64,
-    origin: usize,
-    trajectory: i64,
+pub(crate) struct Picked {
+    pub(crate) row: usize,
+    pub(crate) offset: i64,
+    pub(crate) origin: usize,
+    pub(crate) trajectory: i64,
 }
 
 /// The buffer of D's own rows: from each start row o (uniform over D), the rows
@@ -115,10 +115,19 @@ pub fn data_rows(ds: &Dataset, cfg: &RolloutConfig, seed: u64) -> Result<(Datase
     buf.episode = None;
     buf.step = None;
     buf.extra.clear();
+    provenance(&mut buf, &picked);
+    buf.validate()?;
+    Ok((buf, stats))
+}
+
+/// The rollouts' provenance columns for rows no model made: `direction` and `offset`,
+/// `origin` and `trajectory` from `picked`, `candidate` 0, `recon_error` 0 (nothing is
+/// reconstructed) and `member` −1.
+pub(crate) fn provenance(buf: &mut Dataset, picked: &[Picked]) {
     let ints = |f: &dyn Fn(&Picked) -> i64| Column::I64(picked.iter().map(f).collect());
-    let direction = forward
+    let direction = picked
         .iter()
-        .map(|&f| if f { "forward" } else { "backward" }.to_string())
+        .map(|p| if p.offset >= 0 { "forward" } else { "backward" }.to_string())
         .collect();
     buf.extra
         .insert("direction".into(), Column::Utf8(direction));
@@ -130,20 +139,18 @@ pub fn data_rows(ds: &Dataset, cfg: &RolloutConfig, seed: u64) -> Result<(Datase
         "recon_error".into(),
         Column::F32 {
             dim: 0,
-            values: vec![0.0; rows.len()],
+            values: vec![0.0; picked.len()],
         },
     );
     buf.extra
         .insert("member".into(), ints(&|_| SIMULATOR_MEMBER as i64));
     buf.extra
         .insert("trajectory".into(), ints(&|p| p.trajectory));
-    buf.validate()?;
-    Ok((buf, stats))
 }
 
 /// One direction's statistics: its rows' rewards, the fraction of the k steps per start
 /// the trajectories did not run, and its endings (counted during the draw).
-fn direction_stats(
+pub(crate) fn direction_stats(
     rewards: &[f32],
     forward: &[bool],
     want_forward: bool,

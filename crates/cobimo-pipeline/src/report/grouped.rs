@@ -65,7 +65,8 @@ const COLUMN_AXES: [(&str, Suffix); 9] = [
 ];
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
-/// config's; each of [`COLUMN_AXES`] adds to it ("forward-only, data rows", "cobimo,
+/// config's; each of [`COLUMN_AXES`] adds to it ("forward-only, data rows",
+/// "forward-only, behaviour rows", "cobimo,
 /// simulator rewards", "cobimo, simulator rewards, simulator successors", "cobimo,
 /// simulator rewards, simulator forward dynamics", "cobimo, real 0.5", "cobimo, clone
 /// data", "cobimo, actor data", "cobimo, actor batch data", "cobimo, latent clip 10.0").
