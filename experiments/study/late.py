@@ -1,9 +1,15 @@
 #!/usr/bin/env python3
-"""Each run's mean over its evaluations at 60k-100k updates, and the study's 100k-update
-TD3+BC verdicts on the medium maze looked at again on it: a look after the fact,
-described, not verdicts (the verdicts are on final scores, as fixed before each grid).
+"""Each run's mean over its evaluations at 60k-100k updates (its *late mean*), and paired
+differences of it between arms.
 
     python3 experiments/study/late.py [STUDY_RESULTS]
+    python3 experiments/study/late.py STUDY_RESULTS --grid FOLDER --compare NAME A B [...]
+
+The first form looks again at the study's 100k-update TD3+BC verdicts on the medium maze:
+after the fact, described, not verdicts (those are on final scores, as fixed before each
+grid). The second gives the comparisons a grid fixed on late means beforehand (each
+`--compare` names the hypothesis and the arms A and B, labelled as curves.py labels them;
+the runs are FOLDER's), with H1's rule as the verdict.
 
 STUDY_RESULTS (default experiments/results/study) holds the grids' results folders. A
 run's evaluations come from its runs/<run_id>/metrics.jsonl in any of them, else from the
@@ -23,6 +29,7 @@ import pyarrow.parquet as pq
 
 from diagnostics import label_of
 from stream import bootstrap
+from stream_h1 import verdict
 
 LATE_STEPS = range(60_000, 100_001, 10_000)
 
@@ -111,36 +118,63 @@ def late_mean(curve):
 
 def interval(diffs):
     if len(diffs) < 2:
-        return "–"
+        return "–", None
     lo, hi = bootstrap(diffs)
-    return f"{statistics.fmean(diffs):+.1f} [{lo:+.1f}, {hi:+.1f}]"
+    return f"{statistics.fmean(diffs):+.1f} [{lo:+.1f}, {hi:+.1f}]", (lo, hi)
+
+
+def compare(root, curves, folder, a, b):
+    """A − B over the seeds of FOLDER's runs both arms have: the final scores' mean and
+    interval, the late means' interval and its bounds, per seed, and seeds above zero."""
+    by = {}
+    for r in ok_runs(root / folder):
+        by.setdefault(label_of(r), {})[r["seed"]] = r
+    arm_a, arm_b = by.get(a, {}), by.get(b, {})
+    seeds = sorted(arm_a.keys() & arm_b.keys())
+    final = [arm_a[s]["score"] - arm_b[s]["score"] for s in seeds]
+    late = [
+        (la - lb)
+        for s in seeds
+        if (la := late_mean(curves.get(arm_a[s]["run_id"]))) is not None
+        and (lb := late_mean(curves.get(arm_b[s]["run_id"]))) is not None
+    ]
+    cell, bounds = interval(late)
+    return {
+        "final": f"{statistics.fmean(final):+.1f}" if final else "–",
+        "final_interval": interval(final)[0],
+        "late": cell,
+        "bounds": bounds,
+        "per_seed": ", ".join(f"{d:+.1f}" for d in late),
+        "above": f"{sum(d > 0 for d in late)} of {len(late)}",
+    }
 
 
 def main():
-    if len(sys.argv) > 2:
-        sys.exit(__doc__)
-    root = Path((sys.argv[1:] or ["experiments/results/study"])[0])
+    args = sys.argv[1:]
+    given = args and not args[0].startswith("--")
+    root = Path(args.pop(0) if given else "experiments/results/study")
     curves = curves_by_run(root)
-    print("| hypothesis | A − B | final score, mean | mean at 60k–100k [95 % CI] | "
-          "per seed | seeds above 0 |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for name, folder, a, b in COMPARISONS:
-        by = {}
-        for r in ok_runs(root / folder):
-            by.setdefault(label_of(r), {})[r["seed"]] = r
-        arm_a, arm_b = by.get(a, {}), by.get(b, {})
-        seeds = sorted(arm_a.keys() & arm_b.keys())
-        final = [arm_a[s]["score"] - arm_b[s]["score"] for s in seeds]
-        late = [
-            (la - lb)
-            for s in seeds
-            if (la := late_mean(curves.get(arm_a[s]["run_id"]))) is not None
-            and (lb := late_mean(curves.get(arm_b[s]["run_id"]))) is not None
-        ]
-        per_seed = ", ".join(f"{d:+.1f}" for d in late)
-        above = f"{sum(d > 0 for d in late)} of {len(late)}"
-        final_mean = f"{statistics.fmean(final):+.1f}" if final else "–"
-        print(f"| {name} | {a} − {b} | {final_mean} | {interval(late)} | {per_seed} | {above} |")
+    if not args:
+        print("| hypothesis | A − B | final score, mean | mean at 60k–100k [95 % CI] | "
+              "per seed | seeds above 0 |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for name, folder, a, b in COMPARISONS:
+            c = compare(root, curves, folder, a, b)
+            print(f"| {name} | {a} − {b} | {c['final']} | {c['late']} | {c['per_seed']} | "
+                  f"{c['above']} |")
+        return
+    flags = args[2::4]
+    if len(args) < 6 or args[0] != "--grid" or (len(args) - 2) % 4 or set(flags) != {"--compare"}:
+        sys.exit(__doc__)
+    folder, pairs = args[1], [args[i + 1:i + 4] for i in range(2, len(args), 4)]
+    print("| hypothesis | A − B | mean at 60k–100k [95 % CI] | per seed | seeds above 0 | "
+          "verdict | final score [95 % CI] |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for name, a, b in pairs:
+        c = compare(root, curves, folder, a, b)
+        v = f"**{verdict(*c['bounds'])}**" if c["bounds"] else "–"
+        print(f"| {name} | {a} − {b} | {c['late']} | {c['per_seed']} | {c['above']} | {v} | "
+              f"{c['final_interval']} |")
 
 
 if __name__ == "__main__":
