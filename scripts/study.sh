@@ -16,7 +16,8 @@ bin=target/release/cobimo
 for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cql hopper-stream \
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
-  actor-data actor-batch sim-successors forward-sim forward-only-sim data-rows; do
+  actor-data actor-batch sim-successors forward-sim forward-only-sim data-rows streams-100k \
+  behaviour-rows; do
   # Six grids' other points are values.toml's runs (actor-batch's also actor-data's;
   # their headers say so), copied in here; forward-only-sim.toml keeps them through its
   # `reuse`. The scripts below read those runs' metrics from the store.
@@ -75,7 +76,7 @@ done
 python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H7a-H7d
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
 for s in clone-data latent-wide actor-data actor-batch sim-successors forward-sim \
-  forward-only-sim data-rows; do  # H8-H15
+  forward-only-sim data-rows behaviour-rows; do  # H8-H15, H17
   python3 experiments/study/curves.py "$out/$s" "$store" > "$out/$s/curves.md"
   python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done
@@ -91,3 +92,10 @@ for pair in "cobimo, task rewards|cobimo, simulator rewards" "cobimo, task rewar
   "cobimo, task rewards|cobimo"; do
   python3 experiments/study/paired.py "$r" "${pair%%|*}" "${pair##*|}"
 done > "$r/paired.md"
+python3 experiments/study/late.py "$out" > "$out/late.md"  # the 100k verdicts on late means
+python3 experiments/study/streams_100k.py "$out/streams-100k" > "$out/streams-100k/streams.md"  # H16
+python3 experiments/study/late.py "$out" --grid behaviour-rows \
+  --compare H17a 'forward-only, behaviour rows' 'forward-only, data rows' \
+  --compare H17b 'forward-only, simulator rewards, simulator forward dynamics' \
+  'forward-only, behaviour rows' \
+  --compare H17c 'forward-only, behaviour rows' none > "$out/behaviour-rows/late.md"  # H17

@@ -478,3 +478,119 @@ fn a_slurm_sweep_matches_a_local_one() {
     assert_eq!(counts["failed"], 1, "{counts}");
     drop(slurm);
 }
+
+/// The study's scripts (`experiments/study/diagnostics.py`'s `label_of`) name each run
+/// as the report heads its column: every axis that makes a column of its own, from a
+/// grid's dry run and a results log written for it, read by both sides.
+#[test]
+fn the_study_scripts_label_runs_as_the_report_heads_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let grid = dir.path().join("columns.toml");
+    let out = dir.path().join("results");
+    let blocks = [
+        r#""rollout.source" = ["data", "behaviour"]"#,
+        r#""rollout.rewards" = ["simulator", "task"]"#,
+        "\"rollout.rewards\" = [\"simulator\"]\n\"rollout.successors\" = [\"simulator\"]",
+        "\"rollout.rewards\" = [\"simulator\"]\n\"rollout.forward_dynamics\" = [\"simulator\"]",
+        r#""learner.real_ratio" = [0.5, 0.9]"#,
+        "\"learner.td3bc.clone_rows\" = [\"data\"]\n\"learner.td3bc.actor_rows\" = [\"data\"]",
+        "\"learner.td3bc.actor_batch\" = [\"data\"]\n\"cvae.latent_clip\" = [10.0]",
+    ];
+    let mut toml = format!(
+        "base = {:?}\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"none\"]\n",
+        smoke_config()
+    );
+    for (i, b) in blocks.iter().enumerate() {
+        let variant = if i == 0 { "forward-only" } else { "cobimo" };
+        toml += &format!("[[also]]\nseed = [0, 1]\nvariant = [{variant:?}]\n{b}\n");
+    }
+    std::fs::write(&grid, toml).unwrap();
+    let (grid_s, out_s) = (grid.to_str().unwrap(), out.to_str().unwrap());
+    let store = dir.path().join("store");
+    let o = cobimo(&[
+        "--json",
+        "--store",
+        store.to_str().unwrap(),
+        "sweep",
+        grid_s,
+        "--results",
+        out_s,
+        "--dry-run",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let points: Vec<Value> = stdout(&o)
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(points.len(), 2 * (2 + 10));
+    std::fs::create_dir_all(&out).unwrap();
+    let log: String = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let r = json!({
+                "run_id": p["run_id"], "status": "ok", "error": null, "axes": p["axes"],
+                "seed": p["axes"]["seed"], "score": i as f64, "score_std": 0.0,
+                "best_score": i as f64, "return": 0.0, "wall_s": 1.0, "stage_seconds": {},
+                "keys": {}, "finished_unix_s": i,
+            });
+            format!("{r}\n")
+        })
+        .collect();
+    std::fs::write(out.join("results.jsonl"), log).unwrap();
+    let o = cobimo(&["report", grid_s, "--results", out_s]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report = std::fs::read_to_string(out.join("report.md")).unwrap();
+    let header = report
+        .lines()
+        .find(|l| l.starts_with("| dataset / setting |"))
+        .unwrap();
+    let mut columns: Vec<String> = header
+        .trim_matches('|')
+        .split('|')
+        .skip(1)
+        .map(|c| match c.trim() {
+            // The two columns the report heads by name rather than by variant key.
+            "learner on D alone" => "none".to_string(),
+            "COBiMO" => "cobimo".to_string(),
+            other => other.to_string(),
+        })
+        .collect();
+    columns.sort();
+
+    // The scripts read results.parquet's `axis.<name>` columns; give label_of the same.
+    let rows: Vec<Value> = points
+        .iter()
+        .map(|p| {
+            let axes = p["axes"].as_object().unwrap();
+            Value::Object(
+                axes.iter()
+                    .map(|(k, v)| (format!("axis.{k}"), v.clone()))
+                    .collect(),
+            )
+        })
+        .collect();
+    let study = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../experiments/study");
+    let script = "import json, sys\nfrom diagnostics import label_of\n\
+                  rows = json.loads(sys.stdin.read())\n\
+                  print(json.dumps(sorted({label_of(r) for r in rows})))";
+    let mut child = Command::new("python3")
+        .args(["-c", script])
+        .current_dir(&study)
+        .stdin(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("python3 with pyarrow (cargo xtask setup)");
+    use std::io::Write;
+    child
+        .stdin
+        .take()
+        .unwrap()
+        .write_all(Value::Array(rows).to_string().as_bytes())
+        .unwrap();
+    let o = child.wait_with_output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let labels: Vec<String> = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(labels, columns, "label_of against the report's columns");
+}

@@ -130,7 +130,9 @@ def read_metrics(out, r, store=None):
 def label_of(r, mix=True):
     """A run's variant with the settings that make their own report column (its buffer's
     alone without `mix`: the learner's real fraction and the rows its actor covers do not
-    change the buffer)."""
+    change the buffer). The report's COLUMN_AXES in Rust make the same names; the test
+    `the_study_scripts_label_runs_as_the_report_heads_them` (tests/cli_sweep.rs) holds
+    the two together. Needs the run's variant axis: a grid point without one is "?"."""
     label = r.get("axis.variant") or "?"
     if r.get("axis.rollout.source") not in (None, "-", "rollouts"):
         label += f", {r['axis.rollout.source']} rows"

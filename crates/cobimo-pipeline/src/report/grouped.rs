@@ -35,7 +35,9 @@ type Suffix = fn(&str) -> Option<String>;
 
 /// The axes that make their own column beside the variant, and the column's suffix for a
 /// value (none for a value that is the config's own: the models' rewards, every row
-/// cloned or acted on, the actor on the critics' batch, BCQ's latent clip).
+/// cloned or acted on, the actor on the critics' batch, BCQ's latent clip). The study's
+/// scripts name runs the same way (`label_of` in experiments/study/diagnostics.py; a test
+/// in tests/cli_sweep.rs checks the two agree).
 const COLUMN_AXES: [(&str, Suffix); 9] = [
     ("rollout.source", |x| {
         (x != "rollouts").then(|| format!("{x} rows"))
