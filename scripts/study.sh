@@ -81,6 +81,7 @@ for s in clone-data latent-wide actor-data actor-batch sim-successors forward-si
   python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done
 python3 experiments/study/actions.py "$store" "$out/latent-wide" > "$out/latent-wide/actions.md"
+python3 experiments/study/actions.py "$store" "$out/behaviour-rows" > "$out/behaviour-rows/actions.md"
 for s in budget budget-iql; do
   python3 experiments/study/curves.py "$out/$s" > "$out/$s/curves.md"
   python3 experiments/study/rescore.py "$bin" "$store" "$out/$s" > "$out/$s/rescore.md"

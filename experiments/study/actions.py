@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """The buffer's actions against the data's: per buffer arm and seed of a sweep's COBiMO
-runs (the models' rewards), how large the actions of D and of its buffer B are, and how
-far the forward CVAE's first action from a start state lies from D's own action there.
+runs (the models' rewards) and its runs on the behaviour policy's rollouts, how large the
+actions of D and of its buffer B are, and how far the buffer's first action from a start
+state (the forward CVAE's, or the behaviour policy's) lies from D's own action there.
 
     python3 experiments/study/actions.py STORE RESULTS_DIR
 
@@ -39,8 +40,9 @@ def main():
     store, out = Path(sys.argv[1]), Path(sys.argv[2])
     runs = {}
     for r in pq.read_table(out / "results.parquet").to_pylist():
-        if (r["status"] == "ok" and r.get("axis.variant") == "cobimo"
-                and r.get("axis.rollout.rewards") in (None, "-", "model")):
+        cobimo = (r.get("axis.variant") == "cobimo"
+                  and r.get("axis.rollout.rewards") in (None, "-", "model"))
+        if r["status"] == "ok" and (cobimo or r.get("axis.rollout.source") == "behaviour"):
             runs.setdefault((label_of(r, mix=False), r["seed"]), r)
     print("| arm | seed | mean abs(a), D | mean abs(a), B | abs(a) > 0.9, D | abs(a) > 0.9, B "
           "| a_B − a_D at the start state | (a_B − a_D)² there |")
@@ -61,12 +63,15 @@ def main():
               f"| {size_b[(arm, seed)]:.3f} | {100 * share(a_d):.1f} % "
               f"| {100 * share(a_b):.1f} % | {statistics.fmean(diffs):+.3f} "
               f"| {statistics.fmean(x * x for x in diffs):.3f} |")
-    others = sorted({arm for arm, _ in size_b} - {"cobimo"})
-    if others:
-        print()
-    for arm in others:
+    # Each other arm against COBiMO, where the sweep has COBiMO's runs on the same seeds.
+    paired = {}
+    for arm in sorted({arm for arm, _ in size_b} - {"cobimo"}):
         seeds = sorted(s for a, s in size_b if a == arm and ("cobimo", s) in size_b)
-        diffs = [size_b[(arm, s)] - size_b[("cobimo", s)] for s in seeds]
+        if len(seeds) >= 2:
+            paired[arm] = [size_b[(arm, s)] - size_b[("cobimo", s)] for s in seeds]
+    if paired:
+        print()
+    for arm, diffs in paired.items():
         print(describe(f"mean abs(a) of B, {arm} − cobimo", diffs, digits=3))
 
 if __name__ == "__main__":
