@@ -10,7 +10,7 @@ use cobimo_env::{BehaviourLog, Env};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
-use crate::config::{RolloutConfig, Variant};
+use crate::config::RolloutConfig;
 use crate::error::{Result, RolloutError};
 use crate::replay::{Picked, direction_stats, provenance};
 use crate::stats::RolloutStats;
@@ -29,14 +29,8 @@ pub fn behaviour_rows(
     cfg: &RolloutConfig,
     seed: u64,
 ) -> Result<(Dataset, RolloutStats)> {
+    // The config's rules refuse `source = "behaviour"` with any variant but forward-only.
     cobimo_check::check(cfg, &cobimo_check::Origin::flags(&[]))?;
-    if cfg.variant != Variant::ForwardOnly {
-        return Err(RolloutError::Settings(format!(
-            "rollout.source = \"behaviour\" rolls the behaviour policy forward only; set \
-             rollout.variant = \"forward-only\" (got \"{}\")",
-            cfg.variant.as_str()
-        )));
-    }
     if log.len() != ds.len() {
         return Err(RolloutError::Settings(format!(
             "rollout.source = \"behaviour\": the behaviour log has {} rows, the dataset {}",
