@@ -100,3 +100,7 @@ python3 experiments/study/late.py "$out" --grid behaviour-rows \
   --compare H17b 'forward-only, simulator rewards, simulator forward dynamics' \
   'forward-only, behaviour rows' \
   --compare H17c 'forward-only, behaviour rows' none > "$out/behaviour-rows/late.md"  # H17
+# H18: where the forward CVAE's actions sit among the behaviour's (no learner runs)
+cargo run --release -p cobimo-pipeline --example behaviour_modes -- --store "$store" \
+  --config experiments/study/base.toml --set data.collect.env=pointmaze-medium \
+  --seeds 0,1,2,3,4 --out "$out/behaviour-modes/modes.json" > "$out/behaviour-modes/modes.md"

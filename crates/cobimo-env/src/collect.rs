@@ -164,9 +164,21 @@ impl BehaviourLog {
         obs: &[f32],
         rng: &mut ChaCha8Rng,
     ) -> Vec<f32> {
-        let mut a = at.0.act(env, obs, rng);
+        let mut a = Self::act_without_noise(at, env, obs, rng);
         add_noise(&mut a, self.noise.as_ref(), env, rng);
         a
+    }
+
+    /// The policy's action at `obs` before the collection's noise: what it aims at (for a
+    /// maze controller, the push towards its waypoint for its own goal). `rng` serves the
+    /// policy's own draws only, as in [`BehaviourLog::act`].
+    pub fn act_without_noise(
+        at: &mut BehaviourAt,
+        env: &dyn Env,
+        obs: &[f32],
+        rng: &mut ChaCha8Rng,
+    ) -> Vec<f32> {
+        at.0.act(env, obs, rng)
     }
 }
 

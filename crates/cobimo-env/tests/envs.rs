@@ -5,8 +5,8 @@ use cobimo_env::controller::{greedy_path, q_iteration};
 use cobimo_env::pendulum::{angle_normalize, dynamics};
 use cobimo_env::pointmaze::{DAMPING, DT, GEAR, MASS, MAX_SPEED, RADIUS};
 use cobimo_env::{
-    CollectConfig, Env, EnvError, PolicyKind, WaypointController, behaviour_of, collect, make,
-    make_pointmaze, recipe_of, replay_behaviour,
+    BehaviourLog, CollectConfig, Env, EnvError, PolicyKind, WaypointController, behaviour_of,
+    collect, make, make_pointmaze, recipe_of, replay_behaviour,
 };
 use rand::{Rng, SeedableRng};
 
@@ -295,6 +295,19 @@ fn the_replayed_behaviour_acts_at_each_row_as_the_collection_did() {
     assert!((0..ds.len()).all(|r| act(r, 1).iter().all(|v| (-1.0..=1.0).contains(v))));
     assert_eq!(act(700, 2), act(700, 2));
     assert_ne!(act(700, 2), act(700, 4));
+    // Before the noise: the policy's own aim, which the collection's noise then moves and
+    // the box clips, the generator drawing the policy's own draws first.
+    let noise = rand_distr::Normal::new(0.0f32, 0.5).unwrap();
+    for row in (0..ds.len()).step_by(37) {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let obs = ds.observation(row);
+        let mut aim =
+            BehaviourLog::act_without_noise(&mut log.at(row), env.as_ref(), obs, &mut rng);
+        for v in &mut aim {
+            *v = (*v + rand_distr::Distribution::sample(&noise, &mut rng)).clamp(-1.0, 1.0);
+        }
+        assert_eq!(aim, act(row, 5), "row {row}");
+    }
 }
 
 #[test]
