@@ -495,6 +495,7 @@ fn the_study_scripts_label_runs_as_the_report_heads_them() {
         r#""learner.real_ratio" = [0.5, 0.9]"#,
         "\"learner.td3bc.clone_rows\" = [\"data\"]\n\"learner.td3bc.actor_rows\" = [\"data\"]",
         "\"learner.td3bc.actor_batch\" = [\"data\"]\n\"cvae.latent_clip\" = [10.0]",
+        r#""cvae.iterations" = [50000]"#,
     ];
     let mut toml = format!(
         "base = {:?}\n[axes]\nseed = [0, 1]\nvariant = [\"cobimo\", \"none\"]\n",

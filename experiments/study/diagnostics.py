@@ -152,6 +152,8 @@ def label_of(r, mix=True):
         label += f", actor batch {r['axis.learner.td3bc.actor_batch']}"
     if r.get("axis.cvae.latent_clip") not in (None, "-", "0.5"):
         label += f", latent clip {r['axis.cvae.latent_clip']}"
+    if r.get("axis.cvae.iterations") not in (None, "-"):
+        label += f", CVAE {r['axis.cvae.iterations']} steps"
     return label
 
 

@@ -295,6 +295,27 @@ impl Cvae {
         Ok(self.net.decode(&s, &z)?.flatten_all()?.to_vec1()?)
     }
 
+    /// The encoder's posterior over z for each (state, action) row: (μ, σ), each
+    /// `[B, latent_dim]` flattened.
+    pub fn posterior(&self, states: &[f32], actions: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
+        let rows = states.len() / self.obs_dim;
+        let s = self.normalizer.apply_host(states, self.device())?;
+        let a = Tensor::from_slice(actions, (rows, self.act_dim), self.device())?;
+        let (mean, log_std) = self.net.encode(&s, &a)?;
+        Ok((
+            mean.flatten_all()?.to_vec1()?,
+            log_std.exp()?.flatten_all()?.to_vec1()?,
+        ))
+    }
+
+    /// Actions decoded at the given latents: `states` `[B, obs_dim]`, `z` `[B, latent_dim]`.
+    pub fn decode_at(&self, states: &[f32], z: &[f32]) -> Result<Vec<f32>> {
+        let rows = states.len() / self.obs_dim;
+        let s = self.normalizer.apply_host(states, self.device())?;
+        let z = Tensor::from_slice(z, (rows, self.latent_dim), self.device())?;
+        Ok(self.net.decode(&s, &z)?.flatten_all()?.to_vec1()?)
+    }
+
     /// Reconstruction error of the dataset's own actions through encoder and decoder
     /// (z at the encoder's mean): how well the policy fits the behaviour.
     pub fn reconstruction_mse(&self, states: &[f32], actions: &[f32]) -> Result<f64> {

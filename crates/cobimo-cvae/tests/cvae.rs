@@ -121,3 +121,47 @@ fn data_range_bounds_and_errors() {
     };
     assert!(Cvae::train(&ds, Direction::Forward, &bad, 0, &Device::Cpu).is_err());
 }
+
+#[test]
+fn the_posterior_mean_decoded_is_the_reconstruction() {
+    let ds = bimodal(500, 2);
+    let m = Cvae::train(&ds, Direction::Forward, &small(300), 1, &Device::Cpu).unwrap();
+    let (s, a) = (&ds.observations[..200], &ds.actions[..100]);
+    let (mu, sigma) = m.posterior(s, a).unwrap();
+    assert_eq!(
+        (mu.len(), sigma.len()),
+        (100 * m.latent_dim, 100 * m.latent_dim)
+    );
+    assert!(sigma.iter().all(|v| *v > 0.0));
+    let rec = m.decode_at(s, &mu).unwrap();
+    let mse = rec
+        .iter()
+        .zip(a)
+        .map(|(x, y)| ((x - y) * (x - y)) as f64)
+        .sum::<f64>()
+        / a.len() as f64;
+    let want = m.reconstruction_mse(s, a).unwrap();
+    assert!(
+        (mse - want).abs() <= 1e-6 * want.max(1e-3),
+        "{mse} against {want}"
+    );
+    // The two modes' actions get different posteriors.
+    let (pos, neg): (Vec<usize>, Vec<usize>) = (0..100).partition(|&i| a[i] > 0.0);
+    let mean_mu = |rows: &[usize], j: usize| {
+        rows.iter()
+            .map(|&i| mu[i * m.latent_dim + j] as f64)
+            .sum::<f64>()
+            / rows.len() as f64
+    };
+    let gap: f64 = (0..m.latent_dim)
+        .map(|j| (mean_mu(&pos, j) - mean_mu(&neg, j)).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    assert!(gap > 0.5, "the modes' posterior means lie {gap} apart");
+    // At z = 0 the decoder gives what sampling with the latent clipped to zero gives.
+    let zero = vec![0f32; 100 * m.latent_dim];
+    let mut centre = m;
+    centre.config.latent_clip = 0.0;
+    let sampled = centre.sample(s, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
+    assert_eq!(centre.decode_at(s, &zero).unwrap(), sampled);
+}

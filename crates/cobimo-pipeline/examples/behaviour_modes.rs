@@ -88,20 +88,21 @@ fn parse() -> anyhow::Result<Args> {
 }
 
 /// The actions measured at each start: D's there, the CVAE's samples, the CVAE decoded at
-/// z = 0 (its latent's centre), and D's action at another row drawn uniformly (what a
-/// sampler that ignored the state would give).
-const SOURCES: [&str; 4] = ["data", "cvae", "cvae_z0", "random_row"];
+/// z = 0 (its latent's centre), D's action at another row drawn uniformly (what a sampler
+/// that ignored the state would give), and the CVAE decoded at s from the encoder's
+/// posterior means of neighbouring rows (its aggregate posterior near s, not its prior).
+const SOURCES: [&str; 5] = ["data", "cvae", "cvae_z0", "random_row", "cvae_posterior"];
 
 /// The figures of one seed, each a mean over its starts.
 #[derive(Default, Clone, Copy)]
 struct Figures {
-    abs: [f64; 4],
+    abs: [f64; 5],
     abs_modes_mean: f64,
     abs_own: f64,
     spread: f64,
-    to_mean: [f64; 4],
-    to_nearest: [f64; 4],
-    to_own: [f64; 4],
+    to_mean: [f64; 5],
+    to_nearest: [f64; 5],
+    to_own: [f64; 5],
     /// The CVAE's reconstruction of D's action at s (encoder mean, decoded): squared error.
     reconstruction: f64,
 }
@@ -116,7 +117,7 @@ impl Figures {
         ]
     }
 
-    fn arrays(&mut self) -> [&mut [f64; 4]; 4] {
+    fn arrays(&mut self) -> [&mut [f64; 5]; 4] {
         [
             &mut self.abs,
             &mut self.to_mean,
@@ -134,7 +135,7 @@ impl Figures {
                 *x += *y / n;
             }
             for (x, y) in f.arrays().into_iter().zip(o.arrays()) {
-                for i in 0..4 {
+                for i in 0..SOURCES.len() {
                     x[i] += y[i] / n;
                 }
             }
@@ -143,7 +144,7 @@ impl Figures {
     }
 
     fn json(&self) -> serde_json::Value {
-        let by = |v: &[f64; 4]| -> serde_json::Value {
+        let by = |v: &[f64; 5]| -> serde_json::Value {
             SOURCES
                 .iter()
                 .zip(v)
@@ -240,9 +241,9 @@ fn measure(store: &Store, args: &Args, seed: u64) -> anyhow::Result<[Figures; 3]
     let random_rows: Vec<usize> = (0..starts.len()).map(|_| rng.random_range(0..n)).collect();
 
     let k = args.neighbours.min(n);
-    let mut per_start = Vec::with_capacity(starts.len());
+    let mut at_starts = Vec::with_capacity(starts.len());
     let mut dist: Vec<(f32, usize)> = Vec::with_capacity(n);
-    for (i, &s) in starts.iter().enumerate() {
+    for &s in &starts {
         let zs = &z[s * od..(s + 1) * od];
         dist.clear();
         dist.extend((0..n).map(|r| {
@@ -259,25 +260,69 @@ fn measure(store: &Store, args: &Args, seed: u64) -> anyhow::Result<[Figures; 3]
         let mode_at = |row: usize, rng: &mut ChaCha8Rng| {
             BehaviourLog::act_without_noise(&mut log.at(row), env.as_ref(), obs, rng)
         };
-        let modes: Vec<Vec<f32>> = dist[..k]
-            .iter()
-            .map(|&(_, r)| mode_at(r, &mut rng))
-            .collect();
+        let neighbours: Vec<usize> = dist[..k].iter().map(|&(_, r)| r).collect();
+        let modes: Vec<Vec<f32>> = neighbours.iter().map(|&r| mode_at(r, &mut rng)).collect();
         let own = mode_at(s, &mut rng);
+        at_starts.push((neighbours, modes, own));
+    }
+
+    // The aggregate posterior near s: z at the encoder's mean for neighbouring rows'
+    // (state, action), decoded at s.
+    let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, "behaviour-modes-posterior"));
+    let (mut nbr_states, mut nbr_actions) = (Vec::new(), Vec::new());
+    for (neighbours, _, _) in &at_starts {
+        for _ in 0..args.samples {
+            let r = neighbours[rng.random_range(0..neighbours.len())];
+            nbr_states.extend_from_slice(ds.observation(r));
+            nbr_actions.extend_from_slice(ds.action(r));
+        }
+    }
+    let (mu, sigma) = cvae.posterior(&nbr_states, &nbr_actions)?;
+    let posterior_actions = cvae.decode_at(&states, &mu)?;
+    let ld = cvae.latent_dim;
+    let latent: Vec<String> = (0..ld)
+        .map(|j| {
+            let col: Vec<f64> = mu.iter().skip(j).step_by(ld).map(|v| *v as f64).collect();
+            let mean = col.iter().sum::<f64>() / col.len() as f64;
+            let sd =
+                (col.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / col.len() as f64).sqrt();
+            let sig = sigma
+                .iter()
+                .skip(j)
+                .step_by(ld)
+                .map(|v| *v as f64)
+                .sum::<f64>()
+                / col.len() as f64;
+            format!("{mean:+.2} ± {sd:.2} (σ {sig:.2})")
+        })
+        .collect();
+    println!(
+        "- seed {seed}: the encoder's means over D's rows near the starts, per latent \
+         coordinate (mean ± sd, mean σ): {}",
+        latent.join(", ")
+    );
+
+    let mut per_start = Vec::with_capacity(starts.len());
+    for (i, (&s, (_, modes, own))) in starts.iter().zip(&at_starts).enumerate() {
+        let obs = ds.observation(s);
         let mut m = vec![0f32; ad];
-        for a in &modes {
+        for a in modes {
             for j in 0..ad {
                 m[j] += a[j] / k as f32;
             }
         }
         let nearest = |a: &[f32]| modes.iter().map(|b| sq(a, b)).fold(f64::INFINITY, f64::min);
         let a_data = ds.action(s);
-        let samples = &cvae_actions[i * args.samples * ad..(i + 1) * args.samples * ad];
-        let sources: [&[f32]; 4] = [
+        let per = |all: &'_ [f32]| -> Vec<f32> {
+            all[i * args.samples * ad..(i + 1) * args.samples * ad].to_vec()
+        };
+        let (samples, posterior) = (per(&cvae_actions), per(&posterior_actions));
+        let sources: [&[f32]; 5] = [
             a_data,
-            samples,
+            &samples,
             &centre_actions[i * ad..(i + 1) * ad],
             ds.action(random_rows[i]),
+            &posterior,
         ];
         // Each source's mean of `f` over its actions at s.
         let each = |f: &dyn Fn(&[f32]) -> f64| {
@@ -286,11 +331,11 @@ fn measure(store: &Store, args: &Args, seed: u64) -> anyhow::Result<[Figures; 3]
         per_start.push(Figures {
             abs: sources.map(mean_abs),
             abs_modes_mean: mean_abs(&m),
-            abs_own: mean_abs(&own),
+            abs_own: mean_abs(own),
             spread: modes.iter().map(|a| sq(a, &m)).sum::<f64>() / k as f64,
             to_mean: each(&|a| sq(a, &m)),
             to_nearest: each(&|a| nearest(a)),
-            to_own: each(&|a| sq(a, &own)),
+            to_own: each(&|a| sq(a, own)),
             reconstruction: cvae.reconstruction_mse(obs, a_data)? * ad as f64,
         });
     }
@@ -362,6 +407,8 @@ fn main() -> anyhow::Result<()> {
         "abs (CVAE - modes' mean)": diff(&|f| f[0].abs[1] - f[0].abs_modes_mean),
         "to_own_mode (CVAE - random row)": diff(&|f| f[0].to_own[1] - f[0].to_own[3]),
         "to_own_mode (CVAE at z = 0 - D)": diff(&|f| f[0].to_own[2] - f[0].to_own[0]),
+        "to_nearest_mode (CVAE from the posterior near s - D)":
+            diff(&|f| f[0].to_nearest[4] - f[0].to_nearest[0]),
     });
     println!("\n{}", serde_json::to_string_pretty(&comparisons)?);
     if let Some(out) = &args.out {

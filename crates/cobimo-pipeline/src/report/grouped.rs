@@ -38,7 +38,7 @@ type Suffix = fn(&str) -> Option<String>;
 /// cloned or acted on, the actor on the critics' batch, BCQ's latent clip). The study's
 /// scripts name runs the same way (`label_of` in experiments/study/diagnostics.py; a test
 /// in tests/cli_sweep.rs checks the two agree).
-const COLUMN_AXES: [(&str, Suffix); 9] = [
+const COLUMN_AXES: [(&str, Suffix); 10] = [
     ("rollout.source", |x| {
         (x != "rollouts").then(|| format!("{x} rows"))
     }),
@@ -64,6 +64,7 @@ const COLUMN_AXES: [(&str, Suffix); 9] = [
     ("cvae.latent_clip", |x| {
         (x != "0.5").then(|| format!("latent clip {x}"))
     }),
+    ("cvae.iterations", |x| Some(format!("CVAE {x} steps"))),
 ];
 
 /// The variant of a run: a model-based `method` axis, else its `variant` axis, else the base
@@ -71,7 +72,8 @@ const COLUMN_AXES: [(&str, Suffix); 9] = [
 /// "forward-only, behaviour rows", "cobimo,
 /// simulator rewards", "cobimo, simulator rewards, simulator successors", "cobimo,
 /// simulator rewards, simulator forward dynamics", "cobimo, real 0.5", "cobimo, clone
-/// data", "cobimo, actor data", "cobimo, actor batch data", "cobimo, latent clip 10.0").
+/// data", "cobimo, actor data", "cobimo, actor batch data", "cobimo, latent clip 10.0",
+/// "cobimo, CVAE 50000 steps").
 fn variant_of(r: &RunResult, base_variant: &str) -> String {
     if let Some(m) = r.axes.get("method").map(text).filter(|m| m != "cobimo") {
         return m;
