@@ -523,7 +523,7 @@ fn the_study_scripts_label_runs_as_the_report_heads_them() {
         .lines()
         .map(|l| serde_json::from_str(l).unwrap())
         .collect();
-    assert_eq!(points.len(), 2 * (2 + 10));
+    assert_eq!(points.len(), 2 * (2 + 11));
     std::fs::create_dir_all(&out).unwrap();
     let log: String = points
         .iter()
