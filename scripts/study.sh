@@ -17,7 +17,7 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
   actor-data actor-batch sim-successors forward-sim forward-only-sim data-rows streams-100k \
-  behaviour-rows; do
+  behaviour-rows cvae-budget; do
   # Six grids' other points are values.toml's runs (actor-batch's also actor-data's;
   # their headers say so), copied in here; forward-only-sim.toml keeps them through its
   # `reuse`. The scripts below read those runs' metrics from the store.
@@ -104,3 +104,11 @@ python3 experiments/study/late.py "$out" --grid behaviour-rows \
 cargo run --release -p cobimo-pipeline --example behaviour_modes -- --store "$store" \
   --config experiments/study/base.toml --set data.collect.env=pointmaze-medium \
   --seeds 0,1,2,3,4 --out "$out/behaviour-modes/modes.json" > "$out/behaviour-modes/modes.md"
+# H19: COBiMO with 50k-step CVAEs (its sweep runs in the loop above)
+python3 experiments/study/late.py "$out" --grid cvae-budget \
+  --compare H19a 'cobimo, CVAE 50000 steps' none \
+  --compare H19b 'cobimo, CVAE 50000 steps' cobimo > "$out/cvae-budget/late.md"
+cargo run --release -p cobimo-pipeline --example behaviour_modes -- --store "$store" \
+  --config experiments/study/base.toml --set data.collect.env=pointmaze-medium \
+  --set cvae.iterations=50000 --seeds 0,1,2,3,4 \
+  --out "$out/cvae-budget/modes.json" > "$out/cvae-budget/modes.md"
