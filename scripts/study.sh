@@ -17,7 +17,7 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
   actor-data actor-batch sim-successors forward-sim forward-only-sim data-rows streams-100k \
-  behaviour-rows cvae-budget; do
+  behaviour-rows cvae-budget cvae-budget-sim; do
   # Six grids' other points are values.toml's runs (actor-batch's also actor-data's;
   # their headers say so), copied in here; forward-only-sim.toml keeps them through its
   # `reuse`. The scripts below read those runs' metrics from the store.
@@ -112,3 +112,8 @@ cargo run --release -p cobimo-pipeline --example behaviour_modes -- --store "$st
   --config experiments/study/base.toml --set data.collect.env=pointmaze-medium \
   --set cvae.iterations=50000 --seeds 0,1,2,3,4 \
   --out "$out/cvae-budget/modes.json" > "$out/cvae-budget/modes.md"
+python3 experiments/study/late.py "$out" --grid cvae-budget-sim \
+  --compare H20a 'forward-only, simulator rewards, simulator forward dynamics, CVAE 50000 steps' \
+  'forward-only, behaviour rows' \
+  --compare H20b 'forward-only, simulator rewards, simulator forward dynamics, CVAE 50000 steps' \
+  'forward-only, simulator rewards, simulator forward dynamics' > "$out/cvae-budget-sim/late.md"  # H20

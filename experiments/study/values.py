@@ -36,6 +36,7 @@ ARMS = [
     "cobimo, simulator rewards, simulator forward dynamics",
     "forward-only, simulator rewards", "forward-only, simulator rewards, simulator forward dynamics",
     "forward-only, data rows", "forward-only, behaviour rows", "cobimo, CVAE 50000 steps",
+    "forward-only, simulator rewards, simulator forward dynamics, CVAE 50000 steps",
 ]
 
 
