@@ -298,7 +298,7 @@ impl Cvae {
     /// The encoder's posterior over z for each (state, action) row: (μ, σ), each
     /// `[B, latent_dim]` flattened.
     pub fn posterior(&self, states: &[f32], actions: &[f32]) -> Result<(Vec<f32>, Vec<f32>)> {
-        let rows = states.len() / self.obs_dim;
+        let rows = self.rows_of(states, actions.len(), self.act_dim, "action")?;
         let s = self.normalizer.apply_host(states, self.device())?;
         let a = Tensor::from_slice(actions, (rows, self.act_dim), self.device())?;
         let (mean, log_std) = self.net.encode(&s, &a)?;
@@ -310,10 +310,31 @@ impl Cvae {
 
     /// Actions decoded at the given latents: `states` `[B, obs_dim]`, `z` `[B, latent_dim]`.
     pub fn decode_at(&self, states: &[f32], z: &[f32]) -> Result<Vec<f32>> {
-        let rows = states.len() / self.obs_dim;
+        let rows = self.rows_of(states, z.len(), self.latent_dim, "latent")?;
         let s = self.normalizer.apply_host(states, self.device())?;
         let z = Tensor::from_slice(z, (rows, self.latent_dim), self.device())?;
         Ok(self.net.decode(&s, &z)?.flatten_all()?.to_vec1()?)
+    }
+
+    /// Rows of `states`, checked against a paired input of `other_len` values of
+    /// `other_dim` each.
+    fn rows_of(
+        &self,
+        states: &[f32],
+        other_len: usize,
+        other_dim: usize,
+        what: &str,
+    ) -> Result<usize> {
+        let od = self.obs_dim;
+        let rows = states.len() / od;
+        if states.is_empty() || !states.len().is_multiple_of(od) || other_len != rows * other_dim {
+            return Err(CvaeError::Dims(format!(
+                "got {} state values and {other_len} {what} values; the CVAE takes rows of \
+                 {od}-dim states with {other_dim} {what} values each",
+                states.len()
+            )));
+        }
+        Ok(rows)
     }
 
     /// Reconstruction error of the dataset's own actions through encoder and decoder

@@ -164,4 +164,7 @@ fn the_posterior_mean_decoded_is_the_reconstruction() {
     centre.config.latent_clip = 0.0;
     let sampled = centre.sample(s, &mut ChaCha8Rng::seed_from_u64(1)).unwrap();
     assert_eq!(centre.decode_at(s, &zero).unwrap(), sampled);
+    // Mismatched rows are an error, not a panic.
+    assert!(centre.posterior(s, &a[..99]).is_err());
+    assert!(centre.decode_at(&s[..199], &zero).is_err());
 }
