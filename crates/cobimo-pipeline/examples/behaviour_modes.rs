@@ -202,25 +202,16 @@ fn measure(store: &Store, args: &Args, seed: u64) -> anyhow::Result<[Figures; 3]
     let (n, od, ad) = (ds.len(), ds.meta.obs_dim, ds.meta.act_dim);
 
     // Standardised observations, for the neighbours.
-    let mut mean = vec![0f64; od];
-    let mut var = vec![0f64; od];
-    for r in 0..n {
-        for (j, v) in ds.observation(r).iter().enumerate() {
-            mean[j] += *v as f64 / n as f64;
-        }
-    }
-    for r in 0..n {
-        for (j, v) in ds.observation(r).iter().enumerate() {
-            var[j] += (*v as f64 - mean[j]).powi(2) / n as f64;
-        }
-    }
-    let z: Vec<f32> = (0..n)
-        .flat_map(|r| {
-            let (mean, var) = (&mean, &var);
-            ds.observation(r)
-                .iter()
-                .enumerate()
-                .map(move |(j, v)| ((*v as f64 - mean[j]) / var[j].sqrt().max(1e-6)) as f32)
+    let all: Vec<usize> = (0..n).collect();
+    let scale = cobimo_nn::Normalizer::fit(&ds.observations, od, &all);
+    let z: Vec<f32> = ds
+        .observations
+        .chunks_exact(od)
+        .flat_map(|row| {
+            row.iter()
+                .zip(&scale.mean)
+                .zip(&scale.std)
+                .map(|((v, m), s)| (v - m) / s)
         })
         .collect();
 
