@@ -37,6 +37,8 @@ ARMS = [
     "forward-only, simulator rewards", "forward-only, simulator rewards, simulator forward dynamics",
     "forward-only, data rows", "forward-only, behaviour rows", "cobimo, CVAE 50000 steps",
     "forward-only, simulator rewards, simulator forward dynamics, CVAE 50000 steps",
+    "forward-only, simulator rewards, CVAE 50000 steps",
+    "cobimo, simulator rewards, simulator forward dynamics, CVAE 50000 steps",
 ]
 
 
