@@ -156,6 +156,29 @@ fn a_sweep_shares_components_records_results_and_reports() {
     );
     assert_eq!(std::fs::read_to_string(out.join("report.md")).unwrap(), md);
 
+    // `--last N` scores each run by its last N evaluations during training; more than a
+    // run logged is refused, naming the run, and the report is left as it was.
+    let o = report(&["--last", "1000"]);
+    assert!(!o.status.success());
+    assert!(
+        stderr(&o).contains("--last 1000: run ") && stderr(&o).contains("evaluations during"),
+        "{}",
+        stderr(&o)
+    );
+    assert_eq!(std::fs::read_to_string(out.join("report.md")).unwrap(), md);
+    assert!(!report(&["--last", "0"]).status.success());
+    let o = report(&["--last", "2"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let last = std::fs::read_to_string(out.join("report.md")).unwrap();
+    for needle in [
+        "## Mean of the last 2 evaluations",
+        "the mean difference in mean of the last 2 evaluations",
+        "| pointmaze-umaze | COBiMO | D alone | 2 |",
+    ] {
+        assert!(last.contains(needle), "no {needle:?} in {last}");
+    }
+    assert!(!last.contains("## Final score"), "{last}");
+
     // `plot` draws any logged metric of the sweep: a band per variant with its run count.
     let chart = dir.path().join("critic.svg");
     let plot = |metric: &str| {
@@ -261,6 +284,12 @@ fn a_sweep_shares_components_records_results_and_reports() {
     let (mine, theirs) = (ids(&out2), ids(&out));
     assert_eq!(mine.len(), 4);
     assert!(mine.is_subset(&theirs), "{mine:?} of {theirs:?}");
+    // Each kept run's folder comes along: its metrics, byte for byte.
+    for id in &mine {
+        let id = id.trim_matches('"');
+        let metrics = |d: &Path| std::fs::read(d.join("runs").join(id).join("metrics.jsonl"));
+        assert_eq!(metrics(&out2).unwrap(), metrics(&out).unwrap(), "run {id}");
+    }
     let o = sweep_into(&reusing, &out2, &[]);
     assert!(
         !stderr(&o).contains("kept from its reuse folders")

@@ -5,13 +5,14 @@
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use cobimo_pipeline::report::write_report;
+use cobimo_pipeline::report::{Scored, write_report};
 
 #[derive(clap::Args)]
 #[command(after_help = "Examples:
   cobimo report experiments/study/variants.toml
   cobimo report experiments/study/hopper.toml --results experiments/results/study/hopper
-  cobimo report experiments/study/task-rewards.toml --compare 'cobimo, task rewards' 'cobimo, simulator rewards'")]
+  cobimo report experiments/study/task-rewards.toml --compare 'cobimo, task rewards' 'cobimo, simulator rewards'
+  cobimo report experiments/study/cvae-budget-sim.toml --results experiments/results/study/cvae-budget-sim --last 5")]
 pub struct ReportCmd {
     /// The sweep file whose results to report.
     sweep: PathBuf,
@@ -28,6 +29,11 @@ pub struct ReportCmd {
     /// Repeatable.
     #[arg(long, num_args = 2, value_names = ["A", "B"], action = clap::ArgAction::Append)]
     compare: Vec<String>,
+    /// Score each run by the mean of its last N evaluations during training instead of
+    /// its final evaluation (OfflineRL-Kit reports its last 10), in every table and
+    /// statistic but the best score. A run that logged fewer is an error naming it.
+    #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
+    last: Option<u64>,
 }
 
 impl ReportCmd {
@@ -48,6 +54,10 @@ impl ReportCmd {
                 .chunks(2)
                 .map(|p| (p[0].clone(), p[1].clone()))
                 .collect::<Vec<_>>(),
+            match self.last {
+                Some(n) => Scored::LastEvaluations(n as usize),
+                None => Scored::Final,
+            },
         )?;
         println!("{}", path.display());
         Ok(ExitCode::SUCCESS)

@@ -128,9 +128,9 @@ impl SweepCmd {
             adopt(&dir, &kept)?;
         }
         let (mut done, mut todo) = pending(points, &dir, self.jobs)?;
-        for r in &kept {
-            todo.retain(|p| p.run_id != r.run_id);
-            done.insert(r.run_id.clone());
+        for k in &kept {
+            todo.retain(|p| p.run_id != k.result.run_id);
+            done.insert(k.result.run_id.clone());
         }
         let how = match self.backend {
             Backend::Local => format!("{} at a time", self.jobs.max(1)),

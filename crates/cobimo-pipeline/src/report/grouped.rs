@@ -338,7 +338,7 @@ pub fn plot_sweep(
 /// the run's folder in the sweep's results folder `dir` (where a sweep resumed from another
 /// grid's log keeps the runs it did not make); the evaluation score falls back to the
 /// return where an environment has no reference scores.
-fn curve(
+pub(super) fn curve(
     store: &Store,
     dir: &Path,
     r: &RunResult,

@@ -20,36 +20,104 @@ use crate::sweep::{RunResult, RunStatus, label};
 mod grouped;
 
 pub use grouped::plot_sweep;
-use grouped::{Grouped, text};
+use grouped::{Grouped, curve, text};
+
+/// What stands for a run in the report's tables and statistics.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Scored {
+    /// Its final evaluation (the results' `score`), as the paper reports.
+    Final,
+    /// The mean of its last n evaluations during training (`eval_score` in its learner's
+    /// metrics), as OfflineRL-Kit reports its last 10: steadier than one evaluation
+    /// where the learning curve swings.
+    LastEvaluations(usize),
+}
+
+impl Scored {
+    /// The tables' title.
+    fn title(self) -> String {
+        match self {
+            Scored::Final => "Final score".into(),
+            Scored::LastEvaluations(n) => format!("Mean of the last {n} evaluations"),
+        }
+    }
+
+    /// The same within a sentence.
+    fn noun(self) -> String {
+        match self {
+            Scored::Final => "final score".into(),
+            Scored::LastEvaluations(n) => format!("mean of the last {n} evaluations"),
+        }
+    }
+
+    /// The score of each of `runs` that has one, by run id, their metrics read from the
+    /// store else from the results folder `dir`; an error naming the first run that logged
+    /// fewer than n evaluations.
+    fn of(
+        self,
+        store: &Store,
+        dir: &Path,
+        runs: &[&RunResult],
+    ) -> anyhow::Result<BTreeMap<String, f64>> {
+        let mut out = BTreeMap::new();
+        for r in runs {
+            let score = match self {
+                Scored::Final => r.score,
+                Scored::LastEvaluations(n) => {
+                    let mut evals = curve(store, dir, r, "eval_score")?;
+                    evals.sort_by_key(|(step, _)| *step);
+                    if evals.len() < n {
+                        anyhow::bail!(
+                            "--last {n}: run {} logged {} evaluations during training \
+                             (fewer than {n}; see its learner.eval_every)",
+                            r.run_id,
+                            evals.len()
+                        );
+                    }
+                    let last: Vec<f64> = evals[evals.len() - n..].iter().map(|p| p.1).collect();
+                    Some(mean_std(&last).0)
+                }
+            };
+            if let Some(s) = score {
+                out.insert(r.run_id.clone(), s);
+            }
+        }
+        Ok(out)
+    }
+}
 
 /// Reads the sweep's results (`results`, else `sweeps/<name>/` beside the store), writes
 /// `report.md` and its SVG plots into `out` (else the results folder) and returns the
 /// report's path. Each `compare` pair (A, B), columns named as the report heads them or by
 /// their variant key, adds the paired rows A − B to those the report makes on its own
-/// (every column against D alone and against COBiMO).
+/// (every column against D alone and against COBiMO). `scored` says what stands for a
+/// run in the tables and statistics.
 pub fn write_report(
     store_root: &Path,
     sweep_path: &Path,
     results: Option<&Path>,
     out: Option<&Path>,
     compare: &[(String, String)],
+    scored: Scored,
 ) -> anyhow::Result<PathBuf> {
     let g = Grouped::read(store_root, sweep_path, results)?;
     let results = &g.results;
     let dir = out.unwrap_or(&g.dir);
-    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
     let ok = g.ok();
     let failed: Vec<&RunResult> = results
         .iter()
         .filter(|r| r.status != RunStatus::Ok)
         .collect();
     let store = Store::open(store_root)?;
+    let scores = scored.of(&store, &g.dir, &ok)?;
+    let score = |r: &RunResult| scores.get(&r.run_id).copied();
+    std::fs::create_dir_all(dir).with_context(|| format!("{}", dir.display()))?;
 
-    // (row, variant) → final scores over seeds, and best scores.
+    // (row, variant) → scores over seeds, and best scores.
     let mut cells: BTreeMap<(String, String), (Vec<f64>, Vec<f64>)> = BTreeMap::new();
     for r in &ok {
         let e = cells.entry((g.row(r), g.variant(r))).or_default();
-        if let Some(s) = r.score {
+        if let Some(s) = score(r) {
             e.0.push(s);
         }
         if let Some(b) = r.best_score {
@@ -66,13 +134,14 @@ pub fn write_report(
     writeln!(md, "# Sweep report: {}\n", sweep_path.display())?;
     writeln!(
         md,
-        "{} runs complete, {} failed. Final normalised score (D4RL formula, ×100), mean ± \
-             std over seeds (n); best score during training in the second table. Bold: the \
+        "{} runs complete, {} failed. {} (normalised, D4RL formula, ×100), mean ± std over \
+             seeds (n); best score during training in the second table. Bold: the \
              best mean, where its 95 % bootstrap interval lies above every other column's \
              (none where they overlap). The paper's names in the headers: forward-only is \
              its COBiMO-bwd, backward-only its COBiMO-fwd.\n",
         ok.len(),
-        failed.len()
+        failed.len(),
+        scored.title()
     )?;
     if g.others > 0 {
         writeln!(
@@ -82,7 +151,10 @@ pub fn write_report(
             g.others
         )?;
     }
-    for (title, pick) in [("Final score", 0), ("Best score during training", 1)] {
+    for (title, pick) in [
+        (scored.title(), 0),
+        ("Best score during training".into(), 1),
+    ] {
         writeln!(md, "## {title}\n")?;
         let mut header = String::from("| dataset / setting |");
         let mut rule = String::from("| --- |");
@@ -126,11 +198,11 @@ pub fn write_report(
         writeln!(md)?;
     }
 
-    // Per (row, variant), the final score of each seed (averaged over a seed's runs
-    // where k1 or k2 vary): what the intervals and the paired comparisons use.
+    // Per (row, variant), the score of each seed (averaged over a seed's runs where k1 or
+    // k2 vary): what the intervals and the paired comparisons use.
     let mut by_seed: BTreeMap<(String, String), BTreeMap<u64, Vec<f64>>> = BTreeMap::new();
     for r in &ok {
-        if let Some(s) = r.score {
+        if let Some(s) = score(r) {
             by_seed
                 .entry((g.row(r), g.variant(r)))
                 .or_default()
@@ -145,9 +217,9 @@ pub fn write_report(
             .map(|m| m.iter().map(|(s, xs)| (*s, mean_std(xs).0)).collect())
             .unwrap_or_default()
     };
-    statistics(&mut md, &rows, &columns, &asked, &seeds_of)?;
+    statistics(&mut md, &rows, &columns, &asked, &seeds_of, &scored.noun())?;
 
-    // k1 × k2 grids (mean final score), a table and a heat map per variant.
+    // k1 × k2 grids (mean score), a table and a heat map per variant.
     let k = |r: &RunResult, axis: &str, fallback: usize| -> Option<String> {
         match r.axes.get(axis) {
             Some(v) if v == "-" => None,
@@ -164,14 +236,14 @@ pub fn write_report(
             > 1
     };
     if varies("rollout.k1") || varies("rollout.k2") {
-        writeln!(md, "## Final score over k1 × k2\n")?;
+        writeln!(md, "## {} over k1 × k2\n", scored.title())?;
         for (v, name) in columns.iter().filter(|(v, _)| *v != "none") {
             let mut grid: BTreeMap<(usize, usize), Vec<f64>> = BTreeMap::new();
             for r in ok.iter().filter(|r| g.variant(r) == *v) {
                 let (Some(a), Some(b), Some(s)) = (
                     k(r, "rollout.k1", g.base_k.0),
                     k(r, "rollout.k2", g.base_k.1),
-                    r.score,
+                    score(r),
                 ) else {
                     continue;
                 };
@@ -207,7 +279,7 @@ pub fn write_report(
             writeln!(md)?;
             let file = format!("k-grid-{v}.svg");
             let svg = heatmap(
-                &format!("{name}: final score over k1 × k2"),
+                &format!("{name}: {} over k1 × k2", scored.noun()),
                 &k1s.iter().map(|a| format!("k1={a}")).collect::<Vec<_>>(),
                 &k2s.iter().map(|b| format!("k2={b}")).collect::<Vec<_>>(),
                 &values,
@@ -313,7 +385,7 @@ pub fn write_report(
     Ok(path)
 }
 
-/// (seed, final score) of one cell.
+/// (seed, score) of one cell.
 type SeedScores = Vec<(u64, f64)>;
 
 /// A report column, (variant key, heading), named by either.
@@ -345,13 +417,14 @@ fn statistics(
     columns: &[Column],
     asked: &[(Column, Column)],
     seeds_of: &dyn Fn(&str, &str) -> SeedScores,
+    noun: &str,
 ) -> anyhow::Result<()> {
     let fmt_ci = |ci: Option<(f64, f64)>| {
         ci.map_or("–".to_string(), |(lo, hi)| format!("[{lo:.1}, {hi:.1}]"))
     };
     writeln!(
         md,
-        "## Intervals\n\nFinal score per seed (the mean of a seed's runs where k1 or k2 \
+        "## Intervals\n\nEach seed's {noun} (the mean of a seed's runs where k1 or k2 \
          vary): mean and 95 % percentile bootstrap interval over seeds ({} resamples).\n",
         stats::RESAMPLES
     )?;
@@ -406,7 +479,7 @@ fn statistics(
     writeln!(
         md,
         "## Paired comparisons\n\nA − B per seed (same dataset, components and evaluation \
-         episodes): the mean difference of final scores with its 95 % bootstrap interval \
+         episodes): the mean difference in {noun} with its 95 % bootstrap interval \
          (\"above 0\" or \"below 0\" where it excludes zero), the share of seeds A wins, \
          and P(A > B) over all pairs of runs (the probability of improvement).\n"
     )?;
@@ -451,7 +524,7 @@ fn statistics(
 
     writeln!(
         md,
-        "## Across tasks\n\nThe interquartile mean of every run's final score over the rows \
+        "## Across tasks\n\nThe interquartile mean of every run's {noun} over the rows \
          above, with a 95 % stratified bootstrap interval (runs resampled within each row).\n"
     )?;
     writeln!(md, "| variant | rows | runs | IQM | 95 % CI |")?;
@@ -524,7 +597,7 @@ mod tests {
         let pair = |a: &str, b: &str| (column(&cols, a).unwrap(), column(&cols, b).unwrap());
         let task_vs_sim = "| maze | cobimo, task rewards | cobimo, simulator rewards | 3 | +2.0 |";
         let mut md = String::new();
-        statistics(&mut md, &rows, &cols, &[], &seeds_of).unwrap();
+        statistics(&mut md, &rows, &cols, &[], &seeds_of, "final score").unwrap();
         assert!(!md.contains(task_vs_sim), "{md}");
         // Named by heading or by key; a pair the report already makes is not repeated.
         let asked = [
@@ -533,7 +606,7 @@ mod tests {
             pair("cobimo", "cobimo, task rewards"),
         ];
         let mut md = String::new();
-        statistics(&mut md, &rows, &cols, &asked, &seeds_of).unwrap();
+        statistics(&mut md, &rows, &cols, &asked, &seeds_of, "final score").unwrap();
         assert_eq!(md.matches(task_vs_sim).count(), 1, "{md}");
         assert_eq!(
             md.matches("| maze | COBiMO | D alone | 3 | +0.0 |").count(),
@@ -543,6 +616,37 @@ mod tests {
             md.matches("| maze | COBiMO | cobimo, task rewards | 3 | -2.0 |")
                 .count(),
             1
+        );
+    }
+
+    /// The last n evaluations by step, whatever the order of the lines; a run with fewer
+    /// is an error naming it.
+    #[test]
+    fn a_run_scores_by_its_final_evaluation_or_its_last_n() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path().join("store")).unwrap();
+        let r = RunResult {
+            status: RunStatus::Ok,
+            score: Some(7.0),
+            ..RunResult::not_yet_run("r0".into(), BTreeMap::new(), 0)
+        };
+        let folder = dir.path().join("runs").join("r0");
+        std::fs::create_dir_all(&folder).unwrap();
+        std::fs::write(
+            folder.join(crate::runs::METRICS_FILE),
+            "{\"step\": 30, \"eval_score\": 6.0}\n{\"step\": 10, \"eval_score\": 100.0}\n\
+             {\"step\": 20, \"eval_score\": 2.0}\n{\"step\": 25, \"loss\": 50.0}\n",
+        )
+        .unwrap();
+        let score = |s: Scored| s.of(&store, dir.path(), &[&r]);
+        assert_eq!(score(Scored::Final).unwrap()["r0"], 7.0);
+        assert_eq!(score(Scored::LastEvaluations(2)).unwrap()["r0"], 4.0);
+        assert_eq!(score(Scored::LastEvaluations(3)).unwrap()["r0"], 36.0);
+        let e = score(Scored::LastEvaluations(4)).unwrap_err().to_string();
+        assert_eq!(
+            e,
+            "--last 4: run r0 logged 3 evaluations during training (fewer than 4; see its \
+             learner.eval_every)"
         );
     }
 

@@ -176,12 +176,7 @@ pub fn write_run_folder(
     live: Option<&LiveFolder>,
 ) -> anyhow::Result<PathBuf> {
     check_name(name)?;
-    std::fs::create_dir_all(runs).with_context(|| format!("{}", runs.display()))?;
-    let dir = runs.join(name);
-    let scratch = runs.join(format!(".{name}.partial-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&scratch);
-    std::fs::create_dir_all(&scratch).with_context(|| format!("{}", scratch.display()))?;
-    let written = (|| -> anyhow::Result<()> {
+    write_whole(runs, name, |scratch| {
         let record = RunRecord {
             name: name.to_string(),
             config_file: std::path::absolute(config_file).unwrap_or(config_file.to_path_buf()),
@@ -231,8 +226,22 @@ pub fn write_run_folder(
             }
         }
         Ok(())
-    })();
-    if let Err(e) = written {
+    })
+}
+
+/// Writes the folder `runs/<name>/` whole or not at all: `fill` fills a scratch folder
+/// beside it (hidden, so listings skip it), which then replaces any folder of that name.
+fn write_whole(
+    runs: &Path,
+    name: &str,
+    fill: impl FnOnce(&Path) -> anyhow::Result<()>,
+) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(runs).with_context(|| format!("{}", runs.display()))?;
+    let dir = runs.join(name);
+    let scratch = runs.join(format!(".{name}.partial-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&scratch);
+    std::fs::create_dir_all(&scratch).with_context(|| format!("{}", scratch.display()))?;
+    if let Err(e) = fill(&scratch) {
         let _ = std::fs::remove_dir_all(&scratch);
         return Err(e.context(format!("writing the run folder {}", dir.display())));
     }
@@ -241,6 +250,28 @@ pub fn write_run_folder(
     }
     std::fs::rename(&scratch, &dir).with_context(|| format!("{}", dir.display()))?;
     Ok(dir)
+}
+
+/// Copies the run folder `from/<name>/` to `to/<name>/` (its plain files; whole or not at
+/// all) where `from` has it and `to` does not; whether it copied.
+pub fn copy_run_folder(from: &Path, to: &Path, name: &str) -> anyhow::Result<bool> {
+    check_name(name)?;
+    let src = from.join(name);
+    if !src.is_dir() || to.join(name).exists() {
+        return Ok(false);
+    }
+    write_whole(to, name, |scratch| {
+        for entry in std::fs::read_dir(&src).with_context(|| format!("{}", src.display()))? {
+            let path = entry?.path();
+            if path.is_file() {
+                let file = path.file_name().expect("a file's name");
+                std::fs::copy(&path, scratch.join(file))
+                    .with_context(|| format!("{}", path.display()))?;
+            }
+        }
+        Ok(())
+    })?;
+    Ok(true)
 }
 
 /// Every run folder under `runs` (oldest first); a folder without a readable `run.json` is

@@ -130,13 +130,15 @@ pub fn load_sweep(path: &Path) -> anyhow::Result<Sweep> {
     })
 }
 
+/// A finished run that a `reuse` folder holds: the folder and the run's result.
+pub struct Kept {
+    pub from: PathBuf,
+    pub result: RunResult,
+}
+
 /// The finished runs of `points` that a `reuse` folder holds and `dir` lacks, in the
 /// order they were found; [`adopt`] records them.
-pub fn reusable(
-    points: &[RunPoint],
-    dir: &Path,
-    reuse: &[PathBuf],
-) -> anyhow::Result<Vec<RunResult>> {
+pub fn reusable(points: &[RunPoint], dir: &Path, reuse: &[PathBuf]) -> anyhow::Result<Vec<Kept>> {
     let ids: BTreeSet<&str> = points.iter().map(|p| p.run_id.as_str()).collect();
     let mut have: BTreeSet<String> = read_results(dir)?
         .into_iter()
@@ -150,16 +152,26 @@ pub fn reusable(
                 && ids.contains(r.run_id.as_str())
                 && have.insert(r.run_id.clone())
             {
-                found.push(r);
+                found.push(Kept {
+                    from: other.clone(),
+                    result: r,
+                });
             }
         }
     }
     Ok(found)
 }
 
-/// Records `runs` (from [`reusable`]) in `dir`, as if they had run there.
-pub fn adopt(dir: &Path, runs: &[RunResult]) -> anyhow::Result<()> {
-    runs.iter().try_for_each(|r| results::record(dir, r))
+/// Records `runs` (from [`reusable`]) in `dir`, as if they had run there, each with its
+/// run folder (`runs/<id>/`: metrics, config, events) where its reuse folder has one, so
+/// that the report draws its curves without the store that made it.
+pub fn adopt(dir: &Path, runs: &[Kept]) -> anyhow::Result<()> {
+    for k in runs {
+        let id = &k.result.run_id;
+        crate::runs::copy_run_folder(&k.from.join("runs"), &dir.join("runs"), id)?;
+        results::record(dir, &k.result)?;
+    }
+    Ok(())
 }
 
 fn same_folder(a: &Path, b: &Path) -> bool {
