@@ -271,7 +271,7 @@ fn a_sweep_shares_components_records_results_and_reports() {
             && err.contains("4 already complete, 0 to run"),
         "{err}"
     );
-    assert!(!out2.join("results.jsonl").exists());
+    assert!(!out2.exists(), "a dry run writes nothing");
     let o = sweep_into(&reusing, &out2, &[]);
     assert!(o.status.success(), "{}", stderr(&o));
     let ids = |d: &Path| -> std::collections::BTreeSet<String> {

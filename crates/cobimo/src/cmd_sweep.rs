@@ -77,10 +77,14 @@ impl SweepCmd {
         let sweep = load_sweep(&self.sweep)?;
         let points = &sweep.points;
         let dir = sweep_dir(&self.sweep, store, self.results.as_deref());
-        std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("{}", dir.display()))?;
+        // A dry run and `--status` write nothing: the results folder is made by what runs.
+        let make_dir = || {
+            std::fs::create_dir_all(dir.join("logs")).with_context(|| format!("{}", dir.display()))
+        };
         let exe = std::env::current_exe().context("locating the cobimo binary")?;
         if let Some(i) = self.slurm_task {
             let points_file = self.points.as_deref().expect("clap requires --points");
+            make_dir()?;
             let (point, result) = slurm::task(
                 &exe,
                 store,
@@ -125,6 +129,7 @@ impl SweepCmd {
             );
         }
         if !self.dry_run {
+            make_dir()?;
             adopt(&dir, &kept)?;
         }
         let (mut done, mut todo) = pending(points, &dir, self.jobs)?;
