@@ -17,7 +17,8 @@ for s in variants real-ratio iql large large-iql bcq bcq-medium hopper hopper-cq
   hopper-stream-h1 methods methods-hopper methods-hopper-long sim-rewards sim-rewards-iql \
   maze-stream budget task-rewards budget-iql budget-why budget-iql-5 values clone-data latent-wide \
   actor-data actor-batch sim-successors forward-sim forward-only-sim data-rows streams-100k \
-  behaviour-rows cvae-budget cvae-budget-sim cvae-budget-parts; do
+  behaviour-rows cvae-budget cvae-budget-sim cvae-budget-parts \
+  cvae-budget-rewards; do
   # Six grids' other points are values.toml's runs (actor-batch's also actor-data's;
   # their headers say so), copied in here; forward-only-sim.toml keeps them through its
   # `reuse`. The scripts below read those runs' metrics from the store.
@@ -77,7 +78,7 @@ python3 experiments/study/values.py "$out/values" > "$out/values/values.md"  # H
 python3 experiments/study/actions.py "$store" "$out/values" > "$out/values/actions.md"
 for s in clone-data latent-wide actor-data actor-batch sim-successors forward-sim \
   forward-only-sim data-rows behaviour-rows cvae-budget cvae-budget-sim \
-  cvae-budget-parts; do  # H8-H21
+  cvae-budget-parts cvae-budget-rewards; do  # H8-H22
   python3 experiments/study/curves.py "$out/$s" "$store" > "$out/$s/curves.md"
   python3 experiments/study/values.py "$out/$s" "$store" > "$out/$s/values.md"
 done
@@ -124,3 +125,7 @@ python3 experiments/study/late.py "$out" --grid cvae-budget-parts \
   --compare H21b 'cobimo, simulator rewards, simulator forward dynamics, CVAE 50000 steps' \
   'forward-only, simulator rewards, simulator forward dynamics, CVAE 50000 steps' \
   > "$out/cvae-budget-parts/late.md"  # H21
+python3 experiments/study/late.py "$out" --grid cvae-budget-rewards \
+  --compare H22a 'cobimo, simulator rewards, CVAE 50000 steps' 'cobimo, CVAE 50000 steps' \
+  --compare H22b 'cobimo, simulator rewards, CVAE 50000 steps' \
+  'forward-only, simulator rewards, CVAE 50000 steps' > "$out/cvae-budget-rewards/late.md"  # H22

@@ -39,6 +39,7 @@ ARMS = [
     "forward-only, simulator rewards, simulator forward dynamics, CVAE 50000 steps",
     "forward-only, simulator rewards, CVAE 50000 steps",
     "cobimo, simulator rewards, simulator forward dynamics, CVAE 50000 steps",
+    "cobimo, simulator rewards, CVAE 50000 steps",
 ]
 
 
