@@ -416,6 +416,68 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
     assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
 }
 
+/// `fidelity --actions` scores the CVAEs' draws at D's states beside D's own actions and
+/// a random row's, for the directions the variant uses, the same figures on a second call;
+/// a nonsensical option is a clean failure.
+#[test]
+fn fidelity_actions_scores_the_cvaes_draws_against_ds_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let store = dir.path().join("store");
+    let out = dir.path().join("actions");
+    let config = smoke_config();
+    let on = |extra: &[&str]| {
+        let mut a = vec![
+            "--store",
+            store.to_str().unwrap(),
+            "fidelity",
+            &config,
+            "--actions",
+            "--starts",
+            "60",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        a.extend_from_slice(extra);
+        cobimo(&a)
+    };
+    let o = on(&[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let json = std::fs::read(out.join("actions.json")).unwrap();
+    let report: Value = serde_json::from_slice(&json).unwrap();
+    assert_eq!(report["starts"], 60);
+    assert_eq!(report["neighbours"], 32);
+    for direction in ["forward", "backward"] {
+        let d = &report["directions"][direction];
+        let mean = |k: &str| d[k]["mean"].as_f64().unwrap();
+        // The maze controller's actions depend on the state: D's own action lies nearer
+        // its neighbours' than a random row's does.
+        assert!(mean("data") < mean("random_row"), "{direction}: {d}");
+        assert!(mean("cvae_draws") >= 0.0, "{d}");
+        let gap = mean("cvae_draws") - mean("data");
+        assert!((mean("cvae_minus_data") - gap).abs() < 1e-9, "{d}");
+    }
+    let md = std::fs::read_to_string(out.join("actions.md")).unwrap();
+    assert!(
+        md.contains("| forward CVAE (conditioned on s) |")
+            && md.contains("| backward CVAE (conditioned on s′) |"),
+        "{md}"
+    );
+    assert!(stdout(&o).contains("| forward CVAE (conditioned on s) |"));
+    // Seeded: the same bytes again, from the stored CVAEs.
+    let again = on(&[]);
+    assert!(again.status.success());
+    assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
+    assert_eq!(std::fs::read(out.join("actions.json")).unwrap(), json);
+    // A forward-only config measures the forward CVAE alone.
+    let o = on(&["--set", "rollout.variant=forward-only"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report: Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("actions.json")).unwrap()).unwrap();
+    let directions = report["directions"].as_object().unwrap();
+    assert_eq!(directions.keys().collect::<Vec<_>>(), ["forward"]);
+    assert_clean_failure(&on(&["--neighbours", "0"]), &["--neighbours"]);
+}
+
 /// `learner.seed` gives the learner its own seed: only the policy is made again, the
 /// first run's key stays as pinned (the field is keyed only when set), and the same
 /// learner seed finds its policy cached.

@@ -67,15 +67,23 @@ impl Normalizer {
     /// Standardises a row-major host array into a `[rows, dim]` tensor.
     pub fn apply_host(&self, values: &[f32], device: &Device) -> Result<Tensor> {
         let d = self.dim();
-        let out: Vec<f32> = values
-            .chunks_exact(d)
+        Ok(Tensor::from_vec(
+            self.standardise(values),
+            (values.len() / d, d),
+            device,
+        )?)
+    }
+
+    /// (x − mean) / std of each row of a row-major host array, on the host.
+    pub fn standardise(&self, values: &[f32]) -> Vec<f32> {
+        values
+            .chunks_exact(self.dim())
             .flat_map(|row| {
                 row.iter()
                     .zip(&self.mean)
                     .zip(&self.std)
                     .map(|((v, m), s)| (v - m) / s)
             })
-            .collect();
-        Ok(Tensor::from_vec(out, (values.len() / d, d), device)?)
+            .collect()
     }
 }

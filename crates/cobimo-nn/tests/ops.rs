@@ -110,3 +110,19 @@ fn mismatched_shapes_are_errors() {
     assert!(affine(&z(&[4, 3]), &z(&[2, 5]), &z(&[5]), None).is_err());
     assert!(affine(&z(&[2, 4, 3]), &z(&[3, 3, 5]), &z(&[2, 1, 5]), None).is_err());
 }
+
+/// Fitted on two of three rows, the normaliser standardises every row by those two's
+/// mean and (population) spread, on the host as on the device; a constant column keeps
+/// its scale.
+#[test]
+fn the_normaliser_standardises_by_the_rows_it_was_fitted_on() {
+    let values = [1.0f32, 5.0, 3.0, 5.0, 100.0, 7.0];
+    let norm = cobimo_nn::Normalizer::fit(&values, 2, &[0, 1]);
+    assert_eq!(norm.mean, [2.0, 5.0]);
+    assert_eq!(norm.std, [1.0, 1.0]);
+    let host = norm.standardise(&values);
+    assert_eq!(host, [-1.0, 0.0, 1.0, 0.0, 98.0, 2.0]);
+    let device = norm.apply_host(&values, &Device::Cpu).unwrap();
+    assert_eq!(device.dims(), [3, 2]);
+    assert_eq!(device.flatten_all().unwrap().to_vec1::<f32>().unwrap(), host);
+}

@@ -203,17 +203,7 @@ fn measure(store: &Store, args: &Args, seed: u64) -> anyhow::Result<[Figures; 3]
 
     // Standardised observations, for the neighbours.
     let all: Vec<usize> = (0..n).collect();
-    let scale = cobimo_nn::Normalizer::fit(&ds.observations, od, &all);
-    let z: Vec<f32> = ds
-        .observations
-        .chunks_exact(od)
-        .flat_map(|row| {
-            row.iter()
-                .zip(&scale.mean)
-                .zip(&scale.std)
-                .map(|((v, m), s)| (v - m) / s)
-        })
-        .collect();
+    let z = cobimo_nn::Normalizer::fit(&ds.observations, od, &all).standardise(&ds.observations);
 
     let mut rng = ChaCha8Rng::seed_from_u64(derive_seed(seed, "behaviour-modes"));
     let starts: Vec<usize> = (0..args.starts).map(|_| rng.random_range(0..n)).collect();

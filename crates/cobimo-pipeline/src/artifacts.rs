@@ -95,6 +95,8 @@ pub mod seed_label {
     pub const EVAL: &str = "eval";
     /// Under the run seed: `fidelity`'s start states and rollouts.
     pub const FIDELITY: &str = "fidelity";
+    /// Under the run seed: `fidelity --actions`'s start rows and the CVAEs' draws.
+    pub const ACTION_FIT: &str = "action-fit";
 
     /// Under the run seed: a component, `<kind>/<direction>` (`dynamics/forward`).
     pub fn component(kind: &str, direction: Direction) -> String {

@@ -22,10 +22,12 @@
 //! - [`sweep`] — grids of runs: expansion, the local runner, Slurm, the results table.
 //! - [`report`] — a sweep's tables, statistics ([`stats`]) and SVG plots ([`charts`]).
 //! - [`fidelity`] — model rollouts replayed in the simulator (the paper's Theorem 4.3,
-//!   measured).
+//!   measured); [`action_fit`] — how near the CVAEs' draws sit to D's actions at D's
+//!   states.
 //! - [`bench`](mod@bench) — the throughput of each stage, tagged with the machine it ran on.
 //! - [`reference`](mod@reference) — the configuration reference of the manual, from the config types.
 
+pub mod action_fit;
 pub mod artifacts;
 pub mod behaviour;
 pub mod bench;
