@@ -114,10 +114,10 @@ cargo run --release -p cobimo-pipeline --example behaviour_modes -- --store "$st
   --config experiments/study/base.toml --set data.collect.env=pointmaze-medium \
   --set cvae.iterations=50000 --seeds 0,1,2,3,4 \
   --out "$out/cvae-budget/modes.json" > "$out/cvae-budget/modes.md"
-for it in 5000 50000; do  # the forward CVAE's draws against D's actions (docs/sweeps.md)
+for it in 5000 50000; do  # the CVAEs' draws against D's actions (docs/sweeps.md)
   "$bin" --store "$store" fidelity experiments/study/base.toml --actions --starts 2000 --seed 0 \
-    --set data.collect.env=pointmaze-medium --set rollout.variant=forward-only \
-    --set "cvae.iterations=$it" --out "$out/action-fit/forward-$it"
+    --set data.collect.env=pointmaze-medium --set "cvae.iterations=$it" \
+    --out "$out/action-fit/cvae-$it"
 done
 python3 experiments/study/late.py "$out" --grid cvae-budget-sim \
   --compare H20a 'forward-only, simulator rewards, simulator forward dynamics, CVAE 50000 steps' \
