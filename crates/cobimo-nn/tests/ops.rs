@@ -124,5 +124,8 @@ fn the_normaliser_standardises_by_the_rows_it_was_fitted_on() {
     assert_eq!(host, [-1.0, 0.0, 1.0, 0.0, 98.0, 2.0]);
     let device = norm.apply_host(&values, &Device::Cpu).unwrap();
     assert_eq!(device.dims(), [3, 2]);
-    assert_eq!(device.flatten_all().unwrap().to_vec1::<f32>().unwrap(), host);
+    assert_eq!(
+        device.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        host
+    );
 }
