@@ -417,8 +417,8 @@ fn fidelity_replays_every_rollout_kind_in_the_simulator() {
 }
 
 /// `fidelity --actions` scores the CVAEs' draws at D's states beside D's own actions and
-/// a random row's, for the directions the variant uses, the same figures on a second call;
-/// a nonsensical option is a clean failure.
+/// a random row's, for the directions the variant uses (each the same without the
+/// other), the same figures on a second call; a nonsensical option is a clean failure.
 #[test]
 fn fidelity_actions_scores_the_cvaes_draws_against_ds_actions() {
     let dir = tempfile::tempdir().unwrap();
@@ -468,13 +468,16 @@ fn fidelity_actions_scores_the_cvaes_draws_against_ds_actions() {
     assert!(again.status.success());
     assert!(!stderr(&again).contains(": made"), "{}", stderr(&again));
     assert_eq!(std::fs::read(out.join("actions.json")).unwrap(), json);
-    // A forward-only config measures the forward CVAE alone.
-    let o = on(&["--set", "rollout.variant=forward-only"]);
+    // A backward-only config measures the backward CVAE alone.
+    let o = on(&["--set", "rollout.variant=backward-only"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let report: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("actions.json")).unwrap()).unwrap();
     let directions = report["directions"].as_object().unwrap();
-    assert_eq!(directions.keys().collect::<Vec<_>>(), ["forward"]);
+    assert_eq!(directions.keys().collect::<Vec<_>>(), ["backward"]);
+    // Its figures are those it had beside the forward one.
+    let both: Value = serde_json::from_slice(&json).unwrap();
+    assert_eq!(directions["backward"], both["directions"]["backward"]);
     assert_clean_failure(&on(&["--neighbours", "0"]), &["--neighbours"]);
 }
 

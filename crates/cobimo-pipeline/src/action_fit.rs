@@ -175,13 +175,17 @@ pub fn measure_action_fit(
         }
         let art = train_cvae(store, &data, direction, &cfg.cvae, cfg.seed, &cfg.device)?;
         let cvae = Cvae::load(&art.dir, &dev)?;
+        // Each direction's draws from a generator of its own, so that they do not depend
+        // on which other direction the variant measures.
+        let label = format!("{}/{}", seed_label::ACTION_FIT, direction.as_str());
+        let mut draws = ChaCha8Rng::seed_from_u64(derive_seed(cfg.seed, &label));
         let mut states = Vec::with_capacity(starts.len() * opts.samples * od);
         for &s in &starts {
             for _ in 0..opts.samples {
                 states.extend_from_slice(&cond[s * od..(s + 1) * od]);
             }
         }
-        let drawn = cvae.sample(&states, &mut rng)?;
+        let drawn = cvae.sample(&states, &mut draws)?;
         let fit = fit_at(
             cond,
             od,

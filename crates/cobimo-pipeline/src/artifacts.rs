@@ -95,7 +95,8 @@ pub mod seed_label {
     pub const EVAL: &str = "eval";
     /// Under the run seed: `fidelity`'s start states and rollouts.
     pub const FIDELITY: &str = "fidelity";
-    /// Under the run seed: `fidelity --actions`'s start rows and the CVAEs' draws.
+    /// Under the run seed: `fidelity --actions`'s start rows; `action-fit/<direction>`,
+    /// each CVAE's draws.
     pub const ACTION_FIT: &str = "action-fit";
 
     /// Under the run seed: a component, `<kind>/<direction>` (`dynamics/forward`).
