@@ -298,6 +298,13 @@ fn a_sweep_shares_components_records_results_and_reports() {
         stderr(&o)
     );
     assert_eq!(ids(&out2), mine, "recorded once");
+    // A kept run recorded without its folder gets it back from the reuse folder.
+    let id = mine.iter().next().unwrap().trim_matches('"').to_string();
+    std::fs::remove_dir_all(out2.join("runs").join(&id)).unwrap();
+    let o = sweep_into(&reusing, &out2, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let metrics = |d: &Path| std::fs::read(d.join("runs").join(&id).join("metrics.jsonl"));
+    assert_eq!(metrics(&out2).unwrap(), metrics(&out).unwrap(), "run {id}");
     // A reuse folder without results fails before anything runs, naming the field.
     let nowhere = dir.path().join("nowhere.toml");
     std::fs::write(

@@ -7,8 +7,8 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use cobimo_pipeline::sweep::{
-    RunPoint, RunResult, RunStatus, adopt, label, load_sweep, local, pending, read_results,
-    reusable, slurm, sweep_dir, write_table,
+    RunPoint, RunResult, RunStatus, adopt, fill_run_folders, label, load_sweep, local, pending,
+    read_results, reusable, slurm, sweep_dir, write_table,
 };
 use serde_json::json;
 
@@ -131,6 +131,7 @@ impl SweepCmd {
         if !self.dry_run {
             make_dir()?;
             adopt(&dir, &kept)?;
+            fill_run_folders(points, &dir, &sweep.reuse)?;
         }
         let (mut done, mut todo) = pending(points, &dir, self.jobs)?;
         for k in &kept {

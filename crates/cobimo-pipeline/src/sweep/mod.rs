@@ -174,6 +174,33 @@ pub fn adopt(dir: &Path, runs: &[Kept]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Copies into `dir` the run folder of each finished run of `points` that `dir` records
+/// without one, from the first `reuse` folder that has it (runs kept by a sweep that did
+/// not bring folders along); how many it copied.
+pub fn fill_run_folders(
+    points: &[RunPoint],
+    dir: &Path,
+    reuse: &[PathBuf],
+) -> anyhow::Result<usize> {
+    let ids: BTreeSet<&str> = points.iter().map(|p| p.run_id.as_str()).collect();
+    let mut copied = 0;
+    for r in read_results(dir)? {
+        if r.status != RunStatus::Ok || !ids.contains(r.run_id.as_str()) {
+            continue;
+        }
+        for other in reuse.iter().filter(|d| !same_folder(d, dir)) {
+            let runs = dir.join("runs");
+            if crate::runs::copy_run_folder(&other.join("runs"), &runs, &r.run_id)? {
+                copied += 1;
+            }
+            if runs.join(&r.run_id).exists() {
+                break;
+            }
+        }
+    }
+    Ok(copied)
+}
+
 fn same_folder(a: &Path, b: &Path) -> bool {
     match (a.canonicalize(), b.canonicalize()) {
         (Ok(a), Ok(b)) => a == b,
